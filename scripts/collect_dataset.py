@@ -1,0 +1,66 @@
+"""Collect a TMSP dataset: seeded ManiSkill scenes, candidate chunks, success labels.
+
+    python scripts/collect_dataset.py --out data/paper --preset paper --workers 2
+    python scripts/collect_dataset.py --out data/small --scenes 20 --seed 0
+    python scripts/collect_dataset.py --out data/paper --preset paper --shard 0/4   # machine 0 of 4
+
+Re-running the same command resumes: complete shards are kept, the rest are collected.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from tmsp_gym.collect import PRESETS, CollectConfig, collect
+
+
+def parse_args(argv=None) -> CollectConfig:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="dataset folder (created; resumed if it exists)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="a named size (paper: 13,915 samples)")
+    p.add_argument("--scenes", type=int, default=None, help="total scenes, split 80/10/10 (overrides the preset)")
+    p.add_argument("--seed", type=int, default=0, help="collection seed (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--shard", default="0/1", help="i/n: collect only shard i of n (default 0/1)")
+    p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per HDF5 shard (default 20)")
+    p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels (default 128)")
+    p.add_argument("--env-ids", nargs="+", default=None, help="tasks to cycle through (default: the 3 TMSP tasks)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    a = p.parse_args(argv)
+    kwargs = dict(PRESETS[a.preset]) if a.preset else {}
+    if a.scenes is not None:
+        n_val = max(1, a.scenes // 10)
+        kwargs["split_scenes"] = (a.scenes - 2 * n_val, n_val, n_val)
+    if a.env_ids:
+        kwargs["env_ids"] = tuple(a.env_ids)
+    try:
+        i, n = (int(x) for x in a.shard.split("/"))
+    except ValueError:
+        p.error(f"--shard must look like i/n, got {a.shard!r}")
+    return CollectConfig(
+        out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n,
+        scenes_per_shard=a.scenes_per_shard, camera_size=a.camera_size, progress=not a.no_progress, **kwargs,
+    )
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    cfg = parse_args(argv)
+    summary = collect(cfg)
+    m = summary["manifest"]
+    splits = ", ".join(f"{s} {m['splits'][s].get('samples', 0)}" for s in ("train", "val", "test"))
+    frac = summary["success_fraction"]
+    print(
+        f"collected {summary['samples_collected']} samples in {summary['shards_collected']} shards "
+        f"({summary['shards_skipped']} already done); success {frac if frac is None else round(frac, 3)}; "
+        f"dataset: {splits}; complete={m['complete']}"
+    )
+    print(json.dumps(summary["timing"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,155 @@
+"""The dataset format: HDF5 shards of scenes, each scene one frame and several labelled candidates.
+
+A shard holds whole scenes (one pre-manipulation frame, its camera, the instruction) and, per scene,
+K candidate trajectories with success labels. Variable-length trajectories are concatenated with
+offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
+with the final name is always complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+FORMAT_VERSION = 1
+TRAJ_DIM = 8
+_STR = h5py.string_dtype(encoding="utf-8")
+
+
+@dataclass
+class SampleRecord:
+    """One candidate chunk executed from the scene's snapshot."""
+
+    planned: np.ndarray  # (T, 8) float32, planned TCP trajectory
+    executed: np.ndarray  # (T, 8) float32, TCP states reached after each action
+    actions: np.ndarray  # (T, A) float32, controller actions
+    label: bool
+    mode: str
+    candidate: int
+
+
+@dataclass
+class SceneRecord:
+    """One seeded scene: what the camera saw before manipulation, and the candidates tried."""
+
+    seed: int
+    env_id: str
+    family: str
+    instruction: str
+    frame: np.ndarray  # (H, W, 3) uint8
+    intrinsics: np.ndarray  # (3, 3) float32, OpenCV convention
+    extrinsics: np.ndarray  # (3, 4) float32, world -> camera, OpenCV convention
+    samples: list[SampleRecord] = field(default_factory=list)
+
+
+def _concat(arrays: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.zeros(len(arrays) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(a) for a in arrays])
+    flat = np.concatenate(arrays, axis=0) if arrays else np.zeros((0, dim), np.float32)
+    return flat.astype(np.float32), offsets
+
+
+def _split(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
+    return [flat[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
+
+
+def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, Any] | None = None) -> Path:
+    """Write ``scenes`` to ``path`` atomically (temporary file, fsync, rename)."""
+    path = Path(path)
+    if not scenes:
+        raise ValueError("a shard needs at least one scene")
+    samples = [(i, s) for i, scene in enumerate(scenes) for s in scene.samples]
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["meta"] = json.dumps(attrs or {})
+        f["frames"] = np.stack([s.frame for s in scenes]).astype(np.uint8)
+        f["intrinsics"] = np.stack([s.intrinsics for s in scenes]).astype(np.float32)
+        f["extrinsics"] = np.stack([s.extrinsics for s in scenes]).astype(np.float32)
+        f["scene_seed"] = np.array([s.seed for s in scenes], dtype=np.int64)
+        f.create_dataset("env_id", data=[s.env_id for s in scenes], dtype=_STR)
+        f.create_dataset("family", data=[s.family for s in scenes], dtype=_STR)
+        f.create_dataset("instruction", data=[s.instruction for s in scenes], dtype=_STR)
+        f["scene_index"] = np.array([i for i, _ in samples], dtype=np.int32)
+        f["label"] = np.array([s.label for _, s in samples], dtype=bool)
+        f["candidate"] = np.array([s.candidate for _, s in samples], dtype=np.int32)
+        f.create_dataset("mode", data=[s.mode for _, s in samples], dtype=_STR)
+        for key in ("planned", "executed", "actions"):
+            arrays = [getattr(s, key) for _, s in samples]
+            flat, offsets = _concat(arrays, arrays[0].shape[1] if arrays else TRAJ_DIM)
+            f[key] = flat
+            f[f"{key}_offsets"] = offsets
+        f.attrs["num_scenes"] = len(scenes)
+        f.attrs["num_samples"] = len(samples)
+        f.attrs["complete"] = True  # written last: a file without it was cut short
+        f.flush()
+        os.fsync(f.id.get_vfd_handle())
+    os.replace(tmp, path)
+    return path
+
+
+def _strings(ds) -> list[str]:
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in ds[()]]
+
+
+def read_shard(path: str | Path) -> list[SceneRecord]:
+    """Read a shard written by ``write_shard``; raises ValueError if it is not a complete shard."""
+    check_shard(path)
+    with h5py.File(path, "r") as f:
+        scenes = [
+            SceneRecord(int(seed), env_id, family, instr, frame, k, e)
+            for seed, env_id, family, instr, frame, k, e in zip(
+                f["scene_seed"][()],
+                _strings(f["env_id"]),
+                _strings(f["family"]),
+                _strings(f["instruction"]),
+                f["frames"][()],
+                f["intrinsics"][()],
+                f["extrinsics"][()],
+            )
+        ]
+        parts = {key: _split(f[key][()], f[f"{key}_offsets"][()]) for key in ("planned", "executed", "actions")}
+        for j, (si, label, cand, mode) in enumerate(
+            zip(f["scene_index"][()], f["label"][()], f["candidate"][()], _strings(f["mode"]))
+        ):
+            scenes[si].samples.append(
+                SampleRecord(
+                    parts["planned"][j], parts["executed"][j], parts["actions"][j], bool(label), mode, int(cand)
+                )
+            )
+    return scenes
+
+
+def shard_meta(path: str | Path) -> dict[str, Any]:
+    with h5py.File(path, "r") as f:
+        return json.loads(f.attrs.get("meta", "{}"))
+
+
+def check_shard(path: str | Path) -> int:
+    """Number of samples in a complete shard; ValueError naming the problem otherwise."""
+    try:
+        with h5py.File(path, "r") as f:
+            if not f.attrs.get("complete", False):
+                raise ValueError(f"{path}: shard is incomplete (no 'complete' mark)")
+            if int(f.attrs["format_version"]) > FORMAT_VERSION:
+                raise ValueError(f"{path}: format version {f.attrs['format_version']} is newer than {FORMAT_VERSION}")
+            n = int(f.attrs["num_samples"])
+            if len(f["label"]) != n or len(f["planned_offsets"]) != n + 1:
+                raise ValueError(f"{path}: {n} samples announced, arrays disagree")
+            return n
+    except (OSError, KeyError) as error:
+        raise ValueError(f"{path}: not a readable shard ({error})") from error
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,14 @@
+"""tmsp-gym: ManiSkill tasks with language instructions, and success prediction for trajectory chunks.
+
+Importing this package points SAPIEN at the project's software Vulkan driver (when the user has not
+set ``VK_ICD_FILENAMES``) and registers the instructed tasks with ManiSkill.
+"""
+
+from tmsp_gym.vulkan import configure_vulkan
+
+configure_vulkan()
+
+from tmsp_gym import envs  # noqa: E402  (registers TMSPPick-v1, TMSPPlace-v1, TMSPPush-v1)
+from tmsp_gym.make import make_env  # noqa: E402
+
+__all__ = ["envs", "make_env", "configure_vulkan"]

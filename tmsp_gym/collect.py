@@ -1,0 +1,299 @@
+"""The TMSP data engine: seeded scenes, K candidate chunks per scene, each run from a snapshot.
+
+Per scene: reset(seed), render the pre-manipulation frame once, snapshot the state, then for each
+candidate restore the snapshot, execute the chunk and a settle period, and label it by the task's
+own ``evaluate()["success"]``. Work is cut into shards of consecutive scenes that never cross a
+split; a shard file on disk is complete (atomic rename), so a killed run resumes by skipping them.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
+from tmsp_gym.provenance import provenance
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "val", "test")
+DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
+SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
+
+
+@dataclass
+class CollectConfig:
+    """What to collect. Scene ``i`` uses env ``env_ids[i % len(env_ids)]`` and seed
+    ``seed * SEED_STRIDE + i``; the first ``split_scenes[0]`` scenes are train, then val, then test."""
+
+    out: str
+    split_scenes: tuple[int, int, int] = (16, 2, 2)
+    seed: int = 0
+    env_ids: tuple[str, ...] = DEFAULT_ENV_IDS
+    # One entry per candidate: "expert", a failure mode, or "failure" (a mode drawn per scene).
+    candidates: tuple[str, ...] = ("expert", "noise", "noise", "failure", "failure")
+    scenes_per_shard: int = 20
+    settle_steps: int = 10
+    camera_size: int = 128
+    workers: int = 1
+    shard_index: int = 0
+    num_shards: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        from agents.failures import FAILURE_MODES
+
+        self.split_scenes = tuple(int(n) for n in self.split_scenes)
+        self.env_ids = tuple(self.env_ids)
+        self.candidates = tuple(self.candidates)
+        if len(self.split_scenes) != 3 or min(self.split_scenes) < 0 or sum(self.split_scenes) == 0:
+            raise ValueError(f"split_scenes must be 3 counts (train, val, test), not all 0, got {self.split_scenes}")
+        unknown = [c for c in self.candidates if c not in FAILURE_MODES + ("expert", "failure")]
+        if not self.candidates or unknown:
+            raise ValueError(f"candidates must name 'expert', 'failure' or {FAILURE_MODES}; got {self.candidates}")
+        if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0:
+            raise ValueError(
+                f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
+                f"{self.scenes_per_shard}, {self.workers}, {self.settle_steps}"
+            )
+        if not 0 <= self.shard_index < self.num_shards:
+            raise ValueError(f"shard must be i/n with 0 <= i < n, got {self.shard_index}/{self.num_shards}")
+        if not self.env_ids:
+            raise ValueError("env_ids must name at least one task")
+
+    @property
+    def num_scenes(self) -> int:
+        return sum(self.split_scenes)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's size: 13,915 samples as 11,915 / 1,000 / 1,000 (2,383 / 200 / 200 scenes x 5).
+    "paper": dict(split_scenes=(2383, 200, 200)),
+    "small": dict(split_scenes=(16, 2, 2)),
+}
+
+
+@dataclass
+class ShardJob:
+    split: str
+    first: int  # first scene index
+    count: int
+    path: str
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+def plan_shards(cfg: CollectConfig) -> list[ShardJob]:
+    """All shards of the collection (every machine computes the same list)."""
+    jobs, start = [], 0
+    for split, n in zip(SPLITS, cfg.split_scenes):
+        for first in range(start, start + n, cfg.scenes_per_shard):
+            count = min(cfg.scenes_per_shard, start + n - first)
+            jobs.append(ShardJob(split, first, count, str(Path(cfg.out) / f"{split}-{first:07d}-{first + count - 1:07d}.h5")))
+        start += n
+    return jobs
+
+
+def shard_is_done(path: str) -> bool:
+    try:
+        check_shard(path)
+        return True
+    except ValueError:
+        return False
+
+
+# ----- one scene -------------------------------------------------------------------------------
+def render_frame(env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame (H, W, 3) uint8, intrinsics (3, 3), extrinsics (3, 4)) of the base camera now."""
+    base = env.unwrapped
+    images = base.get_sensor_images()["base_camera"]["rgb"]
+    params = base.get_sensor_params()["base_camera"]
+    frame = images[0].cpu().numpy().astype(np.uint8)
+    return frame, params["intrinsic_cv"][0].cpu().numpy(), params["extrinsic_cv"][0].cpu().numpy()
+
+
+def run_chunk(env, actions: np.ndarray, settle_steps: int) -> tuple[np.ndarray, bool]:
+    """Execute ``actions`` then hold the last one ``settle_steps`` times; (executed (T, 8), success)."""
+    from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
+
+    base = env.unwrapped
+    executed = []
+    for a in actions:
+        base.step(a)
+        executed.append(read_tcp_state(env))
+    for _ in range(settle_steps):
+        base.step(actions[-1])
+    executed = np.stack(executed)
+    executed[:, 3:7] = canonical_quaternions(executed[:, 3:7])
+    return executed, bool(base.evaluate()["success"][0])
+
+
+class Snapshot:
+    """The sim state plus the step counter (not part of ManiSkill's state dict)."""
+
+    def __init__(self, env):
+        self.env = env.unwrapped
+        self.state = self.env.get_state_dict()
+        self.elapsed = self.env._elapsed_steps.clone()
+
+    def restore(self) -> None:
+        self.env.set_state_dict(self.state)
+        self.env._elapsed_steps = self.elapsed.clone()
+
+
+def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> SceneRecord:
+    from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
+    from tmsp_gym.make import get_instruction
+
+    t0 = time.perf_counter()
+    env.reset(seed=scene_seed)
+    t1 = time.perf_counter()
+    frame, intrinsics, extrinsics = render_frame(env)
+    t2 = time.perf_counter()
+    task = env.unwrapped.task_spec()
+    scene = SceneRecord(scene_seed, env.unwrapped.spec.id, task.family, get_instruction(env), frame, intrinsics, extrinsics)
+    rng = np.random.default_rng(scene_seed)
+    injector = FailureInjector(env, rng)
+    drawable = [m for m in FAILURE_MODES if m != "noise" and m in MODES_BY_FAMILY[task.family]]
+    snapshot = Snapshot(env)
+    for k, slot in enumerate(cfg.candidates):
+        snapshot.restore()  # before every branch, the first too: the live state differs by ~1e-5
+        mode = str(rng.choice(drawable)) if slot == "failure" else slot
+        if mode not in MODES_BY_FAMILY[task.family] and mode != "expert":
+            mode = str(rng.choice(drawable))
+        chunk = injector.propose(mode=mode)
+        executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
+        scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
+    t3 = time.perf_counter()
+    timing.update(reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=sum(
+        len(s.actions) + cfg.settle_steps for s in scene.samples))
+    return scene
+
+
+# ----- workers ---------------------------------------------------------------------------------
+_ENVS: dict[str, Any] = {}
+
+
+def _env_for(env_id: str, cfg: CollectConfig):
+    if env_id not in _ENVS:
+        import tmsp_gym  # noqa: F401  (registers the tasks, sets up Vulkan)
+        from tmsp_gym.make import make_env
+
+        _ENVS[env_id] = make_env(env_id, camera_size=cfg.camera_size)
+    return _ENVS[env_id]
+
+
+def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
+    """Collect and write one shard; returns its counts and stage timings."""
+    timing: Counter = Counter()
+    scenes = []
+    for i in range(job.first, job.first + job.count):
+        env_id = cfg.env_ids[i % len(cfg.env_ids)]
+        scenes.append(collect_scene(_env_for(env_id, cfg), cfg.seed * SEED_STRIDE + i, cfg, timing))
+    meta = dict(split=job.split, first=job.first, count=job.count, timing=dict(timing))
+    write_shard(job.path, scenes, meta)
+    labels = [s.label for sc in scenes for s in sc.samples]
+    return dict(path=job.path, samples=len(labels), successes=int(sum(labels)), timing=dict(timing))
+
+
+def _worker(args):
+    job, cfg = args
+    return collect_shard(job, cfg)
+
+
+def collect(cfg: CollectConfig) -> dict[str, Any]:
+    """Collect every shard of this machine's part that is not on disk yet, then write the manifest.
+
+    Returns a summary: shards done now / skipped, samples, success fraction, stage timings.
+    """
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "collect_config.json", asdict(cfg))
+    for stale in out.glob("*.h5.tmp"):
+        stale.unlink()  # left by a killed run; its shard is redone
+    mine = plan_shards(cfg)[cfg.shard_index :: cfg.num_shards]
+    todo = [j for j in mine if not shard_is_done(j.path)]
+    results = _run_jobs(todo, cfg)
+    manifest = write_manifest(cfg)
+    timing = Counter()
+    for r in results:
+        timing.update(r["timing"])
+    samples = sum(r["samples"] for r in results)
+    return dict(
+        shards_collected=len(results),
+        shards_skipped=len(mine) - len(todo),
+        samples_collected=samples,
+        success_fraction=(sum(r["successes"] for r in results) / samples) if samples else None,
+        timing=dict(timing),
+        manifest=manifest,
+    )
+
+
+def _run_jobs(todo: list[ShardJob], cfg: CollectConfig) -> list[dict[str, Any]]:
+    from tqdm import tqdm
+
+    total = sum(j.count for j in todo) * len(cfg.candidates)
+    bar = tqdm(total=total, unit="sample", disable=not cfg.progress, desc="collect", smoothing=0.05)
+    results: list[dict[str, Any]] = []
+    successes = 0
+
+    def done(r):
+        nonlocal successes
+        results.append(r)
+        successes += r["successes"]
+        bar.update(r["samples"])
+        bar.set_postfix(success=f"{successes / max(1, sum(x['samples'] for x in results)):.2f}")
+
+    if cfg.workers == 1 or len(todo) <= 1:
+        for job in todo:
+            done(collect_shard(job, cfg))
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(cfg.workers, len(todo))) as pool:
+            for r in pool.imap_unordered(_worker, [(j, cfg) for j in todo]):
+                done(r)
+    bar.close()
+    return results
+
+
+def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
+    """Summarise every complete shard of the collection into ``manifest.json``."""
+    jobs = plan_shards(cfg)
+    counts: dict[str, Any] = {s: Counter() for s in SPLITS}
+    per_family: dict[str, Counter] = {}
+    per_mode: dict[str, Counter] = {}
+    present, missing = [], []
+    for job in jobs:
+        if not shard_is_done(job.path):
+            missing.append(Path(job.path).name)
+            continue
+        present.append(Path(job.path).name)
+        for scene in read_shard(job.path):
+            counts[job.split]["scenes"] += 1
+            for s in scene.samples:
+                counts[job.split]["samples"] += 1
+                counts[job.split]["success" if s.label else "failure"] += 1
+                per_family.setdefault(scene.family, Counter())["success" if s.label else "failure"] += 1
+                per_mode.setdefault(s.mode, Counter())["success" if s.label else "failure"] += 1
+    manifest = dict(
+        format="tmsp-shards",
+        format_version=1,
+        complete=not missing,
+        splits={s: dict(counts[s]) for s in SPLITS},
+        per_family={k: dict(v) for k, v in sorted(per_family.items())},
+        per_mode={k: dict(v) for k, v in sorted(per_mode.items())},
+        shards=present,
+        missing_shards=missing,
+        env_ids=list(cfg.env_ids),
+        env_kwargs=dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"),
+        config=asdict(cfg),
+        **provenance(),
+    )
+    write_json_atomic(Path(cfg.out) / "manifest.json", manifest)
+    return manifest
