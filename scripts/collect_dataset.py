@@ -28,6 +28,12 @@ def parse_args(argv=None) -> CollectConfig:
     p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per HDF5 shard (default 20)")
     p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels (default 128)")
     p.add_argument("--env-ids", nargs="+", default=None, help="tasks to cycle through (default: the 3 TMSP tasks)")
+    p.add_argument(
+        "--candidates", nargs="+", default=None,
+        help="candidate slots per scene: expert, failure (a drawn mode) or a mode name "
+        "(default: expert noise noise failure failure)",
+    )
+    p.add_argument("--settle-steps", type=int, default=10, help="steps holding the last action before labelling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     kwargs = dict(PRESETS[a.preset]) if a.preset else {}
@@ -36,13 +42,15 @@ def parse_args(argv=None) -> CollectConfig:
         kwargs["split_scenes"] = (a.scenes - 2 * n_val, n_val, n_val)
     if a.env_ids:
         kwargs["env_ids"] = tuple(a.env_ids)
+    if a.candidates:
+        kwargs["candidates"] = tuple(a.candidates)
     try:
         i, n = (int(x) for x in a.shard.split("/"))
     except ValueError:
         p.error(f"--shard must look like i/n, got {a.shard!r}")
     return CollectConfig(
         out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n,
-        scenes_per_shard=a.scenes_per_shard, camera_size=a.camera_size, progress=not a.no_progress, **kwargs,
+        scenes_per_shard=a.scenes_per_shard, settle_steps=a.settle_steps, camera_size=a.camera_size, progress=not a.no_progress, **kwargs,
     )
 
 

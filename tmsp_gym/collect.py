@@ -177,25 +177,29 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> 
 
 
 # ----- workers ---------------------------------------------------------------------------------
-_ENVS: dict[str, Any] = {}
-
-
-def _env_for(env_id: str, cfg: CollectConfig):
-    if env_id not in _ENVS:
-        import tmsp_gym  # noqa: F401  (registers the tasks, sets up Vulkan)
-        from tmsp_gym.make import make_env
-
-        _ENVS[env_id] = make_env(env_id, camera_size=cfg.camera_size)
-    return _ENVS[env_id]
-
-
 def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
-    """Collect and write one shard; returns its counts and stage timings."""
+    """Collect and write one shard; returns its counts and stage timings.
+
+    Each shard gets fresh envs: PhysX keeps a little history across resets (contact caches), so a
+    shard collected after other work could differ at 1e-7 from the same shard collected first. Fresh
+    envs make every shard depend on its seeds only, so a resumed or re-sharded run reproduces it
+    bit for bit. (Only the first env of a process compiles shaders; later ones take ~0.3 s.)
+    """
+    import tmsp_gym  # noqa: F401  (registers the tasks, sets up Vulkan)
+    from tmsp_gym.make import make_env
+
     timing: Counter = Counter()
+    envs: dict[str, Any] = {}
     scenes = []
-    for i in range(job.first, job.first + job.count):
-        env_id = cfg.env_ids[i % len(cfg.env_ids)]
-        scenes.append(collect_scene(_env_for(env_id, cfg), cfg.seed * SEED_STRIDE + i, cfg, timing))
+    try:
+        for i in range(job.first, job.first + job.count):
+            env_id = cfg.env_ids[i % len(cfg.env_ids)]
+            if env_id not in envs:
+                envs[env_id] = make_env(env_id, camera_size=cfg.camera_size)
+            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing))
+    finally:
+        for env in envs.values():
+            env.close()
     meta = dict(split=job.split, first=job.first, count=job.count, timing=dict(timing))
     write_shard(job.path, scenes, meta)
     labels = [s.label for sc in scenes for s in sc.samples]

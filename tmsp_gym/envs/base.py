@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import sapien
 import torch
+from gymnasium.utils import seeding
 from mani_skill.agents.robots import Panda
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
@@ -136,7 +137,15 @@ class InstructedTabletopEnv(BaseEnv):
         self.camera_size = camera_size
         self.robot_init_qpos_noise = robot_init_qpos_noise
         self._task: TaskSpec | None = None
+        # Without it ManiSkill keeps the episode seed across unseeded resets: every scene would repeat.
+        kwargs.setdefault("enhanced_determinism", True)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    def reset(self, seed=None, options=None):
+        """ManiSkill's reset, also seeding ``np_random`` as Gymnasium's API promises."""
+        if seed is not None:
+            self._np_random, self._np_random_seed = seeding.np_random(int(np.ravel(seed)[0]))
+        return super().reset(seed=seed, options=options)
 
     # ----- scene ---------------------------------------------------------------------------------
     @property

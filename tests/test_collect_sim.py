@@ -1,0 +1,91 @@
+"""The collector end to end on the real simulator: a short collection, resume after SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tmsp.data import TMSPDataset
+from tmsp.storage import read_shard
+
+pytestmark = pytest.mark.sim
+REPO = Path(__file__).resolve().parent.parent
+SCRIPT = REPO / "scripts" / "collect_dataset.py"
+
+
+def collect_cmd(out: Path, scenes: int, env_ids=("TMSPPick-v1",), candidates=("expert", "failure")):
+    return [
+        sys.executable, str(SCRIPT), "--out", str(out), "--scenes", str(scenes), "--seed", "7",
+        "--scenes-per-shard", "1", "--no-progress", "--env-ids", *env_ids, "--candidates", *candidates,
+    ]
+
+
+def shard_contents(root: Path) -> dict[str, list]:
+    out = {}
+    for path in sorted(root.glob("*.h5")):
+        out[path.name] = [
+            (sc.seed, sc.instruction, [(s.mode, s.label, s.planned.tobytes(), s.executed.tobytes()) for s in sc.samples])
+            for sc in read_shard(path)
+        ]
+    return out
+
+
+@pytest.fixture(scope="module")
+def small_collection(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "ds"
+    cmd = collect_cmd(out, 6, env_ids=("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"),
+                      candidates=("expert", "expert", "failure", "failure"))
+    done = subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return out, done.stdout
+
+
+def test_small_collection_is_real_and_labelled(small_collection):
+    out, stdout = small_collection
+    assert "collected 24 samples" in stdout
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and manifest["splits"]["train"]["samples"] == 16
+    assert set(manifest["per_family"]) == {"pick", "place", "push"}
+    assert manifest["packages"]["mani-skill"] == "3.0.1"
+    items = [it for split in ("train", "val", "test") for it in TMSPDataset(out, split)]
+    assert len(items) == 24
+    for it in items:
+        assert it["image"].std() > 20 and len(np.unique(it["image"])) > 100
+    expert = [it["label"] for it in items if it["mode"] == "expert"]
+    failed = [it["label"] for it in items if it["mode"] != "expert"]
+    assert np.mean(expert) >= 0.8
+    assert np.mean(failed) <= 0.35
+    # Same frame, different trajectories, different labels: the model has to read the trajectory.
+    by_scene = {}
+    for it in items:
+        by_scene.setdefault(it["seed"], set()).add(it["label"])
+    assert any(len(labels) == 2 for labels in by_scene.values())
+
+
+def test_resume_after_sigkill_gives_the_same_dataset(tmp_path):
+    reference, killed = tmp_path / "ref", tmp_path / "killed"
+    subprocess.run(collect_cmd(reference, 3), cwd=REPO, stdin=subprocess.DEVNULL, check=True,
+                   capture_output=True, timeout=600)
+    proc = subprocess.Popen(collect_cmd(killed, 3), cwd=REPO, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(killed.glob("*.h5")):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = list(killed.glob("*.h5"))
+    assert 1 <= len(partial) < 3, "the kill should land mid-collection"
+    assert not (killed / "manifest.json").exists()
+    resumed = subprocess.run(collect_cmd(killed, 3), cwd=REPO, stdin=subprocess.DEVNULL,
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "already done" in resumed.stdout and not list(killed.glob("*.tmp"))
+    assert shard_contents(killed) == shard_contents(reference)

@@ -1,0 +1,88 @@
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
+
+
+def make_scenes(rng: np.random.Generator, n_scenes=3, k=4) -> list[SceneRecord]:
+    scenes = []
+    for i in range(n_scenes):
+        scene = SceneRecord(
+            seed=100 + i,
+            env_id="TMSPPick-v1",
+            family="pick",
+            instruction=f"pick up the red cube number {i} — ünïcode ok",
+            frame=rng.integers(0, 256, size=(16, 16, 3), dtype=np.uint8),
+            intrinsics=rng.normal(size=(3, 3)).astype(np.float32),
+            extrinsics=rng.normal(size=(3, 4)).astype(np.float32),
+        )
+        for c in range(k):
+            t = int(rng.integers(2, 30))
+            scene.samples.append(
+                SampleRecord(
+                    planned=rng.normal(size=(t, 8)).astype(np.float32),
+                    executed=rng.normal(size=(t, 8)).astype(np.float32),
+                    actions=rng.normal(size=(t, 7)).astype(np.float32),
+                    label=bool(rng.random() < 0.5),
+                    mode=["expert", "noise", "truncated"][c % 3],
+                    candidate=c,
+                )
+            )
+        scenes.append(scene)
+    return scenes
+
+
+def test_round_trip_is_exact(tmp_path):
+    scenes = make_scenes(np.random.default_rng(0))
+    path = write_shard(tmp_path / "s.h5", scenes, {"split": "train"})
+    assert not (tmp_path / "s.h5.tmp").exists()
+    back = read_shard(path)
+    assert len(back) == len(scenes)
+    for a, b in zip(scenes, back):
+        assert (a.seed, a.env_id, a.family, a.instruction) == (b.seed, b.env_id, b.family, b.instruction)
+        np.testing.assert_array_equal(a.frame, b.frame)
+        np.testing.assert_array_equal(a.intrinsics, b.intrinsics)
+        np.testing.assert_array_equal(a.extrinsics, b.extrinsics)
+        assert len(a.samples) == len(b.samples)
+        for x, y in zip(a.samples, b.samples):
+            for key in ("planned", "executed", "actions"):
+                np.testing.assert_array_equal(getattr(x, key), getattr(y, key))
+            assert (x.label, x.mode, x.candidate) == (y.label, y.mode, y.candidate)
+    assert check_shard(path) == 12
+
+
+def test_incomplete_shard_is_refused(tmp_path):
+    path = write_shard(tmp_path / "s.h5", make_scenes(np.random.default_rng(1)))
+    with h5py.File(path, "a") as f:
+        del f.attrs["complete"]
+    with pytest.raises(ValueError, match="incomplete"):
+        read_shard(path)
+
+
+def test_truncated_file_is_refused(tmp_path):
+    path = write_shard(tmp_path / "s.h5", make_scenes(np.random.default_rng(2)))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(ValueError, match="not a readable shard"):
+        check_shard(path)
+
+
+def test_newer_format_is_refused(tmp_path):
+    path = write_shard(tmp_path / "s.h5", make_scenes(np.random.default_rng(3)))
+    with h5py.File(path, "a") as f:
+        f.attrs["format_version"] = 99
+    with pytest.raises(ValueError, match="newer"):
+        check_shard(path)
+
+
+def test_empty_shard_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="at least one scene"):
+        write_shard(tmp_path / "s.h5", [])
+
+
+def test_json_is_written_atomically(tmp_path):
+    path = write_json_atomic(tmp_path / "m.json", {"a": 1})
+    assert path.read_text().strip().startswith("{") and not (tmp_path / "m.json.tmp").exists()

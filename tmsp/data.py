@@ -1,0 +1,95 @@
+"""A torch Dataset over a collected TMSP dataset folder (``manifest.json`` + HDF5 shards)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from tmsp.storage import read_shard
+
+SPLITS = ("train", "val", "test")
+
+
+def load_manifest(root: str | Path) -> dict[str, Any]:
+    path = Path(root) / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {root} a dataset folder written by collect_dataset.py?")
+    return json.loads(path.read_text())
+
+
+class TMSPDataset(Dataset):
+    """Samples of one split, held in memory (frames are stored once per scene).
+
+    Each item is a dict: ``image`` uint8 (H, W, 3), ``instruction`` str, ``trajectory`` float32 (T, 8)
+    (planned), ``executed`` float32 (T, 8), ``label`` float32 scalar (1 = success), ``mode`` str,
+    ``family`` str, ``env_id`` str, ``seed`` int, ``intrinsics`` (3, 3), ``extrinsics`` (3, 4).
+    T varies between samples; ``collate_padded`` batches them with a mask.
+    """
+
+    def __init__(self, root: str | Path, split: str = "train"):
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        self.root = Path(root)
+        self.manifest = load_manifest(root)
+        self.scenes = []
+        self.index: list[tuple[int, int]] = []  # (scene, sample) per item
+        for name in self.manifest["shards"]:
+            if not name.startswith(split + "-"):
+                continue
+            for scene in read_shard(self.root / name):
+                for j in range(len(scene.samples)):
+                    self.index.append((len(self.scenes), j))
+                self.scenes.append(scene)
+        expected = self.manifest["splits"][split].get("samples", 0)
+        if len(self.index) != expected:
+            raise ValueError(f"{split}: manifest announces {expected} samples, shards hold {len(self.index)}")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        scene_i, sample_i = self.index[i]
+        scene = self.scenes[scene_i]
+        s = scene.samples[sample_i]
+        return dict(
+            image=scene.frame,
+            instruction=scene.instruction,
+            trajectory=s.planned,
+            executed=s.executed,
+            label=np.float32(s.label),
+            mode=s.mode,
+            family=scene.family,
+            env_id=scene.env_id,
+            seed=scene.seed,
+            intrinsics=scene.intrinsics,
+            extrinsics=scene.extrinsics,
+        )
+
+    def labels(self) -> np.ndarray:
+        return np.array([self.scenes[a].samples[b].label for a, b in self.index], dtype=bool)
+
+
+def collate_padded(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch items: images (B, H, W, 3) uint8, trajectories zero-padded to (B, T_max, 8) with a
+    bool mask (B, T_max), labels (B,), strings as lists."""
+    t_max = max(len(it["trajectory"]) for it in items)
+    traj = torch.zeros(len(items), t_max, 8)
+    mask = torch.zeros(len(items), t_max, dtype=torch.bool)
+    for b, it in enumerate(items):
+        n = len(it["trajectory"])
+        traj[b, :n] = torch.from_numpy(np.asarray(it["trajectory"]))
+        mask[b, :n] = True
+    return dict(
+        image=torch.from_numpy(np.stack([it["image"] for it in items])),
+        instruction=[it["instruction"] for it in items],
+        trajectory=traj,
+        mask=mask,
+        label=torch.tensor([it["label"] for it in items]),
+        mode=[it["mode"] for it in items],
+        family=[it["family"] for it in items],
+    )
