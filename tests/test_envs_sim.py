@@ -70,10 +70,9 @@ def test_expert_succeeds_and_failures_mostly_fail(envs, env_id):
 
 
 def test_snapshot_restores_bit_exactly(envs):
+    from agents.expert import ScriptedExpert
     from tmsp_gym.collect import Snapshot, run_chunk
     from tmsp_gym.trajectory import read_tcp_state
-
-    from agents.expert import ScriptedExpert
 
     env = envs["TMSPPick-v1"]
     env.reset(seed=5)

@@ -15,6 +15,8 @@ from mani_skill.utils.geometry.rotation_conversions import (
     matrix_to_quaternion,
 )
 
+from tmsp.features import validate_trajectory  # noqa: F401  (re-exported: one check for both packages)
+
 TRAJ_DIM = 8
 GRIPPER_OPEN = 1.0  # normalized gripper action of ManiSkill's Panda
 GRIPPER_CLOSED = -1.0
@@ -89,13 +91,3 @@ def read_tcp_state(env) -> np.ndarray:
     q = canonical_quaternions(agent.tcp.pose.q[0].cpu().numpy())[0]
     finger = agent.robot.get_qpos()[0, -1].cpu().numpy()
     return np.concatenate([p, q, gripper_opening_from_qpos(finger)[None]]).astype(np.float32)
-
-
-def validate_trajectory(traj: np.ndarray) -> np.ndarray:
-    """Check a (T, 8) trajectory; returns it as float32 or raises ValueError saying what was wrong."""
-    arr = np.asarray(traj)
-    if arr.ndim != 2 or arr.shape[1] != TRAJ_DIM or arr.shape[0] < 1:
-        raise ValueError(f"trajectory must have shape (T >= 1, {TRAJ_DIM}), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError("trajectory holds NaN or inf")
-    return arr.astype(np.float32, copy=False)

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 from mani_skill.utils.registration import register_env
 
-from tmsp_gym.envs.base import MIN_SEPARATION, InstructedTabletopEnv, TaskSpec, sample_object_specs, sample_separated_xy
+from tmsp_gym.envs.base import (
+    MIN_SEPARATION,
+    InstructedTabletopEnv,
+    TaskSpec,
+    sample_object_specs,
+    sample_separated_xy,
+)
 from tmsp_gym.envs.objects import OBJECT_HALF_SIZE
 from tmsp_gym.instructions import pick_instruction
 

@@ -1,0 +1,51 @@
+"""Train the TMSP predictor (or a baseline variant) on a collected dataset.
+
+    python scripts/train_tmsp.py --data data/paper --out runs/full-s0 --variant full --seed 0
+
+Frozen features are extracted once into DATA/features/; later runs reuse them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from tmsp.config import VARIANTS, ModelConfig, TrainConfig
+from tmsp.storage import write_json_atomic
+from tmsp.train import train
+from tmsp_gym.provenance import provenance
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="dataset folder (manifest.json + shards)")
+    p.add_argument("--out", required=True, help="run folder: best/ checkpoint, log.csv, results.json")
+    p.add_argument("--variant", choices=VARIANTS, default="full", help="model variant or baseline (default full)")
+    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    p.add_argument("--epochs", type=int, default=40, help="maximum epochs (default 40)")
+    p.add_argument("--patience", type=int, default=6, help="early-stopping patience in epochs (default 6)")
+    p.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
+    p.add_argument("--lr", type=float, default=3e-4, help="learning rate (default 3e-4)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    cfg = TrainConfig(
+        data=a.data, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
+        batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
+        model=ModelConfig.for_variant(a.variant),
+    )
+    results = train(cfg)
+    results.update(provenance())
+    write_json_atomic(f"{a.out}/results.json", results)
+    t = results["test"]["overall"]
+    print(f"{a.variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
+          f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f})")
+    print(json.dumps({"checkpoint": results["checkpoint"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tmsp.metrics import (
+    auroc,
+    best_accuracy_threshold,
+    binary_metrics,
+    expected_calibration_error,
+    grouped_metrics,
+)
+
+
+def test_auroc_known_values():
+    assert auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == pytest.approx(0.75)
+    assert auroc(np.array([0.5, 0.5]), np.array([0, 1])) == pytest.approx(0.5)
+    assert auroc(np.array([0.9, 0.1]), np.array([1, 0])) == 1.0
+    assert np.isnan(auroc(np.array([0.2, 0.3]), np.array([1, 1])))
+
+
+def test_auroc_matches_pairwise_definition():
+    rng = np.random.default_rng(0)
+    p, y = rng.random(200).round(2), rng.random(200) < 0.4
+    pos, neg = p[y], p[~y]
+    pairwise = ((pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()) / (len(pos) * len(neg))
+    assert auroc(p, y) == pytest.approx(pairwise)
+
+
+def test_binary_metrics_confusion_and_f1():
+    m = binary_metrics(np.array([0.9, 0.8, 0.2, 0.6, 0.1]), np.array([1, 1, 1, 0, 0]), 0.5)
+    assert m["confusion"] == dict(tp=2, fp=1, tn=1, fn=1)
+    assert m["accuracy"] == pytest.approx(0.6)
+    assert m["f1"] == pytest.approx(2 / 3)
+
+
+def test_ece_zero_when_calibrated_and_large_when_not():
+    assert expected_calibration_error(np.array([1.0, 1.0, 0.0, 0.0]), np.array([1, 1, 0, 0])) == pytest.approx(0.0)
+    assert expected_calibration_error(np.array([0.95] * 10), np.zeros(10)) == pytest.approx(0.95)
+
+
+def test_threshold_and_groups():
+    p, y = np.array([0.3, 0.35, 0.6, 0.7]), np.array([0, 1, 1, 1])
+    t = best_accuracy_threshold(p, y)
+    assert 0.3 < t <= 0.35
+    groups = grouped_metrics(p, y, ["a", "a", "b", "b"], 0.5)
+    assert set(groups) == {"a", "b"} and groups["b"]["accuracy"] == 1.0
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="1-D of one length"):
+        binary_metrics(np.zeros(3), np.zeros(4))

@@ -1,0 +1,85 @@
+"""TMSPPredictor with the real frozen encoders and a small untrained model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tmsp.checkpoint import save_checkpoint
+from tmsp.config import ModelConfig
+from tmsp.model import TMSPModel
+from tmsp.predictor import TMSPPredictor
+
+
+class CountingImageEncoder:
+    def __init__(self, inner):
+        self.inner, self.images_seen = inner, 0
+
+    def __call__(self, images):
+        self.images_seen += len(images)
+        return self.inner(images)
+
+
+@pytest.fixture(scope="module")
+def predictor(tmp_path_factory):
+    from tmsp.encoders import ImageEncoder
+
+    torch.manual_seed(0)
+    folder = save_checkpoint(tmp_path_factory.mktemp("ck"), TMSPModel(ModelConfig()), dict(threshold=0.6))
+    return TMSPPredictor.from_pretrained(folder, image_encoder=CountingImageEncoder(ImageEncoder()))
+
+
+def inputs(b=4, t=30, seed=0):
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(0, 256, size=(128, 128, 3), dtype=np.uint8)
+    images = np.stack([frame] * b)
+    trajs = [rng.normal(size=(t + 5 * i, 8)).astype(np.float32) for i in range(b)]
+    return images, ["pick up the red cube"] * b, trajs
+
+
+def test_probabilities_shape_range_and_threshold(predictor):
+    p = predictor.predict_proba(*inputs())
+    assert p.shape == (4,) and np.all((p >= 0) & (p <= 1))
+    assert predictor.threshold == 0.6
+
+
+def test_batched_equals_one_by_one_and_any_length(predictor):
+    images, texts, trajs = inputs(b=3)
+    batched = predictor.predict_proba(images, texts, trajs)
+    single = [predictor.predict_proba(images[i : i + 1], texts[i : i + 1], trajs[i : i + 1])[0] for i in range(3)]
+    np.testing.assert_allclose(batched, single, atol=1e-5)
+    assert predictor.predict_proba(images[:1], texts[:1], [np.zeros((1, 8), np.float32)]).shape == (1,)
+
+
+def test_a_repeated_frame_is_encoded_once(predictor):
+    images, texts, trajs = inputs(b=6, seed=3)
+    before = predictor.image_encoder.images_seen
+    predictor.predict_proba(images, texts, trajs)
+    predictor.predict_proba(images[:2], texts[:2], trajs[:2])
+    assert predictor.image_encoder.images_seen - before == 1
+
+
+def test_the_trajectory_changes_the_prediction(predictor):
+    images, texts, trajs = inputs(b=2, seed=4)
+    p1 = predictor.predict_proba(images, texts, trajs)
+    p2 = predictor.predict_proba(images, texts, [t + 0.5 for t in trajs])
+    assert not np.allclose(p1, p2)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda i, t, r: (i.astype(np.float32), t, r), "uint8"),
+        (lambda i, t, r: (i[:, :64], t, r), r"\(B, 128, 128, 3\)"),
+        (lambda i, t, r: (i, t[:-1], r), "list of 4 strings"),
+        (lambda i, t, r: (i, ["", *t[1:]], r), "non-empty string"),
+        (lambda i, t, r: (i, "pick", r), "list of 4 strings"),
+        (lambda i, t, r: (i, t, [x[:, :7] for x in r]), r"\(T >= 1, 8\)"),
+        (lambda i, t, r: (i, t, [np.full((5, 8), np.nan)] * 4), "NaN"),
+        (lambda i, t, r: (i, t, r[:2]), "expected 4 trajectories"),
+    ],
+)
+def test_bad_input_is_a_clear_error(predictor, change, message):
+    with pytest.raises(ValueError, match=message):
+        predictor.predict_proba(*change(*inputs()))

@@ -1,0 +1,69 @@
+"""Checkpoint I/O: safetensors weights + a JSON file of config and metadata. Never unpickles."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from tmsp.config import ModelConfig, config_to_dict, model_config_from_dict
+from tmsp.model import TMSPModel
+
+CHECKPOINT_VERSION = 1
+WEIGHTS, META = "model.safetensors", "config.json"
+
+
+def save_checkpoint(folder: str | Path, model: TMSPModel, metadata: dict[str, Any]) -> Path:
+    """Write ``folder/model.safetensors`` and ``folder/config.json`` (each atomically)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / (WEIGHTS + ".tmp")
+    save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(tmp))
+    os.replace(tmp, folder / WEIGHTS)
+    meta = dict(format_version=CHECKPOINT_VERSION, model=config_to_dict(model.cfg), **metadata)
+    tmp_meta = folder / (META + ".tmp")
+    tmp_meta.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+    os.replace(tmp_meta, folder / META)
+    return folder
+
+
+def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
+    """(model in eval mode, metadata). Clear errors for missing, truncated, foreign or mismatched files."""
+    folder = Path(folder)
+    weights, meta_path = folder / WEIGHTS, folder / META
+    for p in (weights, meta_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"checkpoint file {p} is missing (expected {WEIGHTS} and {META} in {folder})")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{meta_path} is not valid JSON: {error}") from error
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > CHECKPOINT_VERSION:
+        raise ValueError(f"{meta_path}: checkpoint format {version!r} is not supported (this code reads <= {CHECKPOINT_VERSION})")
+    cfg: ModelConfig = model_config_from_dict(meta["model"])
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights} is not a readable safetensors file ({error}); truncated or not safetensors?") from error
+    model = TMSPModel(cfg)
+    expected = model.state_dict()
+    missing, unexpected = set(expected) - set(state), set(state) - set(expected)
+    wrong = [k for k in set(expected) & set(state) if expected[k].shape != state[k].shape]
+    if missing or unexpected or wrong:
+        raise ValueError(
+            f"{weights} does not match its config: missing {sorted(missing)[:5]}, unexpected "
+            f"{sorted(unexpected)[:5]}, wrong shapes {sorted(wrong)[:5]}"
+        )
+    model.load_state_dict(state)
+    model.eval()
+    return model, meta
+
+
+def state_dicts_equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -1,0 +1,49 @@
+"""Evaluate a checkpoint on a dataset split through the product path (``TMSPPredictor``: raw
+frames and strings in, probabilities out), so the figures include the encoders as users run them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tmsp.data import TMSPDataset
+from tmsp.metrics import binary_metrics, grouped_metrics, reliability_curve
+from tmsp.predictor import TMSPPredictor
+
+
+def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64) -> np.ndarray:
+    """p(success) for every sample of ``ds``, scene by scene (a frame's candidates share one encoding)."""
+    p = np.zeros(len(ds))
+    for start in range(0, len(ds), batch):
+        items = [ds[i] for i in range(start, min(len(ds), start + batch))]
+        cameras = [(it["intrinsics"], it["extrinsics"]) for it in items] if predictor.needs_camera else None
+        p[start : start + len(items)] = predictor.predict_proba(
+            np.stack([it["image"] for it in items]),
+            [it["instruction"] for it in items],
+            [it["trajectory"] for it in items],
+            cameras=cameras,
+        )
+    return p
+
+
+def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None) -> dict[str, Any]:
+    predictor = TMSPPredictor.from_pretrained(checkpoint)
+    ds = TMSPDataset(data, split)
+    p = predict_split(predictor, ds)
+    y = ds.labels()
+    families = [ds[i]["family"] for i in range(len(ds))]
+    modes = [ds[i]["mode"] for i in range(len(ds))]
+    t = predictor.threshold
+    return dict(
+        split=split,
+        checkpoint=str(checkpoint) if checkpoint else "default",
+        threshold=t,
+        overall=binary_metrics(p, y, t),
+        overall_at_0_5=binary_metrics(p, y, 0.5),
+        per_family=grouped_metrics(p, y, families, t),
+        per_mode=grouped_metrics(p, y, modes, t),
+        reliability=reliability_curve(p, y),
+        predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist()),
+    )

@@ -1,0 +1,157 @@
+"""Frozen features, computed once per dataset and cached on disk, so training on a 2-core CPU takes
+minutes. Also the trajectory preprocessing shared by training and inference."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from tmsp.data import TMSPDataset, load_manifest
+
+log = logging.getLogger(__name__)
+FEATURE_VERSION = 1
+
+
+TRAJ_DIM = 8
+
+
+def validate_trajectory(traj) -> np.ndarray:
+    """Check a (T, 8) trajectory; returns it as float32 or raises ValueError saying what was wrong."""
+    arr = np.asarray(traj)
+    if arr.ndim != 2 or arr.shape[1] != TRAJ_DIM or arr.shape[0] < 1:
+        raise ValueError(f"trajectory must have shape (T >= 1, {TRAJ_DIM}), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number) or not np.isfinite(arr).all():
+        raise ValueError("trajectory holds NaN or inf (or is not numeric)")
+    return arr.astype(np.float32, copy=False)
+
+
+def resample_trajectory(traj: np.ndarray, length: int) -> np.ndarray:
+    """(T, C) -> (length, C) by linear interpolation along time; any T >= 1 works."""
+    traj = np.asarray(traj, dtype=np.float32)
+    t = len(traj)
+    if t == 1:
+        return np.repeat(traj, length, axis=0)
+    src = np.linspace(0.0, 1.0, t)
+    dst = np.linspace(0.0, 1.0, length)
+    return np.stack([np.interp(dst, src, traj[:, c]) for c in range(traj.shape[1])], axis=1).astype(np.float32)
+
+
+def project_to_camera(xyz: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray, image_size: int) -> np.ndarray:
+    """(T, 3) world points -> (T, 3): pixel u and v divided by the image size, and depth in metres
+    (OpenCV camera: ``extrinsics`` maps world to camera, ``intrinsics`` camera to pixels)."""
+    p = np.asarray(xyz, dtype=np.float64)
+    cam = p @ np.asarray(extrinsics, dtype=np.float64)[:, :3].T + np.asarray(extrinsics, dtype=np.float64)[:, 3]
+    depth = np.maximum(cam[:, 2], 1e-3)
+    uv = (cam @ np.asarray(intrinsics, dtype=np.float64).T)[:, :2] / depth[:, None]
+    return np.concatenate([uv / image_size, depth[:, None]], axis=1).astype(np.float32)
+
+
+def trajectory_features(traj: np.ndarray, length: int, camera: tuple | None = None) -> np.ndarray:
+    """Model input for one trajectory: (length, 8) or, with ``camera=(K, E, size)``, (length, 11)."""
+    traj = np.asarray(traj, dtype=np.float32)
+    if camera is not None:
+        traj = np.concatenate([traj, project_to_camera(traj[:, :3], *camera)], axis=1)
+    return resample_trajectory(traj, length)
+
+
+def cache_key(root: str | Path, resample: int) -> str:
+    manifest = load_manifest(root)
+    blob = json.dumps(dict(shards=manifest["shards"], splits=manifest["splits"], r=resample, v=FEATURE_VERSION))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def extract_split(ds: TMSPDataset, image_encoder, text_encoder, resample: int, batch: int = 32) -> dict:
+    """All features of one split: scene images once, each distinct instruction once."""
+    frames = np.stack([s.frame for s in ds.scenes])
+    img = {"global": [], "high": [], "mid": []}
+    for i in range(0, len(frames), batch):
+        out = image_encoder(frames[i : i + batch])
+        for k in img:
+            img[k].append(out[k].half())
+    texts = sorted({s.instruction for s in ds.scenes})
+    text_feats, text_mask = [], []
+    for i in range(0, len(texts), 64):
+        f, m = text_encoder(texts[i : i + 64])
+        text_feats.append(f.half())
+        text_mask.append(m)
+    text_index = {t: i for i, t in enumerate(texts)}
+    size = frames.shape[1]
+    traj, traj_cam, lengths, labels, scene_idx, instr_idx = [], [], [], [], [], []
+    for si, sample_i in ds.index:
+        scene = ds.scenes[si]
+        s = scene.samples[sample_i]
+        cam = (scene.intrinsics, scene.extrinsics, size)
+        full = trajectory_features(s.planned, resample, cam)
+        traj.append(full[:, :8])
+        traj_cam.append(full[:, 8:])
+        lengths.append(len(s.planned))
+        labels.append(float(s.label))
+        scene_idx.append(si)
+        instr_idx.append(text_index[scene.instruction])
+    tensors = dict(
+        img_global=torch.cat(img["global"]),
+        img_high=torch.cat(img["high"]),
+        img_mid=torch.cat(img["mid"]),
+        text=torch.cat(text_feats),
+        text_mask=torch.cat(text_mask),
+        traj=torch.from_numpy(np.stack(traj)),
+        traj_cam=torch.from_numpy(np.stack(traj_cam)),
+        traj_len=torch.tensor(lengths, dtype=torch.int64),
+        label=torch.tensor(labels),
+        scene=torch.tensor(scene_idx, dtype=torch.int64),
+        instruction=torch.tensor(instr_idx, dtype=torch.int64),
+    )
+    strings = dict(
+        mode=[ds.scenes[a].samples[b].mode for a, b in ds.index],
+        family=[ds.scenes[a].family for a, _ in ds.index],
+        instructions=texts,
+    )
+    return dict(tensors=tensors, strings=strings)
+
+
+def load_or_extract(root: str | Path, split: str, resample: int = 64) -> dict:
+    """Cached features of ``split`` under ``root/features/``; extracted on first use."""
+    key = cache_key(root, resample)
+    folder = Path(root) / "features"
+    path, meta_path = folder / f"{split}-{key}.safetensors", folder / f"{split}-{key}.json"
+    if path.is_file() and meta_path.is_file():
+        return dict(tensors=load_file(str(path)), strings=json.loads(meta_path.read_text()))
+    from tmsp.encoders import ImageEncoder, TextEncoder
+
+    log.info("extracting %s features of %s (once)", split, root)
+    feats = extract_split(TMSPDataset(root, split), ImageEncoder(), TextEncoder(), resample)
+    folder.mkdir(exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in feats["tensors"].items()}, str(tmp))
+    tmp.replace(path)
+    meta_tmp = meta_path.with_name(meta_path.name + ".tmp")
+    meta_tmp.write_text(json.dumps(feats["strings"]))
+    meta_tmp.replace(meta_path)
+    return feats
+
+
+def batch_from_features(feats: dict, idx: torch.Tensor, camera_traj: bool) -> dict[str, torch.Tensor]:
+    """The model's input dict for samples ``idx`` of a split's features."""
+    t = feats["tensors"]
+    scene, instr = t["scene"][idx], t["instruction"][idx]
+    traj = t["traj"][idx]
+    if camera_traj:
+        traj = torch.cat([traj, t["traj_cam"][idx]], dim=-1)
+    text_mask = t["text_mask"][instr]
+    width = max(1, int(text_mask.sum(1).max()))  # drop padding columns no sample in the batch uses
+    return dict(
+        img_global=t["img_global"][scene].float(),
+        img_high=t["img_high"][scene].float(),
+        img_mid=t["img_mid"][scene].float(),
+        text=t["text"][instr, :width].float(),
+        text_mask=text_mask[:, :width],
+        traj=traj,
+        traj_len=t["traj_len"][idx],
+        label=t["label"][idx],
+    )

@@ -1,0 +1,132 @@
+"""The predictor as a library: load a checkpoint, score (frame, instruction, trajectory) triples.
+
+    from tmsp import TMSPPredictor
+    predictor = TMSPPredictor.from_pretrained()          # the checkpoint shipped in the repo
+    p = predictor.predict_proba(images, instructions, trajectories)   # (B,) in [0, 1]
+    accept = p >= predictor.threshold
+
+Frames and instructions repeat across candidates (N chunks proposed for one frame): each distinct
+frame and string is encoded once and kept in a small cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tmsp.checkpoint import load_checkpoint
+from tmsp.features import trajectory_features, validate_trajectory
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "tmsp-default"
+IMAGE_CACHE_SIZE = 32
+
+
+class TMSPPredictor:
+    """p(success) of proposed end-effector trajectories, from the frame before manipulation and the
+    instruction. ``threshold`` is the decision threshold calibrated on the validation split."""
+
+    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None):
+        from tmsp.encoders import ImageEncoder, TextEncoder
+
+        self.model = model.eval()
+        self.metadata = metadata
+        self.threshold = float(metadata.get("threshold", 0.5))
+        self.image_size = int(metadata.get("image_size", 128))
+        self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
+        self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
+        self._image_cache: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path | None = None, **kwargs) -> TMSPPredictor:
+        """Load a checkpoint folder (``model.safetensors`` + ``config.json``); None: the shipped one."""
+        model, meta = load_checkpoint(DEFAULT_CHECKPOINT if path is None else path)
+        return cls(model, meta, **kwargs)
+
+    @property
+    def needs_camera(self) -> bool:
+        return self.model.cfg.camera_traj
+
+    # ----- input checks ----------------------------------------------------------------------------
+    def _check_images(self, images) -> np.ndarray:
+        arr = np.asarray(images)
+        want = (self.image_size, self.image_size, 3)
+        if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[1:] != want:
+            raise ValueError(f"images must be uint8 (B, {want[0]}, {want[1]}, 3), got {arr.dtype} {arr.shape}")
+        return arr
+
+    @staticmethod
+    def _check_instructions(instructions, batch: int) -> list[str]:
+        if isinstance(instructions, str) or len(instructions) != batch:
+            raise ValueError(f"instructions must be a list of {batch} strings, got {type(instructions).__name__}")
+        for i, text in enumerate(instructions):
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError(f"instruction {i} must be a non-empty string, got {text!r}")
+        return list(instructions)
+
+    # ----- encoding with caches ----------------------------------------------------------------------
+    def _encode_images(self, images: np.ndarray) -> dict[str, torch.Tensor]:
+        keys = [hashlib.blake2b(img.tobytes(), digest_size=16).hexdigest() for img in images]
+        new = {k: i for i, k in enumerate(keys) if k not in self._image_cache}
+        if new:
+            out = self.image_encoder(images[list(new.values())])
+            for j, k in enumerate(new):
+                self._image_cache[k] = {name: v[j] for name, v in out.items()}
+        for k in keys:
+            self._image_cache.move_to_end(k)
+        while len(self._image_cache) > IMAGE_CACHE_SIZE:
+            self._image_cache.popitem(last=False)
+        return {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in ("global", "high", "mid")}
+
+    def _trajectory_batch(self, trajectories, cameras) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.model.cfg
+        feats, lengths = [], []
+        for i, traj in enumerate(trajectories):
+            traj = validate_trajectory(traj)
+            cam = None
+            if cfg.camera_traj:
+                k, e = cameras[i]
+                cam = (np.asarray(k), np.asarray(e), self.image_size)
+            feats.append(trajectory_features(traj, cfg.traj_resample, cam))
+            lengths.append(len(traj))
+        return torch.from_numpy(np.stack(feats)), torch.tensor(lengths)
+
+    @torch.no_grad()
+    def predict_proba(
+        self,
+        images,
+        instructions: Sequence[str],
+        trajectories,
+        cameras: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    ) -> np.ndarray:
+        """p(success) (B,) float64.
+
+        images: uint8 (B, H, W, 3) frames before manipulation; instructions: B strings;
+        trajectories: B arrays (T_i, 8) (TCP xyz, quaternion wxyz, gripper opening; T may vary) or one
+        (B, T, 8) array; cameras: B (intrinsics (3, 3), extrinsics (3, 4)) pairs, needed only by a
+        checkpoint trained with the trajectory in camera coordinates.
+        """
+        images = self._check_images(images)
+        batch = len(images)
+        instructions = self._check_instructions(instructions, batch)
+        if len(trajectories) != batch:
+            raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
+        if self.needs_camera and (cameras is None or len(cameras) != batch):
+            raise ValueError("this checkpoint reads the trajectory in camera coordinates: pass cameras=[(K, E)] * B")
+        img = self._encode_images(images)
+        text, text_mask = self.text_encoder.encode(instructions)
+        width = max(1, int(text_mask.sum(1).max()))
+        text, text_mask = text[:, :width], text_mask[:, :width]
+        traj, lengths = self._trajectory_batch(trajectories, cameras)
+        logits = self.model(
+            dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], text=text,
+                 text_mask=text_mask, traj=traj, traj_len=lengths)
+        )
+        p = torch.sigmoid(logits).double().numpy()
+        if not np.isfinite(p).all():
+            raise FloatingPointError("the model returned a non-finite probability")
+        return p

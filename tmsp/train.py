@@ -1,0 +1,146 @@
+"""Training on cached frozen features: seeded, early-stopped on validation, CSV-logged.
+
+``train(cfg)`` returns a plain dict (best epoch, validation and test metrics, paths) and writes a
+checkpoint (safetensors + JSON) with the decision threshold calibrated on validation.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tmsp.checkpoint import load_checkpoint, save_checkpoint
+from tmsp.config import ModelConfig, TrainConfig, config_to_dict
+from tmsp.data import load_manifest
+from tmsp.features import batch_from_features, load_or_extract
+from tmsp.metrics import best_accuracy_threshold, binary_metrics, grouped_metrics
+from tmsp.model import TMSPModel
+
+log = logging.getLogger(__name__)
+
+
+def manifest_hash(root: str | Path) -> str:
+    return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
+
+
+def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
+    """Per-channel mean/std of the training trajectories, stored in the model's buffers."""
+    t = feats["tensors"]
+    traj = torch.cat([t["traj"], t["traj_cam"]], dim=-1) if cfg.camera_traj else t["traj"]
+    flat = traj.reshape(-1, traj.shape[-1])
+    model.traj_mean.copy_(flat.mean(0))
+    model.traj_std.copy_(flat.std(0).clamp_min(1e-3))
+
+
+@torch.no_grad()
+def predict_features(model: TMSPModel, feats: dict, batch_size: int = 256) -> np.ndarray:
+    """p(success) for every sample of a split's cached features."""
+    model.eval()
+    n = len(feats["tensors"]["label"])
+    out = []
+    for i in range(0, n, batch_size):
+        idx = torch.arange(i, min(n, i + batch_size))
+        out.append(torch.sigmoid(model(batch_from_features(feats, idx, model.cfg.camera_traj))))
+    return torch.cat(out).numpy() if out else np.zeros(0)
+
+
+def evaluate_features(model: TMSPModel, feats: dict, threshold: float) -> dict[str, Any]:
+    """Metrics overall, per task family and per failure mode."""
+    p = predict_features(model, feats)
+    y = feats["tensors"]["label"].numpy() > 0.5
+    return dict(
+        overall=binary_metrics(p, y, threshold),
+        per_family=grouped_metrics(p, y, feats["strings"]["family"], threshold),
+        per_mode=grouped_metrics(p, y, feats["strings"]["mode"], threshold),
+    )
+
+
+def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator) -> float:
+    model.train()
+    n = len(feats["tensors"]["label"])
+    perm = torch.randperm(n, generator=gen)
+    total = 0.0
+    for i in range(0, n, cfg.batch_size):
+        idx = perm[i : i + cfg.batch_size]
+        batch = batch_from_features(feats, idx, cfg.model.camera_traj)
+        loss = loss_fn(model(batch), batch["label"])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        total += loss.detach().item() * len(idx)
+    return total / n
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.set_num_threads(cfg.num_threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    feats = {s: load_or_extract(cfg.data, s, cfg.model.traj_resample) for s in ("train", "val", "test")}
+    model = TMSPModel(cfg.model)
+    set_normalisation(model, feats["train"], cfg.model)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
+    loss_fn = nn.BCEWithLogitsLoss()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    best = dict(loss=float("inf"), epoch=-1)
+    log_path = out / "log.csv"
+    bar = _progress(cfg)
+    with open(log_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"])
+        for epoch in range(cfg.epochs):
+            t0 = time.perf_counter()
+            train_loss = _epoch(model, feats["train"], opt, loss_fn, cfg, gen)
+            sched.step()
+            p_val = predict_features(model, feats["val"])
+            y_val = feats["val"]["tensors"]["label"].numpy()
+            val_loss = float(loss_fn(torch.logit(torch.from_numpy(p_val).clamp(1e-6, 1 - 1e-6)), torch.from_numpy(y_val)))
+            m = binary_metrics(p_val, y_val > 0.5)
+            writer.writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}", f"{m['auroc']:.4f}",
+                             f"{time.perf_counter() - t0:.1f}"])
+            f.flush()
+            bar.update(1)
+            bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
+            if val_loss < best["loss"]:
+                best = dict(loss=val_loss, epoch=epoch)
+                save_checkpoint(out / "best", model, dict(epoch=epoch))
+            elif epoch - best["epoch"] >= cfg.patience:
+                break
+    bar.close()
+    model, _ = load_checkpoint(out / "best")
+    p_val = predict_features(model, feats["val"])
+    threshold = best_accuracy_threshold(p_val, feats["val"]["tensors"]["label"].numpy() > 0.5)
+    results = dict(
+        best_epoch=best["epoch"],
+        threshold=threshold,
+        val=evaluate_features(model, feats["val"], threshold),
+        test=evaluate_features(model, feats["test"], threshold),
+    )
+    meta = dict(
+        threshold=threshold,
+        epoch=best["epoch"],
+        variant=cfg.variant,
+        train_config=config_to_dict(cfg),
+        data_manifest_sha256=manifest_hash(cfg.data),
+        data_splits=load_manifest(cfg.data)["splits"],
+        metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
+    )
+    save_checkpoint(out / "best", model, meta)
+    return dict(checkpoint=str(out / "best"), log=str(log_path), **results)
+
+
+def _progress(cfg: TrainConfig):
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.epochs, unit="epoch", disable=not cfg.progress, desc=f"train {cfg.variant} s{cfg.seed}")
