@@ -10,12 +10,12 @@ from tmsp.data import TMSPDataset, collate_padded
 from tmsp.storage import write_shard
 
 
-def make_dataset(root):
+def make_dataset(root, frame_size=16):
     rng = np.random.default_rng(0)
     counts = {}
     shards = []
     for split, n in (("train", 3), ("val", 1), ("test", 1)):
-        scenes = make_scenes(rng, n_scenes=n, k=4)
+        scenes = make_scenes(rng, n_scenes=n, k=4, frame_size=frame_size)
         name = f"{split}-0000000-000000{n - 1}.h5"
         write_shard(root / name, scenes)
         shards.append(name)

@@ -7,7 +7,7 @@ import pytest
 from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
 
 
-def make_scenes(rng: np.random.Generator, n_scenes=3, k=4) -> list[SceneRecord]:
+def make_scenes(rng: np.random.Generator, n_scenes=3, k=4, frame_size=16) -> list[SceneRecord]:
     scenes = []
     for i in range(n_scenes):
         scene = SceneRecord(
@@ -15,7 +15,7 @@ def make_scenes(rng: np.random.Generator, n_scenes=3, k=4) -> list[SceneRecord]:
             env_id="TMSPPick-v1",
             family="pick",
             instruction=f"pick up the red cube number {i} — ünïcode ok",
-            frame=rng.integers(0, 256, size=(16, 16, 3), dtype=np.uint8),
+            frame=rng.integers(0, 256, size=(frame_size, frame_size, 3), dtype=np.uint8),
             intrinsics=rng.normal(size=(3, 3)).astype(np.float32),
             extrinsics=rng.normal(size=(3, 4)).astype(np.float32),
         )

@@ -81,12 +81,12 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator) -
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     feats = {s: load_or_extract(cfg.data, s, cfg.model.traj_resample) for s in ("train", "val", "test")}
+    # Seed after feature extraction: building the encoders draws from torch's global RNG.
+    torch.manual_seed(cfg.seed)
     model = TMSPModel(cfg.model)
     set_normalisation(model, feats["train"], cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -137,7 +137,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
     )
     save_checkpoint(out / "best", model, meta)
-    return dict(checkpoint=str(out / "best"), log=str(log_path), **results)
+    return dict(checkpoint=str(out / "best"), log=str(log_path), variant=cfg.variant, seed=cfg.seed, **results)
 
 
 def _progress(cfg: TrainConfig):

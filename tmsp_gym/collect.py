@@ -8,11 +8,10 @@ split; a shard file on disk is complete (atomic rename), so a killed run resumes
 
 from __future__ import annotations
 
-import logging
 import multiprocessing as mp
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +19,6 @@ import numpy as np
 
 from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
 from tmsp_gym.provenance import provenance
-
-log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
@@ -86,7 +83,6 @@ class ShardJob:
     first: int  # first scene index
     count: int
     path: str
-    timing: dict[str, float] = field(default_factory=dict)
 
 
 def plan_shards(cfg: CollectConfig) -> list[ShardJob]:

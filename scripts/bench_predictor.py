@@ -1,0 +1,87 @@
+"""Predictor speed on this CPU, with the simulator's frame render measured in the same run.
+
+    python scripts/bench_predictor.py --json docs/bench/predictor.json [--checkpoint C] [--runs 200]
+
+model-only: the model on precomputed features (batch 1 and 64), ms per sample;
+end-to-end: ``predict_proba`` for one decision (a new frame, a cached instruction, one trajectory);
+render: ManiSkill rendering one 128x128 base-camera frame (TMSPPick-v1).
+All figures are medians over ``--runs`` repetitions after warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+from tmsp.predictor import TMSPPredictor
+from tmsp.storage import write_json_atomic
+from tmsp_gym.provenance import provenance
+
+
+def median_ms(fn, runs: int, warmup: int = 5) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def feature_batch(cfg, b: int) -> dict[str, torch.Tensor]:
+    return dict(
+        img_global=torch.randn(b, 1280), img_high=torch.randn(b, 1280, 4, 4), img_mid=torch.randn(b, 112, 8, 8),
+        text=torch.randn(b, 12, 384), text_mask=torch.ones(b, 12, dtype=torch.bool),
+        traj=torch.randn(b, cfg.traj_resample, cfg.traj_channels), traj_len=torch.full((b,), 40),
+    )
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
+    p.add_argument("--runs", type=int, default=200)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", required=True)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    predictor = TMSPPredictor.from_pretrained(a.checkpoint)
+    model, cfg = predictor.model, predictor.model.cfg
+    result: dict = dict(threads=a.threads, runs=a.runs)
+    with torch.no_grad():
+        for b in (1, 64):
+            batch = feature_batch(cfg, b)
+            result[f"model_only_ms_per_sample_batch{b}"] = median_ms(lambda: model(batch), a.runs) / b
+    rng = np.random.default_rng(0)
+    traj = [rng.normal(size=(40, 8)).astype(np.float32)]
+    cams = [(np.eye(3), np.eye(3, 4))] if predictor.needs_camera else None
+    text = ["pick up the red cube"]
+
+    def decision():
+        frame = rng.integers(0, 256, size=(1, 128, 128, 3), dtype=np.uint8)  # a new frame every call
+        predictor.predict_proba(frame, text, traj, cameras=cams)
+
+    result["end_to_end_ms_per_decision_batch1"] = median_ms(decision, a.runs)
+    import tmsp_gym
+    from tmsp_gym.collect import render_frame
+
+    env = tmsp_gym.make_env("TMSPPick-v1")
+    env.reset(seed=0)
+    result["maniskill_render_128_ms"] = median_ms(lambda: render_frame(env), max(20, a.runs // 4))
+    env.close()
+    result["end_to_end_over_render"] = result["end_to_end_ms_per_decision_batch1"] / result["maniskill_render_128_ms"]
+    result.update(provenance())
+    write_json_atomic(a.json, result)
+    for k, v in result.items():
+        if isinstance(v, float):
+            print(f"{k}: {v:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,49 @@
+"""How many pixels each object covers in the 128x128 base camera (does the frame show every object?).
+
+    python scripts/measure_object_pixels.py --scenes 30 --json docs/bench/object_pixels.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+import tmsp_gym
+from tmsp.storage import write_json_atomic
+from tmsp_gym.envs import TASK_FAMILIES
+from tmsp_gym.provenance import provenance
+
+
+def visible_pixels(env, seed: int) -> list[int]:
+    env.reset(seed=seed)
+    obs = env.unwrapped.get_obs()
+    seg = obs["sensor_data"]["base_camera"]["segmentation"][0, ..., 0].cpu().numpy()
+    task = env.unwrapped.task_spec()
+    actors = [task.target_actor, *task.distractor_actors]
+    return [int((seg == a.per_scene_id[0].item()).sum()) for a in actors]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", type=int, default=30, help="scenes per task (default 30)")
+    p.add_argument("--json", required=True)
+    a = p.parse_args(argv)
+    result = {}
+    for family, env_id in TASK_FAMILIES.items():
+        env = tmsp_gym.make_env(env_id, obs_mode="rgb+segmentation")
+        pixels = np.array([n for s in range(a.scenes) for n in visible_pixels(env, 1000 + s)])
+        env.close()
+        result[family] = dict(
+            objects=len(pixels), min=int(pixels.min()), p5=float(np.percentile(pixels, 5)),
+            median=float(np.median(pixels)), fully_hidden=int((pixels == 0).sum()),
+            under_20_px=int((pixels < 20).sum()),
+        )
+        print(f"{family}: {result[family]}")
+    write_json_atomic(a.json, dict(camera="base_camera 128x128", per_family=result, **provenance()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
