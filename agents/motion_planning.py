@@ -15,8 +15,8 @@ import gymnasium as gym
 import numpy as np
 
 from agents.base import Chunk
-from tmsp_gym.collect import Snapshot
 from tmsp_gym.kinematics import TCPKinematics, pd_joint_pos_to_trajectory
+from tmsp_gym.sim import Snapshot
 
 SOLUTIONS = {
     "PickCube-v1": "pick_cube",

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     with torch.no_grad():
         for b in (1, 64):
             batch = feature_batch(cfg, b)
-            result[f"model_only_ms_per_sample_batch{b}"] = median_ms(lambda: model(batch), a.runs) / b
+            result[f"model_only_ms_per_sample_batch{b}"] = median_ms(lambda batch=batch: model(batch), a.runs) / b
     rng = np.random.default_rng(0)
     traj = [rng.normal(size=(40, 8)).astype(np.float32)]
     cams = [(np.eye(3), np.eye(3, 4))] if predictor.needs_camera else None
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
 
     result["end_to_end_ms_per_decision_batch1"] = median_ms(decision, a.runs)
     import tmsp_gym
-    from tmsp_gym.collect import render_frame
+    from tmsp_gym.sim import render_frame
 
     env = tmsp_gym.make_env("TMSPPick-v1")
     env.reset(seed=0)

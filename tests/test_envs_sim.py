@@ -17,8 +17,8 @@ def envs(sim_env_factory):
 
 @pytest.mark.parametrize("env_id", TASKS)
 def test_reset_gives_instruction_and_real_frame(envs, env_id):
-    from tmsp_gym.collect import render_frame
     from tmsp_gym.make import get_instruction
+    from tmsp_gym.sim import render_frame
 
     env = envs[env_id]
     env.reset(seed=3)
@@ -50,7 +50,7 @@ def test_same_seed_same_scene_and_unseeded_resets_differ(envs, env_id):
 @pytest.mark.parametrize("env_id", TASKS)
 def test_expert_succeeds_and_failures_mostly_fail(envs, env_id):
     from agents.failures import MODES_BY_FAMILY, FailureInjector
-    from tmsp_gym.collect import Snapshot, run_chunk
+    from tmsp_gym.sim import Snapshot, run_chunk
 
     env = envs[env_id]
     expert_ok, failure_ok = [], []
@@ -71,7 +71,7 @@ def test_expert_succeeds_and_failures_mostly_fail(envs, env_id):
 
 def test_snapshot_restores_bit_exactly(envs):
     from agents.expert import ScriptedExpert
-    from tmsp_gym.collect import Snapshot, run_chunk
+    from tmsp_gym.sim import Snapshot, run_chunk
     from tmsp_gym.trajectory import read_tcp_state
 
     env = envs["TMSPPick-v1"]
@@ -91,7 +91,7 @@ def test_snapshot_restores_bit_exactly(envs):
 def test_planned_trajectory_matches_reached_tcp(envs):
     """pd_ee_pose targets are reached with at most a step of lag (2 cm at 0.4 m/s)."""
     from agents.expert import ScriptedExpert
-    from tmsp_gym.collect import run_chunk
+    from tmsp_gym.sim import run_chunk
 
     env = envs["TMSPPick-v1"]
     env.reset(seed=6)

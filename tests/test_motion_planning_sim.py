@@ -11,7 +11,7 @@ pytestmark = pytest.mark.sim
 @pytest.mark.parametrize("env_id", ["PickCube-v1", "PushCube-v1"])
 def test_motion_planner_chunk_succeeds_and_fk_matches(sim_env_factory, env_id):
     from agents.motion_planning import MotionPlanningExpert
-    from tmsp_gym.collect import Snapshot, run_chunk
+    from tmsp_gym.sim import Snapshot, run_chunk
 
     env = sim_env_factory(env_id, control_mode="pd_joint_pos")
     env.reset(seed=1)

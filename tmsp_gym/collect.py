@@ -19,6 +19,7 @@ import numpy as np
 
 from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
 from tmsp_gym.provenance import provenance
+from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
 SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
@@ -62,8 +63,13 @@ class CollectConfig:
             )
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {self.shard_index}/{self.num_shards}")
-        if not self.env_ids:
-            raise ValueError("env_ids must name at least one task")
+        from tmsp_gym.envs import TASK_FAMILIES
+
+        if not self.env_ids or not set(self.env_ids) <= set(TASK_FAMILIES.values()):
+            raise ValueError(
+                f"env_ids must name instructed tasks {sorted(TASK_FAMILIES.values())} (the expert and the "
+                f"failure injector need their task spec), got {self.env_ids}"
+            )
 
     @property
     def num_scenes(self) -> int:
@@ -105,44 +111,6 @@ def shard_is_done(path: str) -> bool:
 
 
 # ----- one scene -------------------------------------------------------------------------------
-def render_frame(env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frame (H, W, 3) uint8, intrinsics (3, 3), extrinsics (3, 4)) of the base camera now."""
-    base = env.unwrapped
-    images = base.get_sensor_images()["base_camera"]["rgb"]
-    params = base.get_sensor_params()["base_camera"]
-    frame = images[0].cpu().numpy().astype(np.uint8)
-    return frame, params["intrinsic_cv"][0].cpu().numpy(), params["extrinsic_cv"][0].cpu().numpy()
-
-
-def run_chunk(env, actions: np.ndarray, settle_steps: int) -> tuple[np.ndarray, bool]:
-    """Execute ``actions`` then hold the last one ``settle_steps`` times; (executed (T, 8), success)."""
-    from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
-
-    base = env.unwrapped
-    executed = []
-    for a in actions:
-        base.step(a)
-        executed.append(read_tcp_state(env))
-    for _ in range(settle_steps):
-        base.step(actions[-1])
-    executed = np.stack(executed)
-    executed[:, 3:7] = canonical_quaternions(executed[:, 3:7])
-    return executed, bool(base.evaluate()["success"][0])
-
-
-class Snapshot:
-    """The sim state plus the step counter (not part of ManiSkill's state dict)."""
-
-    def __init__(self, env):
-        self.env = env.unwrapped
-        self.state = self.env.get_state_dict()
-        self.elapsed = self.env._elapsed_steps.clone()
-
-    def restore(self) -> None:
-        self.env.set_state_dict(self.state)
-        self.env._elapsed_steps = self.elapsed.clone()
-
-
 def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> SceneRecord:
     from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
     from tmsp_gym.make import get_instruction
@@ -162,7 +130,7 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> 
         snapshot.restore()  # before every branch, the first too: the live state differs by ~1e-5
         mode = str(rng.choice(drawable)) if slot == "failure" else slot
         if mode not in MODES_BY_FAMILY[task.family] and mode != "expert":
-            mode = str(rng.choice(drawable))
+            mode = str(rng.choice(drawable))  # a named mode this family lacks (push has no grasp)
         chunk = injector.propose(mode=mode)
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
