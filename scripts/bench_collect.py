@@ -1,9 +1,10 @@
-"""Collection throughput on this machine: 1 worker vs N workers, side by side in one run.
+"""Collection throughput on this machine: 1 worker vs N workers, side by side in one run, and the
+median seconds per stage of one scene (reset, render the frame, execute the K candidates).
 
     python scripts/bench_collect.py --scenes 24 --json docs/bench/collect.json
 
-Writes samples/s (wall clock, including process start and shader compilation, and in steady state)
-and seconds per scene for each stage (reset, render, execute K candidates).
+Throughput is wall clock over ``collect()`` (process start and the one-off shader compilation
+included, as a user sees it) and in steady state (worker busy time without the first render).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ def run(workers: int, scenes: int, seed: int) -> dict:
         samples_per_s_wall=summary["samples_collected"] / wall,
         # Per worker, excluding start-up; times workers for the machine's steady-state rate.
         samples_per_s_steady=summary["samples_collected"] / (timing["execute"] + timing["reset"]) * workers,
+        # The steady rate leaves out rendering (~40 ms a scene, dominated by the one-off compile here).
         seconds_per_scene=dict(
             reset=timing["reset"] / n_scenes, render=timing["render"] / n_scenes, execute=timing["execute"] / n_scenes
         ),
@@ -50,6 +52,45 @@ def run(workers: int, scenes: int, seed: int) -> dict:
     )
 
 
+def stage_medians(scenes: int, seed: int) -> dict:
+    """Median ms per stage over ``scenes`` scenes, after a warm-up render (shader compilation)."""
+    import numpy as np
+
+    import tmsp_gym
+    from agents.failures import FailureInjector
+    from tmsp_gym.collect import DEFAULT_ENV_IDS, CollectConfig
+    from tmsp_gym.sim import Snapshot, render_frame, run_chunk
+
+    cfg = CollectConfig(out="unused")
+    envs = {e: tmsp_gym.make_env(e) for e in DEFAULT_ENV_IDS}
+    t0 = time.perf_counter()
+    render_frame(envs[DEFAULT_ENV_IDS[0]])
+    compile_s = time.perf_counter() - t0
+    stages: dict[str, list[float]] = {"reset": [], "render": [], "execute_k": [], "snapshot_restore": []}
+    for i in range(scenes):
+        env = envs[DEFAULT_ENV_IDS[i % 3]]
+        t0 = time.perf_counter()
+        env.reset(seed=seed + i)
+        t1 = time.perf_counter()
+        render_frame(env)
+        t2 = time.perf_counter()
+        snap = Snapshot(env)
+        injector = FailureInjector(env, np.random.default_rng(i))
+        restore = 0.0
+        for slot in cfg.candidates:
+            r0 = time.perf_counter()
+            snap.restore()
+            restore += time.perf_counter() - r0
+            run_chunk(env, injector.propose(mode="expert" if slot == "failure" else slot).actions, cfg.settle_steps)
+        t3 = time.perf_counter()
+        for k, v in (("reset", t1 - t0), ("render", t2 - t1), ("execute_k", t3 - t2), ("snapshot_restore", restore)):
+            stages[k].append(v * 1e3)
+    for env in envs.values():
+        env.close()
+    return dict(first_render_compile_s=compile_s, k=len(cfg.candidates),
+                ms_per_scene_median={k: float(np.median(v)) for k, v in stages.items()})
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenes", type=int, default=24, help="scenes per run (default 24)")
@@ -58,17 +99,20 @@ def main(argv=None) -> int:
     p.add_argument("--json", required=True, help="where to write the results")
     a = p.parse_args(argv)
     runs = [run(w, a.scenes, a.seed) for w in a.workers]
-    result = dict(benchmark="collect", runs=runs, **provenance())
+    stages = stage_medians(a.scenes, a.seed)
+    result = dict(benchmark="collect", runs=runs, stages=stages, **provenance())
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(a.json, result)
     for r in runs:
         print(
             f"workers={r['workers']}: {r['samples_per_s_wall']:.2f} samples/s wall, "
             f"{r['samples_per_s_steady']:.2f} steady; per scene reset {r['seconds_per_scene']['reset']*1e3:.1f} ms, "
-            f"render {r['seconds_per_scene']['render']*1e3:.0f} ms (incl. first compile), "
+            f"render {r['seconds_per_scene']['render']*1e3:.0f} ms (incl. shader compile), "
             f"execute {r['seconds_per_scene']['execute']:.2f} s"
         )
-    print(json.dumps({"speedup_wall": runs[-1]["samples_per_s_wall"] / runs[0]["samples_per_s_wall"]}))
+    print(json.dumps({"speedup_wall": runs[-1]["samples_per_s_wall"] / runs[0]["samples_per_s_wall"],
+                      "speedup_steady": runs[-1]["samples_per_s_steady"] / runs[0]["samples_per_s_steady"]}))
+    print(json.dumps(stages))
     return 0
 
 

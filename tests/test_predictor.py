@@ -83,3 +83,14 @@ def test_the_trajectory_changes_the_prediction(predictor):
 def test_bad_input_is_a_clear_error(predictor, change, message):
     with pytest.raises(ValueError, match=message):
         predictor.predict_proba(*change(*inputs()))
+
+
+def test_the_shipped_checkpoint_loads_and_scores():
+    from tmsp.predictor import DEFAULT_CHECKPOINT
+
+    predictor = TMSPPredictor.from_pretrained()
+    assert (DEFAULT_CHECKPOINT / "model.safetensors").is_file()
+    assert 0.05 <= predictor.threshold <= 0.95 and predictor.metadata["variant"] == "full"
+    assert predictor.metadata["data_splits"]["test"]["samples"] == 1000
+    p = predictor.predict_proba(*inputs(b=2))
+    assert p.shape == (2,) and np.isfinite(p).all()
