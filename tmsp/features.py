@@ -13,12 +13,10 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from tmsp.data import TMSPDataset, load_manifest
+from tmsp.storage import TRAJ_DIM
 
 log = logging.getLogger(__name__)
 FEATURE_VERSION = 1
-
-
-TRAJ_DIM = 8
 
 
 def validate_trajectory(traj) -> np.ndarray:

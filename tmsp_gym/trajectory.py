@@ -16,8 +16,8 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 
 from tmsp.features import validate_trajectory  # noqa: F401  (re-exported: one check for both packages)
+from tmsp.storage import TRAJ_DIM  # noqa: F401  (re-exported)
 
-TRAJ_DIM = 8
 GRIPPER_OPEN = 1.0  # normalized gripper action of ManiSkill's Panda
 GRIPPER_CLOSED = -1.0
 # The Panda gripper action in [-1, 1] maps linearly to a finger target in [-0.01, 0.04] m.
