@@ -13,6 +13,8 @@ def fake_batch(b=3, r=64, channels=8, text_len=9):
         img_global=torch.randn(b, 1280, generator=g),
         img_high=torch.randn(b, 1280, 4, 4, generator=g),
         img_mid=torch.randn(b, 112, 8, 8, generator=g),
+        img_fine=torch.randn(b, 40, 16, 16, generator=g),
+        img_rgb=torch.rand(b, 3, 32, 32, generator=g),
         text=torch.randn(b, text_len, 384, generator=g),
         text_mask=torch.arange(text_len)[None].repeat(b, 1) < torch.tensor([[9], [5], [2]])[:b],
         traj=torch.randn(b, r, channels, generator=g),
@@ -73,3 +75,16 @@ def test_train_config_validation():
         TrainConfig(data="d", out="o", lr=0.0)
     with pytest.raises(ValueError, match="variant"):
         ModelConfig.for_variant("no_everything")
+
+
+def test_glimpses_read_the_image_where_the_trajectory_projects():
+    model = TMSPModel(ModelConfig.for_variant("traj_in_image")).eval()
+    batch = fake_batch(channels=11)
+    batch["traj"][..., 8:10] = 0.2  # every step projects near pixel (25, 25) of 128
+    a = model(batch)
+    far = {**batch, "img_rgb": batch["img_rgb"].clone()}
+    far["img_rgb"][..., 24:, 24:] = 0.0  # a region the trajectory never looks at
+    assert torch.allclose(a, model(far), atol=1e-6)
+    near = {**batch, "img_rgb": batch["img_rgb"].clone()}
+    near["img_rgb"][..., 5:8, 5:8] = 5.0
+    assert not torch.allclose(a, model(near), atol=1e-4)

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 TRAJ_ENCODERS = ("conv", "linear")
-VARIANTS = ("full", "no_traj_enc", "no_traj", "no_image", "no_text", "camera_traj")
+VARIANTS = ("full", "no_traj_enc", "no_traj", "no_image", "no_text", "camera_traj", "traj_in_image")
 
 
 @dataclass
@@ -15,7 +15,9 @@ class ModelConfig:
 
     ``use_image``/``use_text``/``use_traj`` switch inputs off for the baselines; ``traj_encoder``
     "linear" is the paper's "w/o Traj. Enc." ablation; ``camera_traj`` adds the trajectory projected
-    into the camera (pixel u, v and depth) as three more trajectory channels.
+    into the camera (pixel u, v and depth) as three more trajectory channels; ``traj_glimpses``
+    (beyond the paper, after its future work on the trajectory as a visual prompt) reads the image
+    where the trajectory goes: features sampled at each projected TCP position become extra tokens.
     """
 
     # Compact by default: training 30 runs (6 variants x 5 seeds) must fit a 2-core CPU.
@@ -34,11 +36,13 @@ class ModelConfig:
     use_text: bool = True
     use_traj: bool = True
     camera_traj: bool = False
+    traj_glimpses: bool = False
     # Dimensions of the frozen features (fixed by the encoders).
     text_dim: int = 384
     image_global_dim: int = 1280
     image_high_dim: int = 1280
     image_mid_dim: int = 112
+    image_fine_dim: int = 40
     high_grid: int = 4
 
     def __post_init__(self) -> None:
@@ -50,6 +54,8 @@ class ModelConfig:
             raise ValueError("at least one of use_image / use_traj must be on (the encoder needs tokens)")
         if self.mid_grid not in (4, 8):
             raise ValueError(f"mid_grid must be 4 or 8, got {self.mid_grid}")
+        if self.traj_glimpses and not (self.camera_traj and self.use_image and self.use_traj):
+            raise ValueError("traj_glimpses needs camera_traj, use_image and use_traj on")
         if self.traj_pool > self.traj_resample or self.traj_pool < 1:
             raise ValueError(f"traj_pool must be in [1, traj_resample={self.traj_resample}], got {self.traj_pool}")
         if not 0.0 <= self.dropout < 1.0:
@@ -71,6 +77,7 @@ class ModelConfig:
             no_image=dict(use_image=False),
             no_text=dict(use_text=False),
             camera_traj=dict(camera_traj=True),
+            traj_in_image=dict(camera_traj=True, traj_glimpses=True),
         )[variant]
         return cls(**{**switches, **overrides})
 

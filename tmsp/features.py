@@ -13,10 +13,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from tmsp.data import TMSPDataset, load_manifest
+from tmsp.encoders import IMAGE_FEATURES
 from tmsp.storage import TRAJ_DIM
 
 log = logging.getLogger(__name__)
-FEATURE_VERSION = 1
+FEATURE_VERSION = 2  # 2: adds the fine and colour maps
 
 
 def validate_trajectory(traj) -> np.ndarray:
@@ -67,7 +68,7 @@ def cache_key(root: str | Path, resample: int) -> str:
 def extract_split(ds: TMSPDataset, image_encoder, text_encoder, resample: int, batch: int = 32) -> dict:
     """All features of one split: scene images once, each distinct instruction once."""
     frames = np.stack([s.frame for s in ds.scenes])
-    img = {"global": [], "high": [], "mid": []}
+    img = {k: [] for k in IMAGE_FEATURES}
     for i in range(0, len(frames), batch):
         out = image_encoder(frames[i : i + batch])
         for k in img:
@@ -96,6 +97,8 @@ def extract_split(ds: TMSPDataset, image_encoder, text_encoder, resample: int, b
         img_global=torch.cat(img["global"]),
         img_high=torch.cat(img["high"]),
         img_mid=torch.cat(img["mid"]),
+        img_fine=torch.cat(img["fine"]),
+        img_rgb=torch.cat(img["rgb"]),
         text=torch.cat(text_feats),
         text_mask=torch.cat(text_mask),
         traj=torch.from_numpy(np.stack(traj)),
@@ -120,7 +123,7 @@ def load_or_extract(root: str | Path, split: str, resample: int = 64) -> dict:
     path, meta_path = folder / f"{split}-{key}.safetensors", folder / f"{split}-{key}.json"
     if path.is_file() and meta_path.is_file():
         return dict(tensors=load_file(str(path)), strings=json.loads(meta_path.read_text()))
-    from tmsp.encoders import ImageEncoder, TextEncoder
+    from tmsp.encoders import ImageEncoder, TextEncoder  # heavy: only when extracting
 
     log.info("extracting %s features of %s (once)", split, root)
     feats = extract_split(TMSPDataset(root, split), ImageEncoder(), TextEncoder(), resample)
@@ -147,6 +150,8 @@ def batch_from_features(feats: dict, idx: torch.Tensor, camera_traj: bool) -> di
         img_global=t["img_global"][scene].float(),
         img_high=t["img_high"][scene].float(),
         img_mid=t["img_mid"][scene].float(),
+        img_fine=t["img_fine"][scene].float(),
+        img_rgb=t["img_rgb"][scene].float(),
         text=t["text"][instr, :width].float(),
         text_mask=text_mask[:, :width],
         traj=traj,

@@ -89,6 +89,36 @@ class VisualTokens(nn.Module):
         return self.norm(torch.cat([g, h, m], dim=1))
 
 
+class TrajectoryGlimpses(nn.Module):
+    """What the image shows where the trajectory goes: (B, traj_pool, d) tokens.
+
+    Each resampled step's TCP position, projected into the frame (u, v in [0, 1]), samples the fine,
+    mid and colour maps bilinearly; with the step's own (normalised) pose and gripper channels, that
+    is embedded and averaged over traj_pool segments of time. The transformer can then tie "the
+    gripper closes here" to "this pixel is a red cube" without learning the projection itself.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        width = cfg.image_fine_dim + cfg.image_mid_dim + 3 + cfg.traj_channels
+        self.embed = nn.Sequential(nn.Linear(width, d), nn.GELU(), nn.Linear(d, d))
+        self.pool = nn.AdaptiveAvgPool1d(cfg.traj_pool)
+        self.time_pos = nn.Parameter(torch.randn(1, cfg.traj_pool, d) * 0.02)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, uv: torch.Tensor, traj: torch.Tensor, maps: list[torch.Tensor]) -> torch.Tensor:
+        """uv (B, R, 2) in [0, 1]; traj (B, R, C) normalised; maps: (B, C_i, H_i, W_i) each."""
+        grid = (uv * 2.0 - 1.0)[:, :, None, :]  # (B, R, 1, 2), grid_sample's [-1, 1] convention
+        sampled = [
+            nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
+            for m in maps
+        ]  # each (B, C_i, R); zeros where the point leaves the frame
+        h = self.embed(torch.cat([*sampled, traj.transpose(1, 2)], dim=1).transpose(1, 2))  # (B, R, d)
+        h = self.pool(h.transpose(1, 2)).transpose(1, 2)  # (B, traj_pool, d)
+        return self.norm(h + self.time_pos)
+
+
 class TextTokens(nn.Module):
     """(B, L, 384) token features -> (B, L, d) with learned positions."""
 
@@ -112,9 +142,11 @@ class TMSPModel(nn.Module):
         d = cfg.d_model
         self.visual = VisualTokens(cfg) if cfg.use_image else None
         self.trajectory = TrajectoryEncoder(cfg) if cfg.use_traj else None
+        self.glimpses = TrajectoryGlimpses(cfg) if cfg.traj_glimpses else None
         self.text = TextTokens(cfg) if cfg.use_text else None
         self.no_text_query = None if cfg.use_text else nn.Parameter(torch.randn(1, 1, d) * 0.02)
-        self.source_type = nn.Parameter(torch.randn(1, 2, d) * 0.02)  # 0: image, 1: trajectory
+        n_sources = 3 if cfg.traj_glimpses else 2  # 0: image, 1: trajectory, 2: glimpses
+        self.source_type = nn.Parameter(torch.randn(1, n_sources, d) * 0.02)
         with warnings.catch_warnings():  # nested tensors do not apply to pre-norm layers; said once is enough
             warnings.simplefilter("ignore", UserWarning)
             self.transformer = nn.Transformer(
@@ -133,14 +165,19 @@ class TMSPModel(nn.Module):
 
         Keys used (when the input is on): ``img_global`` (B, 1280), ``img_high`` (B, 1280, 4, 4),
         ``img_mid`` (B, 112, 8, 8); ``traj`` (B, R, C) resampled trajectory, ``traj_len`` (B,);
-        ``text`` (B, L, 384) and ``text_mask`` (B, L) True at real tokens.
+        ``text`` (B, L, 384) and ``text_mask`` (B, L) True at real tokens; with glimpses also
+        ``img_fine`` (B, 40, 16, 16) and ``img_rgb`` (B, 3, 32, 32) (``traj`` channels 8:10 are u, v).
         """
         sources = []
         if self.visual is not None:
             sources.append(self.visual(batch["img_global"], batch["img_high"], batch["img_mid"]) + self.source_type[:, :1])
         if self.trajectory is not None:
             traj = ((batch["traj"] - self.traj_mean) / self.traj_std).transpose(1, 2)  # (B, C, R)
-            sources.append(self.trajectory(traj, batch["traj_len"]) + self.source_type[:, 1:])
+            sources.append(self.trajectory(traj, batch["traj_len"]) + self.source_type[:, 1:2])
+        if self.glimpses is not None:
+            maps = [batch["img_fine"], batch["img_mid"], batch["img_rgb"]]
+            glimpses = self.glimpses(batch["traj"][..., 8:10], traj.transpose(1, 2), maps)
+            sources.append(glimpses + self.source_type[:, 2:])
         src = torch.cat(sources, dim=1)  # (B, S, d)
         if self.text is not None:
             tgt = self.text(batch["text"])  # (B, L, d)

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from tmsp.checkpoint import load_checkpoint
+from tmsp.encoders import IMAGE_FEATURES
 from tmsp.features import trajectory_features, validate_trajectory
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "tmsp-default"
@@ -80,7 +81,7 @@ class TMSPPredictor:
             self._image_cache.move_to_end(k)
         while len(self._image_cache) > IMAGE_CACHE_SIZE:
             self._image_cache.popitem(last=False)
-        return {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in ("global", "high", "mid")}
+        return {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in IMAGE_FEATURES}
 
     def _trajectory_batch(self, trajectories, cameras) -> tuple[torch.Tensor, torch.Tensor]:
         cfg = self.model.cfg
@@ -123,8 +124,8 @@ class TMSPPredictor:
         text, text_mask = text[:, :width], text_mask[:, :width]
         traj, lengths = self._trajectory_batch(trajectories, cameras)
         logits = self.model(
-            dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], text=text,
-                 text_mask=text_mask, traj=traj, traj_len=lengths)
+            dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
+                 img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
         )
         p = torch.sigmoid(logits).double().numpy()
         if not np.isfinite(p).all():
