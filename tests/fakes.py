@@ -1,0 +1,103 @@
+"""A fake chunk env, adapter and predictor for the safety filter's unit tests.
+
+The task is accomplished once an executed action has its first channel above 0.5; the fake
+predictor scores a chunk by its largest first-channel value (clipped to [0, 1]), so a test writes
+the probability it wants into the chunk.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+
+def would_succeed(actions: np.ndarray) -> bool:
+    return bool((np.asarray(actions)[:, 0] > 0.5).any())
+
+
+def chunk(p: float, length: int = 5) -> np.ndarray:
+    """A chunk the fake predictor scores ``p``."""
+    out = np.zeros((length, 2), np.float32)
+    out[:, 0] = p
+    return out
+
+
+class FakeChunkEnv(gym.Env):
+    """obs = (steps so far, last action[0], success); step echoes the action into info."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, max_steps: int = 200):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.max_steps = max_steps
+        self.steps, self.success = 0, False
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.steps, self.success = 0, False
+        return self._obs(0.0), {"success": False}
+
+    def _obs(self, a0: float) -> np.ndarray:
+        return np.array([self.steps, a0, float(self.success)], dtype=np.float32)
+
+    def step(self, action):
+        self.steps += 1
+        self.success = self.success or float(action[0]) > 0.5
+        info = {"success": self.success, "echo": np.asarray(action).copy()}
+        return self._obs(float(action[0])), float(self.success), False, self.steps >= self.max_steps, info
+
+
+class FakeAdapter:
+    """Frames of zeros, a fixed instruction; the trajectory is the chunk padded to 8 channels."""
+
+    can_audit = True
+
+    def __init__(self, env=None):
+        self.audits = 0
+
+    def frame(self):
+        return np.zeros((8, 8, 3), np.uint8)
+
+    def camera(self):
+        return None
+
+    def instruction(self):
+        return "do the thing"
+
+    def trajectory(self, actions):
+        traj = np.zeros((len(actions), 8), np.float32)
+        traj[:, : actions.shape[1]] = actions
+        return traj
+
+    def audit(self, actions):
+        self.audits += 1
+        return would_succeed(actions)
+
+
+class FakePredictor:
+    threshold = 0.5
+
+    def __init__(self, fail: str | None = None):
+        self.calls: list[int] = []
+        self.fail = fail
+
+    def predict_proba(self, images, instructions, trajectories, cameras=None):
+        assert len(images) == len(instructions) == len(trajectories)
+        self.calls.append(len(trajectories))
+        if self.fail == "raise":
+            raise RuntimeError("model exploded")
+        p = np.array([np.clip(np.max(t[:, 0]), 0.0, 1.0) for t in trajectories])
+        return np.full_like(p, np.nan) if self.fail == "nan" else p
+
+
+class ScriptedProposer:
+    """Proposes the given chunks in order (a replanning policy under test's control)."""
+
+    def __init__(self, chunks):
+        self.chunks = list(chunks)
+        self.feedback = []
+
+    def propose(self, obs, feedback=None):
+        self.feedback.append(feedback)
+        return self.chunks.pop(0)

@@ -1,0 +1,63 @@
+"""The safety filter's decision, as pure functions of probabilities: no env, no model inside.
+
+A probability that is NaN (the predictor could not score the candidate) never passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MODES = ("reject", "replan")
+FALLBACKS = ("reject", "best")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """``index``: the candidate to execute, or None to execute nothing; ``reason`` says why."""
+
+    index: int | None
+    reason: str
+
+    @property
+    def accepted(self) -> bool:
+        return self.index is not None
+
+
+def check_threshold(threshold: float) -> float:
+    threshold = float(threshold)
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"threshold must be in [0, 1], got {threshold}")
+    return threshold
+
+
+def best_passing(p: np.ndarray, threshold: float) -> Decision:
+    """The highest-scoring candidate at or above ``threshold``, or a rejection."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    if len(p) == 0:
+        return Decision(None, "no_candidates")
+    scored = np.where(np.isfinite(p), p, -np.inf)
+    best = int(np.argmax(scored))
+    if not np.isfinite(scored[best]):
+        return Decision(None, "unscorable")
+    if scored[best] >= threshold:
+        return Decision(best, "accepted")
+    return Decision(None, "below_threshold")
+
+
+def fallback_decision(p_all: np.ndarray, fallback: str) -> Decision:
+    """When every replanning round failed: execute nothing ("reject") or the best scored candidate
+    seen in any round ("best"; never an unscorable one)."""
+    if fallback not in FALLBACKS:
+        raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+    p_all = np.asarray(p_all, dtype=np.float64).reshape(-1)
+    if fallback == "reject" or not np.isfinite(p_all).any():
+        return Decision(None, "replans_exhausted")
+    return Decision(int(np.nanargmax(p_all)), "fallback_best")
+
+
+def decide_batch(p: np.ndarray, threshold: float) -> np.ndarray:
+    """(E,) accept masks for one candidate per env of a batched env (NaN -> rejected)."""
+    p = np.asarray(p, dtype=np.float64)
+    return np.isfinite(p) & (p >= threshold)

@@ -1,0 +1,303 @@
+"""TMSPSafetyFilter: screens each proposed trajectory chunk with the success predictor before the
+robot moves.
+
+    env = TMSPSafetyFilter(make_env("TMSPPick-v1", cpu_gym_wrapper=True), mode="reject")
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(chunk)   # chunk: (T, A) controller actions
+    info["tmsp"]   # p_success, threshold, accepted, replans, reason, decision_time_s, ...
+
+One ``step`` is one chunk: it is converted to the planned end-effector trajectory, scored against
+the current camera frame and the instruction, and either executed step by step on the wrapped env
+(reward summed, stopping at termination) or not executed at all. In "replan" mode a proposer is
+asked for new candidates, up to ``max_replans`` rounds, each round scored in one batch.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from tmsp_gym.accounting import EpisodeStats
+from tmsp_gym.decision import FALLBACKS, MODES, Decision, best_passing, check_threshold, fallback_decision
+
+log = logging.getLogger(__name__)
+PREDICTOR_ERROR_POLICIES = ("reject", "execute")
+
+
+def _max_or_nan(p: np.ndarray) -> float:
+    finite = p[np.isfinite(p)]
+    return float(finite.max()) if len(finite) else float("nan")
+
+
+def chunk_actions(proposal: Any) -> np.ndarray:
+    """Actions of a proposal: an ``agents.base.Chunk`` or anything array-like."""
+    return np.asarray(getattr(proposal, "actions", proposal))
+
+
+class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """A gymnasium wrapper whose action is a chunk of the wrapped env's actions, Box (chunk_len, A).
+
+    Chunks of any length 1..chunk_len are accepted. Args:
+        env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
+        predictor: anything with ``predict_proba(images, instructions, trajectories, cameras=)``;
+            None loads the shipped checkpoint (``tmsp.TMSPPredictor.from_pretrained()``).
+        threshold: accept at p >= threshold; None takes the predictor's calibrated ``threshold``.
+        mode: "reject" (a rejected chunk is not executed and the same observation comes back) or
+            "replan" (``proposer`` gives new candidates; the best one above threshold runs).
+        proposer: an ``agents.base.ChunkPolicy`` (``propose(obs, feedback)``) or a callable
+            ``(obs, feedback) -> chunk``; needed in "replan" mode.
+        max_replans / candidates_per_round: replanning rounds, and proposals scored per round.
+        fallback: when no candidate passes after all rounds, "reject" (execute nothing) or "best"
+            (execute the best-scoring candidate seen).
+        reject_reward: the reward of a step that executed nothing.
+        max_rejections: an episode is truncated after this many steps that executed nothing
+            (so a policy that is always rejected still ends its episodes); None: never.
+        audit: measurement only; every candidate not executed is also run from a snapshot to learn
+            its true outcome (the state is restored), so each rejection is known true or false.
+        on_predictor_error: "reject" (fail closed, default) or "execute" (fail open) when the
+            predictor raises or returns a non-finite probability; counted either way.
+        info_key: where the decision record goes in ``info`` (refused if the env uses it).
+        record_times: put wall-clock decision/execution times in ``info`` (False: None there,
+            for checkers that require equal infos for equal seeds, like gymnasium's ``check_env``;
+            ``stats`` keeps the times either way).
+        sensor, instruction, settle_steps: for the default ``ManiSkillAdapter``; ``adapter``
+            replaces it (see ``tmsp_gym.adapter.EnvAdapter``).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        predictor: Any = None,
+        threshold: float | None = None,
+        mode: str = "reject",
+        *,
+        chunk_len: int = 256,
+        proposer: Any = None,
+        max_replans: int = 3,
+        candidates_per_round: int = 2,
+        fallback: str = "reject",
+        reject_reward: float = 0.0,
+        max_rejections: int | None = 16,
+        audit: bool = False,
+        on_predictor_error: str = "reject",
+        info_key: str = "tmsp",
+        record_times: bool = True,
+        sensor: str = "base_camera",
+        instruction: str | Callable | None = None,
+        settle_steps: int = 10,
+        adapter: Any = None,
+    ):
+        gym.utils.RecordConstructorArgs.__init__(
+            self, threshold=threshold, mode=mode, chunk_len=chunk_len, max_replans=max_replans,
+            candidates_per_round=candidates_per_round, fallback=fallback, reject_reward=reject_reward,
+            max_rejections=max_rejections, audit=audit, on_predictor_error=on_predictor_error,
+            info_key=info_key, record_times=record_times, sensor=sensor, settle_steps=settle_steps,
+        )
+        gym.Wrapper.__init__(self, env)
+        self._check_options(mode, fallback, on_predictor_error, chunk_len, max_replans, candidates_per_round, proposer)
+        if adapter is None:
+            from tmsp_gym.adapter import ManiSkillAdapter
+
+            adapter = ManiSkillAdapter(env, sensor=sensor, instruction=instruction, settle_steps=settle_steps)
+        if audit and not getattr(adapter, "can_audit", False):
+            raise ValueError(f"audit=True needs an adapter that can audit; {type(adapter).__name__} cannot")
+        self.adapter = adapter
+        if predictor is None:
+            from tmsp import TMSPPredictor
+
+            predictor = TMSPPredictor.from_pretrained()
+        self.predictor = predictor
+        self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
+        self.mode, self.proposer, self.fallback = mode, proposer, fallback
+        self.max_replans, self.candidates_per_round = max_replans, candidates_per_round
+        self.reject_reward, self.max_rejections, self.audit = float(reject_reward), max_rejections, audit
+        self.on_predictor_error, self.info_key, self.settle_steps = on_predictor_error, info_key, int(settle_steps)
+        self.record_times = record_times
+        self.action_space = self._chunk_space(env.action_space, chunk_len)
+        self.stats = EpisodeStats()
+        self._last_obs: Any = None
+        self._last_success = False
+
+    # ----- construction checks ---------------------------------------------------------------------
+    @staticmethod
+    def _check_options(mode, fallback, on_error, chunk_len, max_replans, per_round, proposer) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        if on_error not in PREDICTOR_ERROR_POLICIES:
+            raise ValueError(f"on_predictor_error must be one of {PREDICTOR_ERROR_POLICIES}, got {on_error!r}")
+        if chunk_len < 1 or max_replans < 0 or per_round < 1:
+            raise ValueError(
+                f"chunk_len and candidates_per_round must be >= 1 and max_replans >= 0, got {chunk_len}, "
+                f"{per_round}, {max_replans}"
+            )
+        if mode == "replan" and proposer is None:
+            raise ValueError("mode='replan' needs a proposer (a ChunkPolicy or a callable (obs, feedback) -> chunk)")
+
+    @staticmethod
+    def _chunk_space(space: gym.Space, chunk_len: int) -> gym.spaces.Box:
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"the wrapped env needs a flat Box action space, got {space}")
+        low = np.tile(space.low, (chunk_len, 1))
+        high = np.tile(space.high, (chunk_len, 1))
+        return gym.spaces.Box(low, high, dtype=space.dtype)
+
+    # ----- gymnasium API ---------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._refuse_key_collision(info)
+        self.stats = EpisodeStats()
+        self._last_obs, self._last_success = obs, bool(np.asarray(info.get("success", False)).any())
+        info[self.info_key] = dict(threshold=self.threshold, mode=self.mode)
+        return obs, info
+
+    def step(self, action):
+        t0 = time.perf_counter()
+        decision, pool, p_all, reasons, rounds, predictor_failed = self._decide(action)
+        decision_time = time.perf_counter() - t0
+        self.stats.decisions += 1
+        self.stats.decision_time_s += decision_time
+        audits = self._audit_unexecuted(pool, reasons, decision) if self.audit else {}
+        record = dict(
+            p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
+            p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
+            executed=decision.accepted, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
+            predictor_failed=predictor_failed, decision_time_s=decision_time, audit=audits,
+        )
+        if decision.accepted:
+            obs, reward, terminated, truncated, info = self._execute(chunk_actions(pool[decision.index]), record)
+        else:
+            obs, reward, terminated, info = self._last_obs, self.reject_reward, False, {}
+            self.stats.rejected += 1
+            truncated = self.max_rejections is not None and self.stats.rejected >= self.max_rejections
+            record.update(execution_time_s=0.0, steps=0, chunk_success=None, replan_wanted=True)
+        self._refuse_key_collision(info)
+        info["is_success"] = self._last_success
+        if not self.record_times:
+            record.update(decision_time_s=None, execution_time_s=None)
+        if terminated or truncated:
+            record["episode"] = self.stats.to_dict(with_times=self.record_times)
+        info[self.info_key] = record
+        return obs, reward, terminated, truncated, info
+
+    # ----- deciding ------------------------------------------------------------------------------
+    def _decide(self, first):
+        pool = [first]
+        p_all, reasons, predictor_failed = self._score(pool)
+        decision = best_passing(p_all, self.threshold)
+        if predictor_failed and self.on_predictor_error == "execute" and reasons[0] == "predictor_error":
+            return Decision(0, "predictor_error_fail_open"), pool, p_all, reasons, 0, True
+        rounds = 0
+        if self.mode == "replan":
+            while not decision.accepted and rounds < self.max_replans:
+                rounds += 1
+                self.stats.replans += 1
+                feedback = dict(round=rounds, p_success=list(p_all), threshold=self.threshold, reason=decision.reason)
+                new = [self._propose(feedback) for _ in range(self.candidates_per_round)]
+                p_new, r_new, failed = self._score(new)
+                predictor_failed |= failed
+                round_decision = best_passing(p_new, self.threshold)
+                if round_decision.accepted:
+                    decision = Decision(len(pool) + round_decision.index, "accepted_after_replan")
+                pool += new
+                p_all = np.concatenate([p_all, p_new])
+                reasons += r_new
+            if not decision.accepted:
+                decision = fallback_decision(p_all, self.fallback)
+        return decision, pool, p_all, reasons, rounds, predictor_failed
+
+    def _propose(self, feedback: dict) -> Any:
+        if hasattr(self.proposer, "propose"):
+            return self.proposer.propose(self._last_obs, feedback)
+        return self.proposer(self._last_obs, feedback)
+
+    def _score(self, proposals: list) -> tuple[np.ndarray, list[str], bool]:
+        """p per proposal (NaN when it cannot be scored), a reason per proposal, predictor failed."""
+        p = np.full(len(proposals), np.nan)
+        reasons, trajectories = [], []
+        for proposal in proposals:
+            problem, traj = self._trajectory_or_problem(proposal)
+            reasons.append(problem or "scored")
+            trajectories.append(traj)
+        self.stats.proposals += len(proposals)
+        self.stats.unscorable += sum(r != "scored" for r in reasons)
+        valid = [i for i, r in enumerate(reasons) if r == "scored"]
+        if not valid:
+            return p, reasons, False
+        try:
+            p[valid] = self._predict([trajectories[i] for i in valid])
+        except Exception as error:  # fail closed or open, as configured; never execute silently
+            log.warning("predictor failed (%s: %s); on_predictor_error=%s", type(error).__name__, error, self.on_predictor_error)
+            self.stats.predictor_errors += 1
+            for i in valid:
+                reasons[i] = "predictor_error"
+            return np.full(len(proposals), np.nan), reasons, True
+        return p, reasons, False
+
+    def _trajectory_or_problem(self, proposal) -> tuple[str | None, np.ndarray | None]:
+        actions = chunk_actions(proposal)
+        space = self.action_space
+        if actions.ndim != 2 or actions.shape[1] != space.shape[1] or not 1 <= len(actions) <= space.shape[0]:
+            return f"bad_shape: expected (1..{space.shape[0]}, {space.shape[1]}), got {actions.shape}", None
+        if not np.issubdtype(actions.dtype, np.number):
+            return f"bad_dtype: expected a numeric array, got {actions.dtype}", None
+        if not np.isfinite(actions).all():
+            return "non_finite: the chunk holds NaN or inf", None
+        low, high = space.low[: len(actions)], space.high[: len(actions)]
+        if (actions < low).any() or (actions > high).any():
+            return "out_of_bounds: actions outside the env's action space", None
+        try:
+            return None, self.adapter.trajectory(actions.astype(np.float32))
+        except ValueError as error:
+            return f"no_trajectory: {error}", None
+
+    def _predict(self, trajectories: list[np.ndarray]) -> np.ndarray:
+        frame = self.adapter.frame()
+        instruction = self.adapter.instruction()
+        camera = self.adapter.camera()
+        n = len(trajectories)
+        cameras = [camera] * n if camera is not None else None
+        p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras))
+        if p.shape != (n,) or not np.isfinite(p).all():
+            raise FloatingPointError(f"predictor returned {p.shape} with non-finite values; expected ({n},) finite")
+        return p
+
+    # ----- acting ----------------------------------------------------------------------------------
+    def _audit_unexecuted(self, pool: list, reasons: list[str], decision: Decision) -> dict[str, list]:
+        outcomes: list[bool | None] = []
+        for i, proposal in enumerate(pool):
+            if i == decision.index or reasons[i] not in ("scored", "predictor_error"):
+                outcomes.append(None)  # executed for real, or not a runnable chunk
+                continue
+            would_succeed = bool(self.adapter.audit(chunk_actions(proposal).astype(np.float32)))
+            self.stats.record_audit(would_succeed)
+            outcomes.append(would_succeed)
+        return dict(would_succeed=outcomes)
+
+    def _execute(self, actions: np.ndarray, record: dict):
+        t0 = time.perf_counter()
+        total, steps = 0.0, 0
+        steps_to_run = list(actions) + [actions[-1]] * self.settle_steps
+        obs, terminated, truncated, info = self._last_obs, False, False, {}
+        for a in steps_to_run:
+            obs, reward, terminated, truncated, info = self.env.step(a)
+            total += float(np.asarray(reward).sum())
+            steps += 1
+            if np.asarray(terminated).any() or np.asarray(truncated).any():
+                break
+        seconds = time.perf_counter() - t0
+        success = bool(np.asarray(info.get("success", False)).any())
+        self.stats.record_execution(steps, seconds, success)
+        self._last_obs, self._last_success = obs, self._last_success or success
+        record.update(execution_time_s=seconds, steps=steps, chunk_success=success, replan_wanted=not success)
+        return obs, total, bool(np.asarray(terminated).any()), bool(np.asarray(truncated).any()), info
+
+    def _refuse_key_collision(self, info: dict) -> None:
+        if self.info_key in info:
+            raise KeyError(f"info already has a {self.info_key!r} entry from the wrapped env; pass another info_key=")

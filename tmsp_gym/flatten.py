@@ -1,0 +1,26 @@
+"""Flat actions for policies that emit one vector (stable-baselines3): a (chunk_len * A,) Box whose
+vector is reshaped, row-major, into the (chunk_len, A) chunk the safety filter takes."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+
+class FlattenChunkActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """Wrap a ``TMSPSafetyFilter`` (or any env with a 2-D Box action space) for flat-vector policies."""
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ActionWrapper.__init__(self, env)
+        space = env.action_space
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 2:
+            raise ValueError(f"expected a (chunk_len, A) Box action space, got {space}")
+        self.chunk_shape = space.shape
+        self.action_space = gym.spaces.Box(space.low.reshape(-1), space.high.reshape(-1), dtype=space.dtype)
+
+    def action(self, action):
+        flat = np.asarray(action)
+        if flat.shape != self.action_space.shape:
+            raise ValueError(f"expected a flat action of shape {self.action_space.shape}, got {flat.shape}")
+        return flat.reshape(self.chunk_shape)
