@@ -1,0 +1,87 @@
+"""The safety filter on the real simulator with the shipped predictor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    from tmsp import TMSPPredictor
+
+    return TMSPPredictor.from_pretrained()
+
+
+@pytest.fixture(scope="module")
+def env(tmsp_gym_module):
+    e = tmsp_gym_module.make_env("TMSPPick-v1", cpu_gym_wrapper=True)
+    yield e
+    e.close()
+
+
+def state_of(env):
+    return {k: v.clone() for k, v in env.unwrapped.get_state_dict()["actors"].items()}
+
+
+def test_audit_restores_the_state_and_knows_the_outcome(env, predictor):
+    from agents.expert import ScriptedExpert
+    from agents.failures import FailureInjector
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    f = TMSPSafetyFilter(env, predictor, threshold=1.0, audit=True)  # rejects everything
+    obs0, _ = f.reset(seed=5)
+    before = state_of(env)
+    _, _, _, _, info = f.step(ScriptedExpert(env).propose())
+    rec = info["tmsp"]
+    assert not rec["executed"] and rec["audit"]["would_succeed"] == [True]  # a false rejection
+    assert 0.0 <= rec["p_success"] <= 1.0 and rec["decision_time_s"] > 0
+    after = state_of(env)
+    assert all(np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)
+    wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
+    _, _, _, _, info = f.step(wrong)
+    assert info["tmsp"]["audit"]["would_succeed"] == [False]  # a true rejection
+    assert (f.stats.false_rejections, f.stats.true_rejections) == (1, 1)
+
+
+def test_accepted_expert_chunk_executes_and_succeeds(env, predictor):
+    from agents.expert import ScriptedExpert
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    f = TMSPSafetyFilter(env, predictor, threshold=0.0)
+    f.reset(seed=5)
+    proposal = ScriptedExpert(env).propose()
+    a = f.adapter
+    expected = predictor.predict_proba(
+        a.frame()[None], [a.instruction()], [a.trajectory(proposal.actions)], cameras=[a.camera()]
+    )[0]
+    _, reward, terminated, truncated, info = f.step(proposal)
+    rec = info["tmsp"]
+    assert rec["executed"] and rec["steps"] <= len(proposal) + 10
+    assert rec["chunk_success"] and info["is_success"] and info["success"]
+    assert rec["p_success"] == pytest.approx(expected, abs=1e-6)  # the frame before execution was scored
+    # The filter's planned trajectory for pd_ee_pose is the policy's own plan.
+    np.testing.assert_allclose(a.trajectory(proposal.actions), proposal.ee_trajectory, atol=1e-5)
+
+
+def test_filtered_env_passes_gymnasium_check_env(env, predictor):
+    from gymnasium.utils.env_checker import check_env
+
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    # Close check skipped: ManiSkill's TimeLimit lacks RecordConstructorArgs (FACTS.md), not the filter.
+    f = TMSPSafetyFilter(env, predictor, record_times=False, chunk_len=16)
+    check_env(f, skip_render_check=True, skip_close_check=True)
+
+
+def test_unsupported_controller_is_refused_at_construction(tmsp_gym_module, predictor):
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    e = tmsp_gym_module.make_env("TMSPPick-v1", control_mode="pd_ee_delta_pos")
+    try:
+        with pytest.raises(ValueError, match="supported: "):
+            TMSPSafetyFilter(e, predictor)
+    finally:
+        e.close()
