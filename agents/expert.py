@@ -84,6 +84,18 @@ def push_keyframes(start_xy: np.ndarray, goal_xy: np.ndarray) -> list[Keyframe]:
     ]
 
 
+def plan_keyframes(family: str, xyz: np.ndarray, yaw: float, destination: np.ndarray | None) -> list[Keyframe]:
+    """The whole manipulation of a task family for an object at ``xyz`` (world) and a destination."""
+    if family == "pick":
+        return pick_keyframes(xyz, yaw, lift_to=OBJECT_HALF_SIZE + 0.13)
+    if family == "place":
+        carry = OBJECT_HALF_SIZE + 0.11
+        return pick_keyframes(xyz, yaw, lift_to=carry) + place_keyframes(destination, yaw, carry)
+    if family == "push":
+        return push_keyframes(np.asarray(xyz)[:2], np.asarray(destination)[:2])
+    raise ValueError(f"no plan for task family {family!r}")
+
+
 def interpolate_keyframes(start: Keyframe, keyframes: list[Keyframe], max_step: float = MAX_STEP):
     """Per-step (positions (T, 3), yaws (T,), gripper (T,)) along straight segments."""
     positions, yaws, grippers = [], [], []
@@ -143,15 +155,7 @@ class ScriptedExpert:
         actor = target_actor if target_actor is not None else task.target_actor
         shape = target_shape if target_shape is not None else task.target.shape
         xyz = actor.pose.p[0].cpu().numpy()
-        yaw = grasp_yaw(actor, shape)
-        if task.family == "pick":
-            return pick_keyframes(xyz, yaw, lift_to=OBJECT_HALF_SIZE + 0.13)
-        if task.family == "place":
-            carry = OBJECT_HALF_SIZE + 0.11
-            return pick_keyframes(xyz, yaw, lift_to=carry) + place_keyframes(task.destination, yaw, carry)
-        if task.family == "push":
-            return push_keyframes(xyz[:2], np.asarray(task.destination[:2]))
-        raise ValueError(f"no plan for task family {task.family!r}")
+        return plan_keyframes(task.family, xyz, grasp_yaw(actor, shape), task.destination)
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
         return keyframes_to_chunk(self.start_keyframe(), self.plan(), "expert", {})

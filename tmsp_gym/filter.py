@@ -167,7 +167,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         record = dict(
             p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
             p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
-            executed=decision.accepted, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
+            executed=decision.accepted, chosen=decision.index, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
             predictor_failed=predictor_failed, decision_time_s=decision_time, audit=audits,
         )
         if decision.accepted:

@@ -1,0 +1,283 @@
+"""An imitation-learning chunk policy: behaviour cloning of the scripted expert from the camera frame
+and the instruction.
+
+The expert's chunk is a fixed function of a few numbers (where the named object is, its grasp yaw,
+where it has to go), so the policy clones those: two language-conditioned heatmaps over the frozen
+image features locate the target and the destination in the frame, a ray through the chosen pixel
+meets the table plane, and a small head reads the grasp yaw there. The chunk is then made by the
+expert's own keyframe interpolation. It knows the task family (which env it runs in) but not which
+object is meant: that it must read from the words and the pixels, and that is where it errs.
+
+Asked again after a rejection, it samples another location from its heatmaps (``temperature``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.base import Chunk
+from agents.expert import ScriptedExpert, grasp_yaw, keyframes_to_chunk, plan_keyframes
+
+GRID = 16  # heatmap side: the encoder's stride-8 map of a 128x128 frame
+OBJECT_CENTRE_Z = 0.02  # every object's centre rests this high above the table
+WEIGHTS, META = "bc.safetensors", "bc.json"
+
+
+@dataclass
+class BCConfig:
+    hidden: int = 64
+    epochs: int = 60
+    lr: float = 2e-3
+    batch_size: int = 32
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.hidden < 1 or self.epochs < 1 or self.lr <= 0 or self.batch_size < 1:
+            raise ValueError(f"hidden, epochs, batch_size must be >= 1 and lr > 0, got {asdict(self)}")
+
+
+# ----- the network -----------------------------------------------------------------------------
+class BCNet(nn.Module):
+    """Frozen features -> target and destination heatmap logits (B, 2, G, G), yaw (B, 2), dest z (B,)."""
+
+    def __init__(self, cfg: BCConfig, text_dim: int = 384, fine_dim: int = 40, mid_dim: int = 112):
+        super().__init__()
+        h = cfg.hidden
+        self.cfg = cfg
+        self.pixels = nn.Sequential(nn.Conv2d(fine_dim + mid_dim + 3 + 2, h, 1), nn.GELU(), nn.Conv2d(h, h, 3, padding=1))
+        self.film = nn.Linear(text_dim, 2 * 2 * h)  # (gamma, beta) for each of the two heads
+        self.heat = nn.Conv2d(h, 1, 1)
+        self.yaw = nn.Sequential(nn.Linear(h, h), nn.GELU(), nn.Linear(h, 2))
+        self.dest_z = nn.Sequential(nn.Linear(text_dim, h), nn.GELU(), nn.Linear(h, 1))
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, GRID), torch.linspace(-1, 1, GRID), indexing="ij")
+        self.register_buffer("coords", torch.stack([xs, ys])[None])  # (1, 2, G, G)
+
+    def forward(self, fine, mid, rgb, text):
+        """fine (B, 40, 16, 16), mid (B, 112, 8, 8), rgb (B, 3, 32, 32), text (B, 384) sentence features."""
+        b = len(fine)
+        mid = nn.functional.interpolate(mid, size=GRID, mode="nearest")
+        rgb = nn.functional.adaptive_avg_pool2d(rgb, GRID)
+        x = self.pixels(torch.cat([fine, mid, rgb, self.coords.expand(b, -1, -1, -1)], dim=1))  # (B, h, G, G)
+        gamma, beta = self.film(text).view(b, 2, 2, -1, 1, 1).unbind(1)  # each (B, 2 heads, h, 1, 1)
+        conditioned = nn.functional.gelu(x[:, None] * (1 + gamma) + beta)  # (B, 2, h, G, G)
+        logits = self.heat(conditioned.flatten(0, 1)).view(b, 2, GRID, GRID)
+        attn = torch.softmax(logits[:, 0].flatten(1), dim=1).view(b, 1, GRID, GRID)
+        target_feat = (conditioned[:, 0] * attn).sum(dim=(2, 3))  # (B, h)
+        return logits, self.yaw(target_feat), self.dest_z(text)[:, 0]
+
+
+# ----- geometry --------------------------------------------------------------------------------
+def project(xyz: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    cam = extrinsics[:, :3] @ np.asarray(xyz, dtype=np.float64) + extrinsics[:, 3]
+    uv = intrinsics @ cam
+    return uv[:2] / uv[2]
+
+
+def pixel_to_plane(uv: np.ndarray, z: float, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """The world point at height ``z`` seen at pixel ``uv`` (OpenCV camera, world -> camera extrinsics)."""
+    rot, t = extrinsics[:, :3].astype(np.float64), extrinsics[:, 3].astype(np.float64)
+    centre = -rot.T @ t
+    ray = rot.T @ np.linalg.solve(intrinsics.astype(np.float64), np.array([uv[0], uv[1], 1.0]))
+    s = (z - centre[2]) / ray[2] if abs(ray[2]) > 1e-9 else 0.0
+    return centre + s * ray
+
+
+def local_soft_argmax(logits: np.ndarray, cell: int) -> np.ndarray:
+    """Sub-cell (x, y) in grid units around ``cell``: a softmax over its 3x3 neighbourhood, so two
+    objects are never averaged into the table between them."""
+    r, c = divmod(cell, GRID)
+    r0, r1, c0, c1 = max(r - 1, 0), min(r + 2, GRID), max(c - 1, 0), min(c + 2, GRID)
+    window = logits[r0:r1, c0:c1]
+    w = np.exp(window - window.max())
+    w /= w.sum()
+    ys, xs = np.mgrid[r0:r1, c0:c1]
+    return np.array([(w * xs).sum() + 0.5, (w * ys).sum() + 0.5])
+
+
+# ----- the policy ------------------------------------------------------------------------------
+def sentence_features(text_encoder, instructions: list[str]) -> torch.Tensor:
+    tokens, mask = text_encoder.encode(instructions)
+    m = mask[..., None].float()
+    return (tokens * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, 384) mean over real tokens
+
+
+class BCPolicy:
+    """Behaviour-cloned chunk policy for the TMSP* tasks (``pd_ee_pose``), reading the frame."""
+
+    control_mode = "pd_ee_pose"
+
+    def __init__(self, env, net: BCNet, rng: np.random.Generator | None = None, temperature: float = 1.0,
+                 image_encoder=None, text_encoder=None):
+        from tmsp.encoders import ImageEncoder, TextEncoder
+
+        self.expert = ScriptedExpert(env)  # for the start pose and the env checks only
+        self.env, self.net = env, net.eval()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.temperature = float(temperature)
+        self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
+        self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
+
+    @classmethod
+    def from_pretrained(cls, env, path: str | Path | None = None, **kwargs) -> BCPolicy:
+        return cls(env, load_bc(path), **kwargs)
+
+    @torch.no_grad()
+    def infer(self, frame: np.ndarray, instruction: str):
+        feats = self.image_encoder(frame[None])
+        text = sentence_features(self.text_encoder, [instruction])
+        logits, yaw, dest_z = self.net(feats["fine"], feats["mid"], feats["rgb"], text)
+        return logits[0].numpy(), yaw[0].numpy(), float(dest_z[0])
+
+    def choose_cell(self, logits: np.ndarray, sample: bool) -> int:
+        flat = logits.reshape(-1)
+        if not sample:
+            return int(np.argmax(flat))
+        p = np.exp((flat - flat.max()) / self.temperature)
+        return int(self.rng.choice(len(p), p=p / p.sum()))
+
+    def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
+        from tmsp_gym.make import get_instruction
+        from tmsp_gym.sim import render_frame
+
+        frame, k, e = render_frame(self.env)
+        logits, yaw_vec, dest_z = self.infer(frame, get_instruction(self.env))
+        sample = feedback is not None  # the first proposal is the mode; re-asked, it samples
+        scale = frame.shape[0] / GRID
+        target_uv = local_soft_argmax(logits[0], self.choose_cell(logits[0], sample)) * scale
+        dest_uv = local_soft_argmax(logits[1], self.choose_cell(logits[1], sample)) * scale
+        target = pixel_to_plane(target_uv, OBJECT_CENTRE_Z, k, e)
+        destination = pixel_to_plane(dest_uv, dest_z, k, e)
+        yaw = math.atan2(yaw_vec[1], yaw_vec[0]) / 4.0
+        family = self.env.unwrapped.task_spec().family
+        plan = plan_keyframes(family, target, yaw, destination)
+        return keyframes_to_chunk(self.expert.start_keyframe(), plan, "bc", dict(target=target.tolist()))
+
+
+# ----- data and training -----------------------------------------------------------------------
+def collect_bc_data(env_ids: list[str], seeds: list[int], progress: bool = False) -> dict[str, Any]:
+    """Frames, cameras, instructions and the expert's plan parameters for each (env, seed) scene."""
+    from tqdm import tqdm
+
+    from tmsp_gym import make_env
+    from tmsp_gym.make import get_instruction
+    from tmsp_gym.sim import render_frame
+
+    rows: dict[str, list] = {k: [] for k in ("frame", "target_uv", "dest_uv", "yaw", "dest_z", "instruction", "family")}
+    for env_id in env_ids:
+        env = make_env(env_id)
+        try:
+            for seed in tqdm(seeds, desc=f"bc data {env_id}", disable=not progress):
+                env.reset(seed=seed)
+                frame, k, e = render_frame(env)
+                task = env.unwrapped.task_spec()
+                target = task.target_actor.pose.p[0].cpu().numpy()
+                rows["frame"].append(frame)
+                rows["target_uv"].append(project(target, k, e) / frame.shape[0])
+                rows["dest_uv"].append(project(task.destination, k, e) / frame.shape[0])
+                rows["yaw"].append(grasp_yaw(task.target_actor, task.target.shape))
+                rows["dest_z"].append(float(task.destination[2]))
+                rows["instruction"].append(get_instruction(env))
+                rows["family"].append(task.family)
+        finally:
+            env.close()
+    out = {k: np.asarray(v) for k, v in rows.items() if k not in ("instruction", "family")}
+    return dict(**out, instruction=rows["instruction"], family=rows["family"])
+
+
+def _targets(data: dict) -> dict[str, torch.Tensor]:
+    cells = []
+    for key in ("target_uv", "dest_uv"):
+        uv = np.clip(data[key], 0.0, 1.0 - 1e-6)
+        cells.append(np.floor(uv[:, 1] * GRID) * GRID + np.floor(uv[:, 0] * GRID))
+    yaw = np.asarray(data["yaw"]) * 4.0
+    return dict(
+        cells=torch.as_tensor(np.stack(cells, 1), dtype=torch.long),  # (N, 2)
+        uv=torch.as_tensor(np.stack([data["target_uv"], data["dest_uv"]], 1), dtype=torch.float32),  # (N, 2, 2)
+        yaw=torch.as_tensor(np.stack([np.cos(yaw), np.sin(yaw)], 1), dtype=torch.float32),
+        dest_z=torch.as_tensor(data["dest_z"], dtype=torch.float32),
+    )
+
+
+def bc_loss(net: BCNet, inputs: dict, targets: dict) -> torch.Tensor:
+    logits, yaw, dest_z = net(inputs["fine"], inputs["mid"], inputs["rgb"], inputs["text"])
+    flat = logits.flatten(2)  # (B, 2, G*G)
+    ce = nn.functional.cross_entropy(flat.flatten(0, 1), targets["cells"].flatten())
+    p = torch.softmax(flat, dim=-1).view_as(logits)
+    grid_x = (torch.arange(GRID) + 0.5) / GRID
+    expected = torch.stack([(p.sum(2) * grid_x).sum(-1), (p.sum(3) * grid_x).sum(-1)], -1)  # (B, 2, 2) uv
+    return ce + 20.0 * nn.functional.l1_loss(expected, targets["uv"]) + nn.functional.mse_loss(yaw, targets["yaw"]) \
+        + 100.0 * nn.functional.mse_loss(dest_z, targets["dest_z"])
+
+
+def encode_bc_inputs(data: dict, image_encoder, text_encoder, batch: int = 32) -> dict[str, torch.Tensor]:
+    parts: dict[str, list] = {"fine": [], "mid": [], "rgb": []}
+    with torch.no_grad():
+        for i in range(0, len(data["frame"]), batch):
+            out = image_encoder(data["frame"][i : i + batch])
+            for k in parts:
+                parts[k].append(out[k])
+        text = sentence_features(text_encoder, list(data["instruction"]))
+    return dict(**{k: torch.cat(v) for k, v in parts.items()}, text=text)
+
+
+def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None) -> tuple[BCNet, dict[str, Any]]:
+    """Fit a BCNet to collected scenes; returns it and the per-epoch training loss."""
+    from tmsp.encoders import ImageEncoder, TextEncoder
+
+    inputs = encode_bc_inputs(data, image_encoder or ImageEncoder(), text_encoder or TextEncoder())
+    targets = _targets(data)
+    torch.manual_seed(cfg.seed)
+    net = BCNet(cfg)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    n, losses = len(targets["yaw"]), []
+    for _ in range(cfg.epochs):
+        net.train()
+        perm, total = torch.randperm(n, generator=gen), 0.0
+        for i in range(0, n, cfg.batch_size):
+            idx = perm[i : i + cfg.batch_size]
+            loss = bc_loss(net, {k: v[idx] for k, v in inputs.items()}, {k: v[idx] for k, v in targets.items()})
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+        losses.append(total / n)
+    return net.eval(), dict(train_loss=losses)
+
+
+# ----- checkpoint ------------------------------------------------------------------------------
+DEFAULT_BC = Path(__file__).resolve().parent.parent / "checkpoints" / "bc-default"
+
+
+def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
+    import json
+    import os
+
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(folder / (WEIGHTS + ".tmp")))
+    os.replace(folder / (WEIGHTS + ".tmp"), folder / WEIGHTS)
+    (folder / (META + ".tmp")).write_text(json.dumps(dict(config=asdict(net.cfg), **metadata), indent=2, default=str))
+    os.replace(folder / (META + ".tmp"), folder / META)
+
+
+def load_bc(folder: str | Path | None = None) -> BCNet:
+    import json
+
+    from safetensors.torch import load_file
+
+    folder = Path(folder) if folder is not None else DEFAULT_BC
+    if not (folder / WEIGHTS).is_file() or not (folder / META).is_file():
+        raise FileNotFoundError(f"no BC checkpoint in {folder} (expected {WEIGHTS} and {META}); train one with scripts/train_bc.py")
+    net = BCNet(BCConfig(**json.loads((folder / META).read_text())["config"]))
+    net.load_state_dict(load_file(str(folder / WEIGHTS)))
+    return net.eval()

@@ -1,0 +1,112 @@
+"""The wasted-execution benchmark: the same seeded episodes and policies with the TMSP filter off,
+in reject mode and in replan mode; every rejection audited in the simulator.
+
+    python scripts/eval_filter.py --json docs/bench/eval_filter.json --curve docs/figures/filter_tradeoff.png
+
+Prints a markdown table; the JSON holds every count per task and policy, the pooled totals with
+``wasted_execution_reduction`` and ``false_rejection_rate`` per filter-on mode, and the threshold sweep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from tmsp.storage import write_json_atomic
+from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, run_benchmark
+from tmsp_gym.provenance import provenance
+
+
+def table(result: dict) -> str:
+    head = ("| task / policy | mode | executed | wasted | wasted robot s | rejected (true / false) | success | "
+            "attempts to 1st success | wasted cut | false rej. rate | decision / execution |")
+    lines = [head, "|" + "---|" * 11]
+    rows = [(k, v) for k, v in result["cells"].items()] + [("all", result["pooled"])]
+    for name, cell in rows:
+        for mode in result["config"]["modes"]:
+            s, vs = cell[mode]["summary"], cell[mode].get("vs_off", {})
+            cut = vs.get("wasted_execution_reduction")
+            lines.append(
+                f"| {name} | {mode} | {s['executed']} | {s['wasted_executions']} | {s['wasted_robot_s']:.1f} | "
+                f"{s['true_rejections']} / {s['false_rejections']} | {s['success_rate']:.2f} | "
+                f"{_fmt(s['attempts_to_first_success'])} | {_pct(cut)} | {_pct(vs.get('false_rejection_rate'))} | "
+                f"{_pct(s['decision_over_execution'])} |"
+            )
+    return "\n".join(lines)
+
+
+def _fmt(x):
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _pct(x):
+    return "-" if x is None else f"{100 * x:.0f}%"
+
+
+def plot_curve(result: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep = result["pooled"]["sweep"]
+    fig, ax = plt.subplots(figsize=(4.8, 3.8))
+    ax.plot([r["false_rejection_rate"] for r in sweep], [r["wasted_saved"] for r in sweep], "o-", ms=3,
+            label="threshold sweep (filter-off proposals)")
+    for mode, marker in (("reject", "s"), ("replan", "^")):
+        if mode in result["pooled"]:
+            vs = result["pooled"][mode]["vs_off"]
+            if vs["wasted_execution_reduction"] is not None:
+                ax.plot(vs["false_rejection_rate"], vs["wasted_execution_reduction"], marker, ms=8, label=f"{mode} (measured)")
+    ax.axvline(0.10, color="grey", lw=0.8, ls="--")
+    ax.axhline(0.70, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("false-rejection rate")
+    ax.set_ylabel("wasted executions saved")
+    ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=120)
+    import os
+
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    d = BenchConfig()
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-ids", nargs="+", default=list(d.env_ids), help=f"tasks (default {' '.join(d.env_ids)})")
+    p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(d.policies), help=f"(default {' '.join(d.policies)})")
+    p.add_argument("--modes", nargs="+", choices=MODES, default=list(d.modes), help="(default off reject replan)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help=f"episodes per task and policy (default {d.episodes})")
+    p.add_argument("--budget", type=int, default=d.budget, help=f"executed chunks per episode (default {d.budget})")
+    p.add_argument("--max-proposals", type=int, default=d.max_proposals, help=f"step() calls per episode (default {d.max_proposals})")
+    p.add_argument("--threshold", type=float, default=None, help="decision threshold (default: the checkpoint's)")
+    p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
+    p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: checkpoints/bc-default)")
+    p.add_argument("--seed", type=int, default=0, help="episode seed block (default 0)")
+    p.add_argument("--json", default=None, help="write everything here")
+    p.add_argument("--curve", default=None, help="write the trade-off curve PNG here")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(a.policies), modes=tuple(a.modes), episodes=a.episodes,
+                      budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold, seed=a.seed,
+                      checkpoint=a.checkpoint, bc_checkpoint=a.bc_checkpoint, progress=not a.no_progress)
+    result = run_benchmark(cfg)
+    print(table(result))
+    if a.json:
+        write_json_atomic(a.json, dict(**result, **provenance()))
+    if a.curve:
+        plot_curve(result, a.curve)
+    pooled = result["pooled"]
+    parts = [f"{m}: wasted cut {_pct(pooled[m]['vs_off']['wasted_execution_reduction'])}, false rejections "
+             f"{_pct(pooled[m]['vs_off']['false_rejection_rate'])}, success {pooled[m]['summary']['success_rate']:.2f}"
+             for m in cfg.modes if m != "off"]
+    print(f"eval_filter: {result['seconds']:.0f} s; off: success {pooled['off']['summary']['success_rate']:.2f}; " + "; ".join(parts))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

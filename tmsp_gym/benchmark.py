@@ -1,0 +1,249 @@
+"""The wasted-execution benchmark (definitions in ../shared/DESIGN.md): the same seeded episodes and
+policy with the filter off, in "reject" mode and in "replan" mode, every rejection audited.
+
+"off" is the same wrapper with threshold 0 (every scorable proposal runs, and its p_success is
+still recorded), so all three modes share one code path and one accounting.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tmsp_gym.filter import TMSPSafetyFilter
+
+log = logging.getLogger(__name__)
+MODES = ("off", "reject", "replan")
+POLICIES = ("noisy_expert", "bc", "expert")
+EVAL_SEED_BASE = 700_000  # disjoint from the dataset's and the BC policy's scenes
+CONTROL_HZ = 20.0  # ManiSkill's Panda control frequency: robot seconds = steps / 20
+# The noisy expert: the expert, noisy experts and each injected failure mode, as often as in the data.
+NOISY_EXPERT_WEIGHTS = {"expert": 1.0, "noise": 2.0, "missed_grasp_offset": 0.3, "missed_grasp_high": 0.3,
+                        "wrong_object": 0.3, "early_close": 0.3, "midair_release": 0.3, "misplacement": 0.3,
+                        "truncated": 0.3}
+
+
+@dataclass
+class BenchConfig:
+    env_ids: tuple[str, ...] = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
+    policies: tuple[str, ...] = ("noisy_expert", "bc")
+    modes: tuple[str, ...] = MODES
+    episodes: int = 8  # per env and policy
+    budget: int = 3  # executed chunks per episode
+    max_proposals: int = 8  # step() calls per episode, so a filter that rejects everything ends too
+    threshold: float | None = None  # None: the checkpoint's calibrated threshold
+    max_replans: int = 2
+    candidates_per_round: int = 2
+    seed: int = 0
+    checkpoint: str | None = None
+    bc_checkpoint: str | None = None
+    settle_steps: int = 10
+    sweep: tuple[float, ...] = tuple(np.round(np.linspace(0.05, 0.95, 19), 2))
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.env_ids, self.policies, self.modes = tuple(self.env_ids), tuple(self.policies), tuple(self.modes)
+        bad = [m for m in self.modes if m not in MODES] + [p for p in self.policies if p not in POLICIES]
+        if bad or not self.modes or not self.policies or not self.env_ids:
+            raise ValueError(f"modes from {MODES} and policies from {POLICIES}, none empty; got {self.modes}, {self.policies}")
+        if "off" not in self.modes:
+            raise ValueError("modes must include 'off': reductions are measured against it")
+        if self.episodes < 1 or self.budget < 1 or self.max_proposals < self.budget:
+            raise ValueError(f"episodes, budget >= 1 and max_proposals >= budget; got {self.episodes}, {self.budget}, {self.max_proposals}")
+
+
+@dataclass
+class ProposalLog:
+    """Every proposal the filter saw, with its score and its true outcome (executed or audited)."""
+
+    p: list[float] = field(default_factory=list)
+    success: list[bool] = field(default_factory=list)
+
+    def add(self, record: dict) -> None:
+        audits = record["audit"].get("would_succeed", []) if record["audit"] else []
+        for i, p in enumerate(record["p_candidates"]):
+            outcome = audits[i] if i < len(audits) else None
+            if i == record["chosen"]:
+                outcome = record["chunk_success"]
+            if outcome is not None and np.isfinite(p):
+                self.p.append(float(p))
+                self.success.append(bool(outcome))
+
+
+def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=None):
+    from agents.expert import ScriptedExpert
+    from agents.failures import FailureInjector
+
+    if name == "expert":
+        return ScriptedExpert(env)
+    if name == "noisy_expert":
+        return FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
+    from agents.bc import BCPolicy
+
+    return BCPolicy(env, bc_net, rng=rng, image_encoder=encoders[0], text_encoder=encoders[1])
+
+
+def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig, proposals: ProposalLog) -> dict[str, Any]:
+    obs, _ = filtered.reset(seed=seed)
+    feedback = None
+    for _ in range(cfg.max_proposals):
+        obs, _, terminated, truncated, info = filtered.step(policy.propose(obs, feedback))
+        record = info[filtered.info_key]
+        proposals.add(record)
+        feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
+        if info["is_success"] or terminated or truncated or filtered.stats.executed >= cfg.budget:
+            break
+    return dict(seed=seed, **filtered.stats.to_dict())
+
+
+def summarise(episodes: list[dict]) -> dict[str, Any]:
+    """Totals and rates over episodes of one (env, policy, mode)."""
+    total = {k: sum(e[k] for e in episodes) for k in (
+        "proposals", "decisions", "executed", "rejected", "wasted_executions", "executed_steps", "wasted_steps",
+        "execution_time_s", "wasted_time_s", "decision_time_s", "true_rejections", "false_rejections", "replans")}
+    firsts = [e["attempts_to_first_success"] for e in episodes if e["attempts_to_first_success"] is not None]
+    return dict(
+        episodes=len(episodes), **total,
+        wasted_robot_s=total["wasted_steps"] / CONTROL_HZ,
+        success_rate=float(np.mean([e["success"] for e in episodes])),
+        attempts_to_first_success=float(np.mean(firsts)) if firsts else None,
+        decision_over_execution=total["decision_time_s"] / total["execution_time_s"] if total["execution_time_s"] else None,
+        decision_ms_per_decision=1000 * total["decision_time_s"] / max(total["decisions"], 1),
+        execution_ms_per_chunk=1000 * total["execution_time_s"] / max(total["executed"], 1),
+    )
+
+
+def compare(off: dict, on: dict, executed_successes_on: int) -> dict[str, Any]:
+    """Filter-on figures against filter-off over the same seeds."""
+    would_succeed = on["false_rejections"] + executed_successes_on
+    audited_failures = on["true_rejections"] + on["wasted_executions"]
+    rejected_audited = on["true_rejections"] + on["false_rejections"]
+    return dict(
+        wasted_execution_reduction=1.0 - on["wasted_executions"] / off["wasted_executions"] if off["wasted_executions"] else None,
+        false_rejection_rate=on["false_rejections"] / would_succeed if would_succeed else 0.0,
+        reject_precision=on["true_rejections"] / rejected_audited if rejected_audited else None,
+        reject_recall=on["true_rejections"] / audited_failures if audited_failures else None,
+        success_rate_change=on["success_rate"] - off["success_rate"],
+    )
+
+
+def threshold_sweep(log_off: ProposalLog, thresholds) -> list[dict[str, float]]:
+    """Per proposal of the filter-off run: failures caught vs successes rejected at each threshold."""
+    p, y = np.asarray(log_off.p), np.asarray(log_off.success, dtype=bool)
+    rows = []
+    for t in thresholds:
+        reject = p < t
+        rows.append(dict(
+            threshold=float(t),
+            wasted_saved=float(reject[~y].mean()) if (~y).any() else 0.0,
+            false_rejection_rate=float(reject[y].mean()) if y.any() else 0.0,
+        ))
+    return rows
+
+
+def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from tmsp import TMSPPredictor
+    from tmsp.metrics import binary_metrics
+    from tmsp_gym import make_env
+
+    predictor = TMSPPredictor.from_pretrained(cfg.checkpoint)
+    threshold = predictor.threshold if cfg.threshold is None else cfg.threshold
+    bc_net = None
+    if "bc" in cfg.policies:
+        from agents.bc import load_bc
+
+        bc_net = load_bc(cfg.bc_checkpoint)
+    encoders = (predictor.image_encoder, predictor.text_encoder)
+    seeds = [EVAL_SEED_BASE + cfg.seed * 10_000 + i for i in range(cfg.episodes)]
+    results: dict[str, Any] = {}
+    bar = tqdm(total=len(cfg.env_ids) * len(cfg.policies) * len(cfg.modes) * cfg.episodes, unit="episode",
+               disable=not cfg.progress, desc="eval_filter")
+    t0 = time.perf_counter()
+    for env_id in cfg.env_ids:
+        env = make_env(env_id, cpu_gym_wrapper=True)
+        _warm_up(env, predictor)
+        try:
+            for policy_name in cfg.policies:
+                results[f"{env_id}/{policy_name}"] = _run_cell(env, policy_name, seeds, cfg, predictor, threshold, bc_net, encoders, bar)
+        finally:
+            env.close()
+    bar.close()
+    pooled = _pool(results, cfg)
+    return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=results, pooled=pooled,
+                seconds=time.perf_counter() - t0, auroc_all=_auroc(results, binary_metrics))
+
+
+def _warm_up(env, predictor) -> None:
+    """A process's first render compiles shaders (~10 s): pay it before anything is timed."""
+    from tmsp_gym.sim import render_frame
+
+    env.reset(seed=0)
+    frame, k, e = render_frame(env)
+    predictor.predict_proba(frame[None], ["warm up"], [np.zeros((2, 8), np.float32)], cameras=[(k, e)])
+
+
+def _run_cell(env, policy_name, seeds, cfg, predictor, threshold, bc_net, encoders, bar) -> dict[str, Any]:
+    cell: dict[str, Any] = {}
+    logs: dict[str, ProposalLog] = {}
+    for mode in cfg.modes:
+        logs[mode] = ProposalLog()
+        episodes = []
+        for seed in seeds:
+            # The same policy randomness per episode in every mode: the first proposal is identical.
+            policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
+            filtered = TMSPSafetyFilter(
+                env, predictor, threshold=0.0 if mode == "off" else threshold,
+                mode="replan" if mode == "replan" else "reject", proposer=policy if mode == "replan" else None,
+                max_replans=cfg.max_replans, candidates_per_round=cfg.candidates_per_round, audit=mode != "off",
+                max_rejections=None, settle_steps=cfg.settle_steps,
+            )
+            episodes.append(run_episode(filtered, policy, seed, cfg, logs[mode]))
+            bar.update(1)
+        cell[mode] = dict(summary=summarise(episodes), episodes=episodes)
+    off = cell["off"]["summary"]
+    for mode in cfg.modes:
+        if mode != "off":
+            on = cell[mode]["summary"]
+            executed_successes = on["executed"] - on["wasted_executions"]
+            cell[mode]["vs_off"] = compare(off, on, executed_successes)
+    cell["proposals"] = {m: asdict(v) for m, v in logs.items()}
+    cell["sweep"] = threshold_sweep(logs["off"], cfg.sweep)
+    return cell
+
+
+def _pool(results: dict, cfg: BenchConfig) -> dict[str, Any]:
+    """Totals over every env and policy, per mode, and the reductions over the pooled totals."""
+    pooled: dict[str, Any] = {}
+    for mode in cfg.modes:
+        episodes = [e for cell in results.values() for e in cell[mode]["episodes"]]
+        pooled[mode] = dict(summary=summarise(episodes))
+    for mode in cfg.modes:
+        if mode != "off":
+            on = pooled[mode]["summary"]
+            pooled[mode]["vs_off"] = compare(pooled["off"]["summary"], on, on["executed"] - on["wasted_executions"])
+    off_log = ProposalLog()
+    for cell in results.values():
+        off_log.p += cell["proposals"]["off"]["p"]
+        off_log.success += cell["proposals"]["off"]["success"]
+    pooled["sweep"] = threshold_sweep(off_log, cfg.sweep)
+    return pooled
+
+
+def _auroc(results: dict, binary_metrics) -> float | None:
+    p = [x for c in results.values() for m in c["proposals"].values() for x in m["p"]]
+    y = [x for c in results.values() for m in c["proposals"].values() for x in m["success"]]
+    if len(set(y)) < 2:
+        return None
+    return float(binary_metrics(np.asarray(p), np.asarray(y, dtype=bool))["auroc"])
+
+
+def _config_dict(cfg: BenchConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["sweep"] = [float(x) for x in cfg.sweep]
+    return d
