@@ -18,6 +18,18 @@ from tmsp.train import train
 from tmsp_gym.provenance import provenance
 
 
+def parse_overrides(pairs: list[str]) -> dict:
+    """["dropout=0.2", "glimpse_text_gate=true"] -> {"dropout": 0.2, "glimpse_text_gate": True}."""
+    out = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects KEY=VALUE, got {pair!r}")
+        value = json.loads(raw.lower()) if raw.lower() in ("true", "false") else json.loads(raw) if raw[:1].isdigit() or raw[:1] in "-." else raw
+        out[key] = value
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + shards)")
@@ -29,13 +41,15 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
     p.add_argument("--lr", type=float, default=3e-4, help="learning rate (default 3e-4)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = TrainConfig(
         data=a.data, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
         batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
-        model=ModelConfig.for_variant(a.variant),
+        model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )
     results = train(cfg)
     results.update(provenance())

@@ -101,3 +101,44 @@ class ScriptedProposer:
     def propose(self, obs, feedback=None):
         self.feedback.append(feedback)
         return self.chunks.pop(0)
+
+
+class FakeBatchedEnv(gym.Env):
+    """N sub-envs stepping together; each records the actions it received."""
+
+    def __init__(self, num_envs: int = 3):
+        self.num_envs = num_envs
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 2), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, 1), np.float32)
+        self.received: list[np.ndarray] = []
+
+    def reset(self, *, seed=None, options=None):
+        self.received = []
+        return np.zeros((self.num_envs, 1), np.float32), {}
+
+    def step(self, action):
+        self.received.append(np.asarray(action).copy())
+        obs = np.full((self.num_envs, 1), len(self.received), np.float32)
+        done = np.asarray(action)[:, 1] > 0.9  # a sub-env terminates when its action[1] is high
+        return obs, np.ones(self.num_envs), done, np.zeros(self.num_envs, bool), {}
+
+
+class FakeBatchedAdapter:
+    def __init__(self, num_envs: int):
+        self.num_envs = num_envs
+
+    def frames(self):
+        return np.zeros((self.num_envs, 8, 8, 3), np.uint8)
+
+    def cameras(self):
+        return [None] * self.num_envs
+
+    def instructions(self):
+        return ["do the thing"] * self.num_envs
+
+    def trajectory(self, actions, env_index):
+        return FakeAdapter().trajectory(actions)
+
+    def hold_actions(self):
+        return np.full((self.num_envs, 2), -0.5, np.float32)

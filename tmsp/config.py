@@ -37,6 +37,7 @@ class ModelConfig:
     use_traj: bool = True
     camera_traj: bool = False
     traj_glimpses: bool = False
+    glimpse_text_gate: bool = False
     # Dimensions of the frozen features (fixed by the encoders).
     text_dim: int = 384
     image_global_dim: int = 1280

@@ -103,18 +103,24 @@ class TrajectoryGlimpses(nn.Module):
         d = cfg.d_model
         width = cfg.image_fine_dim + cfg.image_mid_dim + 3 + cfg.traj_channels
         self.embed = nn.Sequential(nn.Linear(width, d), nn.GELU(), nn.Linear(d, d))
+        # What the words ask for gates each glimpse, so "the red cube" can be matched to what the
+        # gripper closes on before the transformer sees it (none without text).
+        self.text_gate = nn.Linear(cfg.text_dim, d) if cfg.glimpse_text_gate and cfg.use_text else None
         self.pool = nn.AdaptiveAvgPool1d(cfg.traj_pool)
         self.time_pos = nn.Parameter(torch.randn(1, cfg.traj_pool, d) * 0.02)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, uv: torch.Tensor, traj: torch.Tensor, maps: list[torch.Tensor]) -> torch.Tensor:
-        """uv (B, R, 2) in [0, 1]; traj (B, R, C) normalised; maps: (B, C_i, H_i, W_i) each."""
+    def forward(self, uv: torch.Tensor, traj: torch.Tensor, maps: list[torch.Tensor], sentence: torch.Tensor | None = None) -> torch.Tensor:
+        """uv (B, R, 2) in [0, 1]; traj (B, R, C) normalised; maps: (B, C_i, H_i, W_i) each;
+        sentence (B, 384): mean instruction token features (for the text gate)."""
         grid = (uv * 2.0 - 1.0)[:, :, None, :]  # (B, R, 1, 2), grid_sample's [-1, 1] convention
         sampled = [
             nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
             for m in maps
         ]  # each (B, C_i, R); zeros where the point leaves the frame
         h = self.embed(torch.cat([*sampled, traj.transpose(1, 2)], dim=1).transpose(1, 2))  # (B, R, d)
+        if self.text_gate is not None and sentence is not None:
+            h = h * torch.sigmoid(self.text_gate(sentence))[:, None]  # (B, R, d)
         h = self.pool(h.transpose(1, 2)).transpose(1, 2)  # (B, traj_pool, d)
         return self.norm(h + self.time_pos)
 
@@ -176,7 +182,7 @@ class TMSPModel(nn.Module):
             sources.append(self.trajectory(traj, batch["traj_len"]) + self.source_type[:, 1:2])
         if self.glimpses is not None:
             maps = [batch["img_fine"], batch["img_mid"], batch["img_rgb"]]
-            glimpses = self.glimpses(batch["traj"][..., 8:10], traj.transpose(1, 2), maps)
+            glimpses = self.glimpses(batch["traj"][..., 8:10], traj.transpose(1, 2), maps, _sentence(batch) if self.text else None)
             sources.append(glimpses + self.source_type[:, 2:])
         src = torch.cat(sources, dim=1)  # (B, S, d)
         if self.text is not None:
@@ -187,6 +193,11 @@ class TMSPModel(nn.Module):
             tgt_pad = None
         out = self.transformer(src, tgt, tgt_key_padding_mask=tgt_pad)  # (B, L, d)
         return self.head(self.pool(out, tgt_pad))[:, 0]
+
+
+def _sentence(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    m = batch["text_mask"][..., None].float()
+    return (batch["text"] * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, 384)
 
 
 def build_model(cfg: ModelConfig) -> TMSPModel:

@@ -15,13 +15,14 @@ import numpy as np
 import torch
 from mani_skill.utils.geometry.rotation_conversions import (
     euler_angles_to_matrix,
+    matrix_to_euler_angles,
     matrix_to_quaternion,
     quaternion_multiply,
     quaternion_to_matrix,
 )
 
 from tmsp_gym.kinematics import TCPKinematics
-from tmsp_gym.trajectory import canonical_quaternions, gripper_opening_from_action
+from tmsp_gym.trajectory import FINGER_HIGH, FINGER_LOW, canonical_quaternions, gripper_opening_from_action
 
 SUPPORTED_CONTROL_MODES = ("pd_ee_delta_pose", "pd_ee_pose", "pd_joint_pos", "pd_joint_delta_pos")
 # ManiSkill's Panda: delta actions in [-1, 1] scale to 0.1 m / 0.1 rad per step; the delta pose
@@ -40,9 +41,9 @@ def control_mode_of(env) -> str:
     return mode
 
 
-def _root_pose(env) -> tuple[np.ndarray, np.ndarray]:
+def _root_pose(env, i: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     pose = env.unwrapped.agent.robot.pose
-    return pose.p[0].cpu().double(), pose.q[0].cpu().double()
+    return pose.p[i].cpu().double(), pose.q[i].cpu().double()
 
 
 def _root_to_world(pos_root: torch.Tensor, quat_root: torch.Tensor, root_p, root_q) -> tuple[np.ndarray, np.ndarray]:
@@ -53,27 +54,33 @@ def _root_to_world(pos_root: torch.Tensor, quat_root: torch.Tensor, root_p, root
     return pos.numpy(), quat.numpy()
 
 
+def _tcp_in_root(env, i: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The TCP pose of sub-env ``i`` in the robot's root frame: position (3,), wxyz quaternion (4,)."""
+    root_p, root_q = _root_pose(env, i)
+    tcp = env.unwrapped.agent.tcp.pose
+    p = (tcp.p[i].cpu().double() - root_p) @ quaternion_to_matrix(root_q)
+    conj = root_q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=root_q.dtype)
+    return p, quaternion_multiply(conj, tcp.q[i].cpu().double())
+
+
 def _assemble(pos: np.ndarray, quat: np.ndarray, gripper_action: np.ndarray) -> np.ndarray:
     opening = gripper_opening_from_action(np.asarray(gripper_action))
     return np.concatenate([pos, canonical_quaternions(quat), opening[:, None]], axis=1).astype(np.float32)
 
 
-def ee_pose_chunk_to_trajectory(env, actions: np.ndarray) -> np.ndarray:
-    """pd_ee_pose: (T, 7) root-frame xyz, XYZ Euler angles, gripper -> world targets."""
+def ee_pose_chunk_to_trajectory(env, actions: np.ndarray, i: int = 0) -> np.ndarray:
+    """pd_ee_pose: (T, 7) root-frame xyz, XYZ Euler angles, gripper -> world targets (of sub-env ``i``)."""
     a = torch.as_tensor(np.asarray(actions, dtype=np.float64))
     quat = matrix_to_quaternion(euler_angles_to_matrix(a[:, 3:6], "XYZ"))
-    pos, quat = _root_to_world(a[:, :3], quat, *_root_pose(env))
+    pos, quat = _root_to_world(a[:, :3], quat, *_root_pose(env, i))
     return _assemble(pos, quat, actions[:, 6])
 
 
-def ee_delta_pose_chunk_to_trajectory(env, actions: np.ndarray) -> np.ndarray:
+def ee_delta_pose_chunk_to_trajectory(env, actions: np.ndarray, i: int = 0) -> np.ndarray:
     """pd_ee_delta_pose: (T, 7) normalised deltas, integrated from the TCP pose now."""
     a = torch.as_tensor(np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0))
-    root_p, root_q = _root_pose(env)
-    tcp = env.unwrapped.agent.tcp.pose
-    root_rot = quaternion_to_matrix(root_q)
-    p = (tcp.p[0].cpu().double() - root_p) @ root_rot  # TCP in the root frame
-    q = quaternion_multiply(torch.tensor([root_q[0], -root_q[1], -root_q[2], -root_q[3]]), tcp.q[0].cpu().double())
+    root_p, root_q = _root_pose(env, i)
+    p, q = _tcp_in_root(env, i)
     rot = a[:, 3:6].clone()
     norms = torch.linalg.norm(rot, dim=1, keepdim=True)
     rot = torch.where(norms > 1, rot / norms, rot) * (DELTA_ROT_SCALE * DELTA_TRACKING_GAIN)  # clipped by norm
@@ -94,10 +101,10 @@ class JointChunkConverter:
     def __init__(self, env):
         self.kinematics = TCPKinematics(env)
 
-    def __call__(self, env, actions: np.ndarray, delta: bool) -> np.ndarray:
+    def __call__(self, env, actions: np.ndarray, delta: bool, i: int = 0) -> np.ndarray:
         actions = np.asarray(actions, dtype=np.float64)
         if delta:
-            qpos = env.unwrapped.agent.robot.get_qpos()[0, :ARM_DOF].cpu().numpy().astype(np.float64)
+            qpos = env.unwrapped.agent.robot.get_qpos()[i, :ARM_DOF].cpu().numpy().astype(np.float64)
             steps = np.clip(actions[:, :ARM_DOF], -1.0, 1.0) * (DELTA_JOINT_SCALE * DELTA_TRACKING_GAIN)
             arm = qpos + np.cumsum(steps, axis=0)
         else:
@@ -109,7 +116,9 @@ class JointChunkConverter:
 class ChunkConverter:
     """Converts chunks of the env's controller to planned (T, 8) TCP trajectories (world frame).
 
-    Built once per env; refuses any controller it cannot convert, with the supported list.
+    Built once per env; refuses any controller it cannot convert, with the supported list. In a
+    batched env, ``env_index`` picks the sub-env whose state a delta chunk starts from (the robot's
+    kinematic model is shared).
     """
 
     def __init__(self, env):
@@ -117,12 +126,33 @@ class ChunkConverter:
         self.action_dim = int(env.unwrapped.single_action_space.shape[-1])
         self._joint = JointChunkConverter(env) if "joint" in self.control_mode else None
 
-    def __call__(self, env, actions: np.ndarray) -> np.ndarray:
+    def __call__(self, env, actions: np.ndarray, env_index: int = 0) -> np.ndarray:
         actions = np.asarray(actions)
         if actions.ndim != 2 or actions.shape[1] != self.action_dim or len(actions) == 0:
             raise ValueError(f"chunk must be (T >= 1, {self.action_dim}) {self.control_mode} actions, got {actions.shape}")
         if self.control_mode == "pd_ee_pose":
-            return ee_pose_chunk_to_trajectory(env, actions)
+            return ee_pose_chunk_to_trajectory(env, actions, env_index)
         if self.control_mode == "pd_ee_delta_pose":
-            return ee_delta_pose_chunk_to_trajectory(env, actions)
-        return self._joint(env, actions, delta=self.control_mode == "pd_joint_delta_pos")
+            return ee_delta_pose_chunk_to_trajectory(env, actions, env_index)
+        return self._joint(env, actions, delta=self.control_mode == "pd_joint_delta_pos", i=env_index)
+
+    def hold_actions(self, env) -> np.ndarray:
+        """(N, A) actions that keep each sub-env's robot where it is (for envs whose chunk was rejected)."""
+        base = env.unwrapped
+        qpos = base.agent.robot.get_qpos().cpu().numpy().astype(np.float64)  # (N, dof)
+        finger = qpos[:, -1]
+        gripper = (finger - FINGER_LOW) / (FINGER_HIGH - FINGER_LOW) * 2.0 - 1.0  # inverse of the gripper map
+        n = len(qpos)
+        if self.control_mode in ("pd_ee_delta_pose", "pd_joint_delta_pos"):
+            arm = np.zeros((n, self.action_dim - 1))
+        elif self.control_mode == "pd_joint_pos":
+            arm = qpos[:, :ARM_DOF]
+        else:
+            arm = np.stack([self._tcp_in_root(env, i) for i in range(n)])
+        return np.concatenate([arm, np.clip(gripper, -1, 1)[:, None]], axis=1).astype(np.float32)
+
+    @staticmethod
+    def _tcp_in_root(env, i: int) -> np.ndarray:
+        """(6,) the TCP pose of sub-env ``i`` as a pd_ee_pose target: root-frame xyz, XYZ Euler angles."""
+        p, q = _tcp_in_root(env, i)
+        return torch.cat([p, matrix_to_euler_angles(quaternion_to_matrix(q), "XYZ")]).numpy()

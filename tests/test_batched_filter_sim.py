@@ -1,0 +1,39 @@
+"""The batched filter's ManiSkill path on the CPU sim (num_envs=1 there; N > 1 needs the GPU sim)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.mark.parametrize("mode", ["pd_ee_delta_pose", "pd_ee_pose", "pd_joint_pos", "pd_joint_delta_pos"])
+def test_hold_actions_keep_the_robot_still(sim_env_factory, mode):
+    from tmsp_gym.chunks import ChunkConverter
+
+    env = sim_env_factory("TMSPPick-v1", control_mode=mode)
+    env.reset(seed=1)
+    convert = ChunkConverter(env)
+    start = env.unwrapped.agent.tcp.pose.p[0].cpu().numpy().copy()
+    for _ in range(10):
+        env.unwrapped.step(convert.hold_actions(env)[0])
+    moved = np.linalg.norm(env.unwrapped.agent.tcp.pose.p[0].cpu().numpy() - start)
+    assert moved < 0.005
+
+
+def test_batched_filter_scores_and_runs_on_the_real_env(sim_env_factory):
+    from agents.expert import ScriptedExpert
+    from tmsp import TMSPPredictor
+    from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
+
+    env = sim_env_factory("TMSPPick-v1")
+    predictor = TMSPPredictor.from_pretrained()
+    f = TMSPBatchedSafetyFilter(env, predictor, threshold=0.0)
+    f.reset(seed=5)
+    proposal = ScriptedExpert(env).propose()
+    _, reward, terminated, _, info = f.step(proposal.actions[None])
+    rec = info["tmsp"]
+    assert rec["accepted"].tolist() == [True] and 0.0 <= rec["p_success"][0] <= 1.0
+    assert rec["steps"][0] == len(proposal) or terminated[0]
+    assert bool(env.unwrapped.evaluate()["success"][0])

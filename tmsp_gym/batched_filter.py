@@ -1,0 +1,169 @@
+"""TMSPBatchedSafetyFilter: the safety filter for ManiSkill's batched envs (num_envs = N > 1).
+
+Action (N, T, A): one chunk per sub-env. All N chunks are scored in one predictor call and each
+sub-env gets its own accept mask. A batched simulator steps every sub-env together, so a sub-env
+whose chunk is rejected (or which terminated part-way) holds its robot where it is (see
+``ChunkConverter.hold_actions``) while the accepted chunks run; its reward is ``reject_reward``.
+Reject mode only: replanning needs a proposer that can re-sample for a subset of sub-envs.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from tmsp_gym.decision import check_threshold, decide_batch
+
+
+class ManiSkillBatchedAdapter:
+    """Frames, cameras, instructions and trajectories of every sub-env of a batched ManiSkill env."""
+
+    def __init__(self, env, sensor: str = "base_camera", instruction: str | list[str] | None = None):
+        from tmsp_gym.chunks import ChunkConverter
+
+        base = env.unwrapped
+        cameras = sorted(base.get_sensor_params().keys())
+        if sensor not in cameras:
+            raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras}")
+        self.env, self.sensor, self.num_envs = env, sensor, int(base.num_envs)
+        self._instruction = instruction
+        self.converter = ChunkConverter(env)
+
+    def frames(self) -> np.ndarray:
+        return self.env.unwrapped.get_sensor_images()[self.sensor]["rgb"].cpu().numpy().astype(np.uint8)
+
+    def cameras(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        params = self.env.unwrapped.get_sensor_params()[self.sensor]
+        k, e = params["intrinsic_cv"].cpu().numpy(), params["extrinsic_cv"].cpu().numpy()
+        return [(k[i], e[i]) for i in range(self.num_envs)]
+
+    def instructions(self) -> list[str]:
+        if isinstance(self._instruction, str):
+            return [self._instruction] * self.num_envs
+        if isinstance(self._instruction, list):
+            return list(self._instruction)
+        from tmsp_gym.make import get_instruction
+
+        return [get_instruction(self.env)] * self.num_envs  # stock tasks: one paraphrase per batch
+
+    def trajectory(self, actions: np.ndarray, env_index: int) -> np.ndarray:
+        return self.converter(self.env, actions, env_index)
+
+    def hold_actions(self) -> np.ndarray:
+        return self.converter.hold_actions(self.env)
+
+
+def _as_numpy(x) -> np.ndarray:
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Reject-mode safety filter over N sub-envs. ``info[info_key]`` holds per-env arrays:
+    p_success (N,), accepted (N,), reason (N strings), steps (N,), and the decision time."""
+
+    def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *, chunk_len: int = 256,
+                 reject_reward: float = 0.0, info_key: str = "tmsp", sensor: str = "base_camera",
+                 instruction: str | list[str] | None = None, adapter: Any = None):
+        gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, chunk_len=chunk_len,
+                                                 reject_reward=reject_reward, info_key=info_key, sensor=sensor)
+        gym.Wrapper.__init__(self, env)
+        self.adapter = adapter if adapter is not None else ManiSkillBatchedAdapter(env, sensor, instruction)
+        self.num_envs = int(self.adapter.num_envs)
+        if predictor is None:
+            from tmsp import TMSPPredictor
+
+            predictor = TMSPPredictor.from_pretrained()
+        self.predictor = predictor
+        self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
+        self.reject_reward, self.info_key = float(reject_reward), info_key
+        single = getattr(env.unwrapped, "single_action_space", env.action_space)
+        if not isinstance(single, gym.spaces.Box) or len(single.shape) != 1 or chunk_len < 1:
+            raise ValueError(f"need a flat Box per-env action space and chunk_len >= 1, got {single}, {chunk_len}")
+        self.single_low, self.single_high = single.low, single.high
+        self._last_obs: Any = None
+        self.action_space = gym.spaces.Box(
+            np.tile(single.low, (self.num_envs, chunk_len, 1)), np.tile(single.high, (self.num_envs, chunk_len, 1)), dtype=single.dtype
+        )
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, chunks):
+        t0 = time.perf_counter()
+        chunks = _as_numpy(chunks)
+        p, reasons = self._score(chunks)
+        accept = decide_batch(p, self.threshold)
+        decision_time = time.perf_counter() - t0
+        obs, reward, terminated, truncated, info, steps = self._execute(chunks, accept)
+        info = dict(info)
+        if self.info_key in info:
+            raise KeyError(f"info already has a {self.info_key!r} entry from the wrapped env; pass another info_key=")
+        info[self.info_key] = dict(
+            p_success=p, accepted=accept, threshold=self.threshold, steps=steps,
+            reason=np.array(["accepted" if a else r for a, r in zip(accept, reasons)]), decision_time_s=decision_time,
+        )
+        return obs, reward, terminated, truncated, info
+
+    def _score(self, chunks: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """p (N,) with NaN for a chunk that cannot be scored, and a reason per sub-env."""
+        n = self.num_envs
+        p, reasons = np.full(n, np.nan), ["below_threshold"] * n
+        if chunks.ndim != 3 or chunks.shape[0] != n or chunks.shape[2] != len(self.single_low) or chunks.shape[1] < 1:
+            raise ValueError(f"chunks must be (num_envs={n}, T >= 1, {len(self.single_low)}), got {chunks.shape}")
+        if chunks.shape[1] > self.action_space.shape[1]:
+            raise ValueError(f"chunks are longer ({chunks.shape[1]}) than chunk_len={self.action_space.shape[1]}")
+        trajectories, valid = [], []
+        for i in range(n):
+            c = chunks[i]
+            if not np.isfinite(c).all() or (c < self.single_low).any() or (c > self.single_high).any():
+                reasons[i] = "unscorable: non-finite or out-of-bounds actions"
+                continue
+            trajectories.append(self.adapter.trajectory(c.astype(np.float32), i))
+            valid.append(i)
+        if valid:
+            frames, cameras = self.adapter.frames(), self.adapter.cameras()
+            instructions = self.adapter.instructions()
+            try:
+                scores = np.asarray(self.predictor.predict_proba(
+                    frames[valid], [instructions[i] for i in valid], trajectories, cameras=[cameras[i] for i in valid]))
+                p[valid] = np.where(np.isfinite(scores), scores, np.nan)
+            except Exception as error:  # fail closed: no sub-env runs an unscored chunk
+                for i in valid:
+                    reasons[i] = f"predictor_error: {type(error).__name__}"
+        return p, reasons
+
+    def _execute(self, chunks: np.ndarray, accept: np.ndarray):
+        n, length = chunks.shape[:2]
+        running = accept.copy()
+        hold = self.adapter.hold_actions()
+        total = np.zeros(n)
+        steps = np.zeros(n, dtype=np.int64)
+        terminated_any = np.zeros(n, dtype=bool)
+        truncated_any = np.zeros(n, dtype=bool)
+        obs, info = self._last_obs, {}
+        if not running.any():  # nothing runs: no sim step, the same observation comes back
+            total[:] = self.reject_reward
+            return obs, total, terminated_any, truncated_any, info, steps
+        for t in range(length):
+            action = np.where(running[:, None], chunks[:, t], hold)
+            obs, reward, terminated, truncated, info = self.env.step(self._like_env(action))
+            total += np.where(running, _as_numpy(reward).reshape(n), 0.0)
+            steps += running
+            terminated_any |= _as_numpy(terminated).reshape(n).astype(bool)
+            truncated_any |= _as_numpy(truncated).reshape(n).astype(bool)
+            running &= ~(terminated_any | truncated_any)
+            if not running.any():
+                break
+        total[~accept] = self.reject_reward
+        self._last_obs = obs
+        return obs, total, terminated_any, truncated_any, info, steps
+
+    def _like_env(self, action: np.ndarray):
+        device = getattr(self.env.unwrapped, "device", None)
+        return torch.as_tensor(action, device=device) if device is not None else action
