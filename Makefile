@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: setup
-	$(PY) scripts/demo.py
+	mkdir -p runs && $(PY) scripts/eval_filter.py --json runs/eval_filter.json --curve runs/filter_tradeoff.png < /dev/null
 
 test: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests

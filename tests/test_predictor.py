@@ -90,7 +90,7 @@ def test_the_shipped_checkpoint_loads_and_scores():
 
     predictor = TMSPPredictor.from_pretrained()
     assert (DEFAULT_CHECKPOINT / "model.safetensors").is_file()
-    assert 0.05 <= predictor.threshold <= 0.95 and predictor.metadata["variant"] == "full"
+    assert 0.05 <= predictor.threshold <= 0.95 and predictor.metadata["variant"] == "traj_in_image"
     assert predictor.metadata["data_splits"]["test"]["samples"] == 1000
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()

@@ -52,6 +52,13 @@ class TMSPPredictor:
     def needs_camera(self) -> bool:
         return self.model.cfg.camera_traj
 
+    def _training_cameras(self, batch: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The camera the training scenes were rendered with (a fixed camera), for callers that pass none."""
+        cam = self.metadata.get("camera")
+        if not cam:
+            raise ValueError("this checkpoint reads the trajectory in camera coordinates: pass cameras=[(K, E)] * B")
+        return [(np.asarray(cam["intrinsics"]), np.asarray(cam["extrinsics"]))] * batch
+
     # ----- input checks ----------------------------------------------------------------------------
     def _check_images(self, images) -> np.ndarray:
         arr = np.asarray(images)
@@ -108,16 +115,19 @@ class TMSPPredictor:
 
         images: uint8 (B, H, W, 3) frames before manipulation; instructions: B strings;
         trajectories: B arrays (T_i, 8) (TCP xyz, quaternion wxyz, gripper opening; T may vary) or one
-        (B, T, 8) array; cameras: B (intrinsics (3, 3), extrinsics (3, 4)) pairs, needed only by a
-        checkpoint trained with the trajectory in camera coordinates.
+        (B, T, 8) array; cameras: B (intrinsics (3, 3), extrinsics (3, 4)) pairs, read only by a
+        checkpoint that places the trajectory in the image; None: the fixed camera its training
+        scenes were rendered with (the TMSP* tasks' base camera), from its metadata.
         """
         images = self._check_images(images)
         batch = len(images)
         instructions = self._check_instructions(instructions, batch)
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
-        if self.needs_camera and (cameras is None or len(cameras) != batch):
-            raise ValueError("this checkpoint reads the trajectory in camera coordinates: pass cameras=[(K, E)] * B")
+        if self.needs_camera and cameras is None:
+            cameras = self._training_cameras(batch)
+        if self.needs_camera and len(cameras) != batch:
+            raise ValueError(f"expected {batch} cameras (intrinsics, extrinsics), one per image, got {len(cameras)}")
         img = self._encode_images(images)
         text, text_mask = self.text_encoder.encode(instructions)
         width = max(1, int(text_mask.sum(1).max()))

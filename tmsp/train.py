@@ -31,6 +31,18 @@ def manifest_hash(root: str | Path) -> str:
     return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
 
 
+def training_camera(root: str | Path, split: str = "train") -> dict[str, list] | None:
+    """The camera every scene of ``split`` was rendered with, or None if they differ. Stored with the
+    checkpoint, so a model that reads the trajectory in the image can score callers who pass no camera."""
+    from tmsp.data import TMSPDataset
+
+    scenes = TMSPDataset(root, split).scenes
+    k, e = scenes[0].intrinsics, scenes[0].extrinsics
+    if all(np.array_equal(s.intrinsics, k) and np.array_equal(s.extrinsics, e) for s in scenes):
+        return dict(intrinsics=np.asarray(k).tolist(), extrinsics=np.asarray(e).tolist())
+    return None
+
+
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
     """Per-channel mean/std of the training trajectories, stored in the model's buffers."""
     t = feats["tensors"]
@@ -134,6 +146,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         train_config=config_to_dict(cfg),
         data_manifest_sha256=manifest_hash(cfg.data),
         data_splits=load_manifest(cfg.data)["splits"],
+        camera=training_camera(cfg.data) if cfg.model.camera_traj else None,
         metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
     )
     save_checkpoint(out / "best", model, meta)

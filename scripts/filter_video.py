@@ -1,0 +1,128 @@
+"""Side-by-side video of one seeded episode with the TMSP filter off (left) and on (right): each
+proposal's planned trajectory drawn on the frame with p_success and the verdict, then the motion.
+
+    python scripts/filter_video.py --env-id TMSPPick-v1 --policy noisy_expert --seed 700003 \
+        --out docs/figures/filter_side_by_side.mp4 --still docs/figures/filter_verdicts.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import gymnasium as gym
+import numpy as np
+
+from tmsp_gym.benchmark import POLICIES, make_policy
+
+HOLD_FRAMES = 12  # how long a verdict stays on screen (frames at 10 fps)
+
+
+class FrameRecorder(gym.Wrapper):
+    """Renders the base camera every ``every`` env steps while the filter executes a chunk."""
+
+    def __init__(self, env, every: int = 2):
+        super().__init__(env)
+        self.every, self.frames, self._count = every, [], 0
+
+    def step(self, action):
+        out = self.env.step(action)
+        self._count += 1
+        if self._count % self.every == 0:
+            from tmsp_gym.sim import render_frame
+
+            self.frames.append(np.kron(render_frame(self.env)[0], np.ones((2, 2, 1), np.uint8)))
+        return out
+
+
+def record_episode(env, predictor, policy_name, seed, threshold, budget, max_proposals) -> tuple[list, list]:
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    recorder = FrameRecorder(env)
+    filtered = TMSPSafetyFilter(recorder, predictor, threshold=threshold, max_rejections=None)
+    obs, _ = filtered.reset(seed=seed)
+    policy = make_policy(policy_name, env, np.random.default_rng(seed), *_bc(policy_name, predictor))
+    frames, verdicts, feedback = [], [], None
+    for _ in range(max_proposals):
+        before = filtered.adapter.frame()
+        proposal = policy.propose(obs, feedback)
+        recorder.frames = []
+        obs, _, terminated, truncated, info = filtered.step(proposal)
+        record = info["tmsp"]
+        feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
+        still = verdict_frame(filtered, proposal, record, before)
+        verdicts.append(still)
+        frames += [still] * HOLD_FRAMES + [_pad_caption(f, still.shape) for f in recorder.frames]
+        if info["is_success"] or terminated or truncated or filtered.stats.executed >= budget:
+            break
+    return frames, verdicts
+
+
+def verdict_frame(filtered, proposal, record, frame) -> np.ndarray:
+    from tmsp_gym.visualize import caption, draw_trajectory
+
+    k, e = filtered.adapter.camera()
+    ok = record["executed"]
+    img = draw_trajectory(frame, np.asarray(proposal.ee_trajectory), k, e, color=(0, 200, 0) if ok else (230, 30, 30))
+    verdict = "EXECUTE" if ok else "REJECT"
+    outcome = "" if not ok else (" -> success" if record["chunk_success"] else " -> failed")
+    return caption(img, [f"p={record['p_success']:.2f} (thr {record['threshold']:.2f}) {verdict}{outcome}",
+                         f"proposal: {proposal.mode}"])
+
+
+def _pad_caption(frame: np.ndarray, shape) -> np.ndarray:
+    out = np.full(shape, 255, np.uint8)
+    out[: frame.shape[0], : frame.shape[1]] = frame
+    return out
+
+
+def _bc(policy_name, predictor):
+    if policy_name != "bc":
+        return None, None
+    from agents.bc import load_bc
+
+    return load_bc(), (predictor.image_encoder, predictor.text_encoder)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="TMSPPick-v1", help="(default TMSPPick-v1)")
+    p.add_argument("--policy", choices=POLICIES, default="noisy_expert", help="(default noisy_expert)")
+    p.add_argument("--seed", type=int, default=700_003, help="episode seed (default 700003)")
+    p.add_argument("--budget", type=int, default=3, help="executed chunks per episode (default 3)")
+    p.add_argument("--max-proposals", type=int, default=6, help="(default 6)")
+    p.add_argument("--out", default="runs/filter_side_by_side.mp4", help="video path (default runs/filter_side_by_side.mp4)")
+    p.add_argument("--still", default=None, help="also write the filter-on verdicts as one PNG")
+    a = p.parse_args(argv)
+    import os
+
+    import cv2
+    import imageio
+
+    from tmsp import TMSPPredictor
+    from tmsp_gym import make_env
+    from tmsp_gym.visualize import grid
+
+    predictor = TMSPPredictor.from_pretrained()
+    env = make_env(a.env_id, cpu_gym_wrapper=True)
+    off, _ = record_episode(env, predictor, a.policy, a.seed, 0.0, a.budget, a.max_proposals)
+    on, verdicts = record_episode(env, predictor, a.policy, a.seed, None, a.budget, a.max_proposals)
+    env.close()
+    n = max(len(off), len(on))
+    off += [off[-1]] * (n - len(off))
+    on += [on[-1]] * (n - len(on))
+    gap = np.full((on[0].shape[0], 8, 3), 255, np.uint8)
+    tmp = a.out + ".tmp.mp4"
+    with imageio.get_writer(tmp, fps=10, macro_block_size=1) as writer:
+        for left, right in zip(off, on):
+            writer.append_data(np.concatenate([left, gap, right], axis=1))
+    os.replace(tmp, a.out)
+    if a.still:
+        cv2.imwrite(a.still + ".tmp.png", cv2.cvtColor(grid(verdicts, len(verdicts)), cv2.COLOR_RGB2BGR))
+        os.replace(a.still + ".tmp.png", a.still)
+    print(f"filter_video: {n} frames -> {a.out} (left: filter off, right: filter on)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
