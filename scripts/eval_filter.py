@@ -20,8 +20,8 @@ from tmsp_gym.provenance import provenance
 
 def table(result: dict) -> str:
     head = ("| task / policy | mode | executed | wasted | wasted robot s | rejected (true / false) | success | "
-            "attempts to 1st success | wasted cut | false rej. rate | decision / execution |")
-    lines = [head, "|" + "---|" * 11]
+            "attempts to 1st success | wasted cut | false rej. rate | decision / sim execution | decision / robot time |")
+    lines = [head, "|" + "---|" * 12]
     rows = [(k, v) for k, v in result["cells"].items()] + [("all", result["pooled"])]
     for name, cell in rows:
         for mode in result["config"]["modes"]:
@@ -31,7 +31,7 @@ def table(result: dict) -> str:
                 f"| {name} | {mode} | {s['executed']} | {s['wasted_executions']} | {s['wasted_robot_s']:.1f} | "
                 f"{s['true_rejections']} / {s['false_rejections']} | {s['success_rate']:.2f} | "
                 f"{_fmt(s['attempts_to_first_success'])} | {_pct(cut)} | {_pct(vs.get('false_rejection_rate'))} | "
-                f"{_pct(s['decision_over_execution'])} |"
+                f"{_pct(s['decision_over_execution'])} | {_pct(s['decision_over_robot_time'])} |"
             )
     return "\n".join(lines)
 

@@ -9,6 +9,9 @@ from tmsp_gym.vulkan import configure_vulkan
 configure_vulkan()
 
 from tmsp_gym import envs  # noqa: E402  (registers TMSPPick-v1, TMSPPlace-v1, TMSPPush-v1)
+from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter  # noqa: E402
+from tmsp_gym.filter import TMSPSafetyFilter  # noqa: E402
+from tmsp_gym.flatten import FlattenChunkActions  # noqa: E402
 from tmsp_gym.make import make_env  # noqa: E402
 
-__all__ = ["envs", "make_env", "configure_vulkan"]
+__all__ = ["envs", "make_env", "configure_vulkan", "TMSPSafetyFilter", "TMSPBatchedSafetyFilter", "FlattenChunkActions"]

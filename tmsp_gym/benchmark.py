@@ -112,6 +112,8 @@ def summarise(episodes: list[dict]) -> dict[str, Any]:
         success_rate=float(np.mean([e["success"] for e in episodes])),
         attempts_to_first_success=float(np.mean(firsts)) if firsts else None,
         decision_over_execution=total["decision_time_s"] / total["execution_time_s"] if total["execution_time_s"] else None,
+        # On a robot a chunk takes its steps at the control rate; the CPU sim runs ~5x faster than that.
+        decision_over_robot_time=total["decision_time_s"] / (total["executed_steps"] / CONTROL_HZ) if total["executed_steps"] else None,
         decision_ms_per_decision=1000 * total["decision_time_s"] / max(total["decisions"], 1),
         execution_ms_per_chunk=1000 * total["execution_time_s"] / max(total["executed"], 1),
     )

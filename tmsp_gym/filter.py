@@ -42,7 +42,12 @@ def chunk_actions(proposal: Any) -> np.ndarray:
 class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """A gymnasium wrapper whose action is a chunk of the wrapped env's actions, Box (chunk_len, A).
 
-    Chunks of any length 1..chunk_len are accepted. Args:
+    Chunks of any length 1..chunk_len are accepted. ``info[info_key]`` per step: p_success (of the
+    executed candidate, else the best scored), p_candidates, threshold, accepted/executed, chosen
+    (candidate index, -1: none), replans, reason, candidate_reasons, predictor_failed,
+    decision_time_s, execution_time_s, steps, chunk_success (False when nothing ran),
+    replan_wanted, audit; at episode end also ``episode`` (``EpisodeStats``). Every value has one
+    type across steps, so ``gymnasium.vector`` can stack infos. Args:
         env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
         predictor: anything with ``predict_proba(images, instructions, trajectories, cameras=)``;
             None loads the shipped checkpoint (``tmsp.TMSPPredictor.from_pretrained()``).
@@ -122,6 +127,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.stats = EpisodeStats()
         self._last_obs: Any = None
         self._last_success = False
+        self._proposal_time = 0.0
 
     # ----- construction checks ---------------------------------------------------------------------
     @staticmethod
@@ -159,16 +165,18 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         t0 = time.perf_counter()
+        self._proposal_time = 0.0
         decision, pool, p_all, reasons, rounds, predictor_failed = self._decide(action)
-        decision_time = time.perf_counter() - t0
+        decision_time = time.perf_counter() - t0 - self._proposal_time  # the policy's own time is not the filter's
         self.stats.decisions += 1
         self.stats.decision_time_s += decision_time
         audits = self._audit_unexecuted(pool, reasons, decision) if self.audit else {}
         record = dict(
             p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
             p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
-            executed=decision.accepted, chosen=decision.index, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
-            predictor_failed=predictor_failed, decision_time_s=decision_time, audit=audits,
+            executed=decision.accepted, chosen=-1 if decision.index is None else decision.index, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
+            predictor_failed=predictor_failed, decision_time_s=decision_time, proposal_time_s=self._proposal_time,
+            audit=audits,
         )
         if decision.accepted:
             obs, reward, terminated, truncated, info = self._execute(chunk_actions(pool[decision.index]), record)
@@ -176,11 +184,11 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             obs, reward, terminated, info = self._last_obs, self.reject_reward, False, {}
             self.stats.rejected += 1
             truncated = self.max_rejections is not None and self.stats.rejected >= self.max_rejections
-            record.update(execution_time_s=0.0, steps=0, chunk_success=None, replan_wanted=True)
+            record.update(execution_time_s=0.0, steps=0, chunk_success=False, replan_wanted=True)
         self._refuse_key_collision(info)
         info["is_success"] = self._last_success
         if not self.record_times:
-            record.update(decision_time_s=None, execution_time_s=None)
+            record.update(decision_time_s=None, execution_time_s=None, proposal_time_s=None)
         if terminated or truncated:
             record["episode"] = self.stats.to_dict(with_times=self.record_times)
         info[self.info_key] = record
@@ -213,9 +221,13 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return decision, pool, p_all, reasons, rounds, predictor_failed
 
     def _propose(self, feedback: dict) -> Any:
-        if hasattr(self.proposer, "propose"):
-            return self.proposer.propose(self._last_obs, feedback)
-        return self.proposer(self._last_obs, feedback)
+        t0 = time.perf_counter()
+        try:
+            if hasattr(self.proposer, "propose"):
+                return self.proposer.propose(self._last_obs, feedback)
+            return self.proposer(self._last_obs, feedback)
+        finally:
+            self._proposal_time += time.perf_counter() - t0
 
     def _score(self, proposals: list) -> tuple[np.ndarray, list[str], bool]:
         """p per proposal (NaN when it cannot be scored), a reason per proposal, predictor failed."""
