@@ -66,7 +66,7 @@ def verdict_frame(filtered, proposal, record, frame) -> np.ndarray:
     img = draw_trajectory(frame, np.asarray(proposal.ee_trajectory), k, e, color=(0, 200, 0) if ok else (230, 30, 30))
     verdict = "EXECUTE" if ok else "REJECT"
     outcome = "" if not ok else (" -> success" if record["chunk_success"] else " -> failed")
-    return caption(img, [f"p={record['p_success']:.2f} (thr {record['threshold']:.2f}) {verdict}{outcome}",
+    return caption(img, [f'"{filtered.adapter.instruction()}"', f"p={record['p_success']:.2f} (thr {record['threshold']:.2f}) {verdict}{outcome}",
                          f"proposal: {proposal.mode}"])
 
 
@@ -74,6 +74,10 @@ def _pad_caption(frame: np.ndarray, shape) -> np.ndarray:
     out = np.full(shape, 255, np.uint8)
     out[: frame.shape[0], : frame.shape[1]] = frame
     return out
+
+
+def _pad_to(frame: np.ndarray, height: int) -> np.ndarray:
+    return np.pad(frame, ((0, height - frame.shape[0]), (0, 0), (0, 0)), constant_values=255)
 
 
 def _bc(policy_name, predictor):
@@ -111,14 +115,17 @@ def main(argv=None) -> int:
     n = max(len(off), len(on))
     off += [off[-1]] * (n - len(off))
     on += [on[-1]] * (n - len(on))
-    gap = np.full((on[0].shape[0], 8, 3), 255, np.uint8)
+    height = max(f.shape[0] for f in off + on)
+    off, on = [_pad_to(f, height) for f in off], [_pad_to(f, height) for f in on]
+    gap = np.full((height, 8, 3), 255, np.uint8)
     tmp = a.out + ".tmp.mp4"
     with imageio.get_writer(tmp, fps=10, macro_block_size=1) as writer:
         for left, right in zip(off, on):
             writer.append_data(np.concatenate([left, gap, right], axis=1))
     os.replace(tmp, a.out)
     if a.still:
-        cv2.imwrite(a.still + ".tmp.png", cv2.cvtColor(grid(verdicts, len(verdicts)), cv2.COLOR_RGB2BGR))
+        still = grid([_pad_to(v, max(x.shape[0] for x in verdicts)) for v in verdicts], len(verdicts))
+        cv2.imwrite(a.still + ".tmp.png", cv2.cvtColor(still, cv2.COLOR_RGB2BGR))
         os.replace(a.still + ".tmp.png", a.still)
     print(f"filter_video: {n} frames -> {a.out} (left: filter off, right: filter on)")
     return 0

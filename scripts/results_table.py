@@ -24,6 +24,7 @@ ROW_NAMES = {
     "no_traj": "no trajectory (image + instruction)",
     "no_image": "no image (trajectory + instruction)",
     "no_text": "no instruction (image + trajectory)",
+    "traj_in_image": "TMSP + trajectory read in the image (glimpses; shipped)",
 }
 
 
