@@ -48,7 +48,7 @@ def test_unscorable_and_failing_predictor_reject_without_stepping():
     bad = np.stack([np.full((4, 2), np.nan, np.float32), chunk(0.3, 4), chunk(0.1, 4)])
     obs0 = f._last_obs
     obs, reward, _, _, info = f.step(bad)
-    assert env.received == [] and obs is obs0 and reward.tolist() == [-1.0] * 3
+    assert env.received == [] and np.array_equal(obs, obs0) and obs is not obs0 and reward.tolist() == [-1.0] * 3
     assert info["tmsp"]["reason"][0].startswith("unscorable")
     f, env = make(FakePredictor(fail="raise"))
     _, _, _, _, info = f.step(np.stack([chunk(0.9, 4)] * 3))

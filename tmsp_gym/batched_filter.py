@@ -9,6 +9,7 @@ Reject mode only: replanning needs a proposer that can re-sample for a subset of
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import Any
 
@@ -146,7 +147,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         steps = np.zeros(n, dtype=np.int64)
         terminated_any = np.zeros(n, dtype=bool)
         truncated_any = np.zeros(n, dtype=bool)
-        obs, info = self._last_obs, {}
+        obs, info = copy.deepcopy(self._last_obs), {}
         if not running.any():  # nothing runs: no sim step, the same observation comes back
             total[:] = self.reject_reward
             return obs, total, terminated_any, truncated_any, info, steps

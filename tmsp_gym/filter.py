@@ -14,6 +14,7 @@ asked for new candidates, up to ``max_replans`` rounds, each round scored in one
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable
@@ -181,7 +182,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if decision.accepted:
             obs, reward, terminated, truncated, info = self._execute(chunk_actions(pool[decision.index]), record)
         else:
-            obs, reward, terminated, info = self._last_obs, self.reject_reward, False, {}
+            # A copy: gymnasium users may keep and modify what they were given (the checker tests it).
+            obs, reward, terminated, info = copy.deepcopy(self._last_obs), self.reject_reward, False, {}
             self.stats.rejected += 1
             truncated = self.max_rejections is not None and self.stats.rejected >= self.max_rejections
             record.update(execution_time_s=0.0, steps=0, chunk_success=False, replan_wanted=True)

@@ -1,0 +1,67 @@
+"""The BC policy's geometry, training loop and checkpoint round trip (fast), and its chunks on the sim."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from agents.bc import GRID, BCConfig, BCNet, load_bc, local_soft_argmax, pixel_to_plane, project, save_bc, train_bc
+
+K = np.array([[110.0, 0, 64], [0, 110.0, 64], [0, 0, 1]])
+E = np.array([[0.0, -1, 0, 0.1], [-0.6, 0, -0.8, 0.2], [0.8, 0, -0.6, 0.6]])  # a camera looking down at the table
+
+
+def test_pixel_to_plane_inverts_the_projection():
+    for xyz in ([0.05, -0.1, 0.02], [-0.12, 0.08, 0.02], [0.0, 0.0, 0.0]):
+        uv = project(np.array(xyz), K, E)
+        np.testing.assert_allclose(pixel_to_plane(uv, xyz[2], K, E), xyz, atol=1e-9)
+
+
+def test_local_soft_argmax_stays_at_the_chosen_peak():
+    logits = np.full((GRID, GRID), -10.0)
+    logits[3, 4], logits[12, 12] = 5.0, 5.0  # two objects: never averaged between
+    x, y = local_soft_argmax(logits, 3 * GRID + 4)
+    assert abs(x - 4.5) < 0.01 and abs(y - 3.5) < 0.01
+
+
+def fake_data(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    return dict(
+        frame=rng.integers(0, 255, (n, 128, 128, 3), dtype=np.uint8),
+        target_uv=rng.uniform(0.1, 0.9, (n, 2)), dest_uv=rng.uniform(0.1, 0.9, (n, 2)),
+        yaw=rng.uniform(-0.7, 0.7, n), dest_z=rng.uniform(0.0, 0.05, n),
+        instruction=["pick up the red cube"] * n, family=["pick"] * n,
+    )
+
+
+def test_training_lowers_the_loss_and_the_checkpoint_round_trips(tmp_path):
+    net, log = train_bc(fake_data(), BCConfig(epochs=8, batch_size=3))
+    assert np.isfinite(log["train_loss"]).all() and log["train_loss"][-1] < log["train_loss"][0]
+    save_bc(tmp_path / "bc", net, dict(note="test"))
+    loaded = load_bc(tmp_path / "bc")
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(FileNotFoundError, match="no BC checkpoint"):
+        load_bc(tmp_path / "missing")
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ValueError, match="lr > 0"):
+        BCConfig(lr=0)
+    assert isinstance(BCNet(BCConfig()), torch.nn.Module)
+
+
+@pytest.mark.sim
+def test_shipped_bc_policy_proposes_pd_ee_pose_chunks(sim_env_factory):
+    from agents.bc import BCPolicy
+
+    env = sim_env_factory("TMSPPlace-v1")
+    env.reset(seed=600_001)
+    policy = BCPolicy.from_pretrained(env, rng=np.random.default_rng(0))
+    first, again = policy.propose(), policy.propose(feedback=dict(reason="below_threshold"))
+    for chunk in (first, again):
+        assert chunk.actions.shape[1] == 7 and chunk.ee_trajectory.shape == (len(chunk), 8)
+        assert np.isfinite(chunk.actions).all() and chunk.control_mode == "pd_ee_pose"
+    truth = env.unwrapped.task_spec().target_actor.pose.p[0].cpu().numpy()
+    assert np.linalg.norm(np.asarray(first.info["target"])[:2] - truth[:2]) < 0.05  # it found the object
