@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from agents.bc import GRID, BCConfig, BCNet, load_bc, local_soft_argmax, pixel_to_plane, project, save_bc, train_bc
+from agents.bc import (
+    GRID,
+    BCConfig,
+    BCNet,
+    load_bc,
+    local_soft_argmax,
+    pixel_to_plane,
+    project,
+    save_bc,
+    train_bc,
+)
 
 K = np.array([[110.0, 0, 64], [0, 110.0, 64], [0, 0, 1]])
 E = np.array([[0.0, -1, 0, 0.1], [-0.6, 0, -0.8, 0.2], [0.8, 0, -0.6, 0.6]])  # a camera looking down at the table
