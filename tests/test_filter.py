@@ -190,3 +190,11 @@ def test_runs_inside_gymnasium_vector_envs(vector):
         assert info["tmsp"]["accepted"].tolist() == [True, False]
     finally:
         envs.close()
+
+
+def test_a_passing_candidate_that_loses_to_a_better_one_is_not_a_rejection():
+    proposer = ScriptedProposer([chunk(0.7), chunk(0.9)])
+    f, _ = make("replan", proposer=proposer, candidates_per_round=2, max_replans=1, audit=True)
+    _, _, _, _, info = f.step(chunk(0.2))
+    assert info["tmsp"]["audit"]["would_succeed"] == [False, None, None]  # only the 0.2 one was rejected
+    assert f.stats.audited == 1 and f.stats.false_rejections == 0

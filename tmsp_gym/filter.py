@@ -171,7 +171,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         decision_time = time.perf_counter() - t0 - self._proposal_time  # the policy's own time is not the filter's
         self.stats.decisions += 1
         self.stats.decision_time_s += decision_time
-        audits = self._audit_unexecuted(pool, reasons, decision) if self.audit else {}
+        audits = self._audit_rejected(pool, p_all, reasons, decision) if self.audit else {}
         record = dict(
             p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
             p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
@@ -283,11 +283,15 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return p
 
     # ----- acting ----------------------------------------------------------------------------------
-    def _audit_unexecuted(self, pool: list, reasons: list[str], decision: Decision) -> dict[str, list]:
+    def _audit_rejected(self, pool: list, p_all: np.ndarray, reasons: list[str], decision: Decision) -> dict[str, list]:
+        """True outcome of each rejected candidate (below threshold or unscorable by the predictor).
+        The executed one and those that passed but lost to a better one are not rejections: None."""
         outcomes: list[bool | None] = []
         for i, proposal in enumerate(pool):
-            if i == decision.index or reasons[i] not in ("scored", "predictor_error"):
-                outcomes.append(None)  # executed for real, or not a runnable chunk
+            passed = np.isfinite(p_all[i]) and p_all[i] >= self.threshold
+            runnable = reasons[i] in ("scored", "predictor_error")
+            if i == decision.index or passed or not runnable:
+                outcomes.append(None)
                 continue
             would_succeed = bool(self.adapter.audit(chunk_actions(proposal).astype(np.float32)))
             self.stats.record_audit(would_succeed)
