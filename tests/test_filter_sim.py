@@ -85,3 +85,25 @@ def test_unsupported_controller_is_refused_at_construction(tmsp_gym_module, pred
             TMSPSafetyFilter(e, predictor)
     finally:
         e.close()
+
+
+def test_filtered_envs_run_in_a_sync_vector_env(tmsp_gym_module, predictor):
+    import gymnasium as gym
+
+    from agents.expert import ScriptedExpert
+    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.flatten import pad_chunk
+
+    def make():
+        return TMSPSafetyFilter(tmsp_gym_module.make_env("TMSPPick-v1", cpu_gym_wrapper=True), predictor,
+                                threshold=0.0, chunk_len=128)
+
+    envs = gym.vector.SyncVectorEnv([make, make])
+    try:
+        envs.reset(seed=[11, 12])
+        chunks = np.stack([pad_chunk(ScriptedExpert(e).propose().actions, 128) for e in envs.envs])
+        _, _, _, _, info = envs.step(chunks)
+        assert info["tmsp"]["executed"].tolist() == [True, True]
+        assert info["is_success"].tolist() == [True, True]
+    finally:
+        envs.close()

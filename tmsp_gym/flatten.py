@@ -24,3 +24,12 @@ class FlattenChunkActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         if flat.shape != self.action_space.shape:
             raise ValueError(f"expected a flat action of shape {self.action_space.shape}, got {flat.shape}")
         return flat.reshape(self.chunk_shape)
+
+
+def pad_chunk(actions: np.ndarray, length: int) -> np.ndarray:
+    """(T, A) -> (length, A) by repeating the last action (a hold for absolute controllers; for
+    delta controllers pad with zeros instead), for fixed-shape batches such as ``gymnasium.vector``."""
+    actions = np.asarray(actions)
+    if actions.ndim != 2 or not 1 <= len(actions) <= length:
+        raise ValueError(f"expected (1..{length}, A) actions, got {actions.shape}")
+    return np.concatenate([actions, np.repeat(actions[-1:], length - len(actions), axis=0)], axis=0)
