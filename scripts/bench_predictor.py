@@ -37,6 +37,7 @@ def median_ms(fn, runs: int, warmup: int = 5) -> float:
 def feature_batch(cfg, b: int) -> dict[str, torch.Tensor]:
     return dict(
         img_global=torch.randn(b, 1280), img_high=torch.randn(b, 1280, 4, 4), img_mid=torch.randn(b, 112, 8, 8),
+        img_fine=torch.randn(b, 40, 16, 16), img_rgb=torch.rand(b, 3, 32, 32),
         text=torch.randn(b, 12, 384), text_mask=torch.ones(b, 12, dtype=torch.bool),
         traj=torch.randn(b, cfg.traj_resample, cfg.traj_channels), traj_len=torch.full((b,), 40),
     )
