@@ -172,13 +172,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.stats.decisions += 1
         self.stats.decision_time_s += decision_time
         audits = self._audit_rejected(pool, p_all, reasons, decision) if self.audit else {}
-        record = dict(
-            p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
-            p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
-            executed=decision.accepted, chosen=-1 if decision.index is None else decision.index, replans=rounds, reason=decision.reason, candidate_reasons=reasons,
-            predictor_failed=predictor_failed, decision_time_s=decision_time, proposal_time_s=self._proposal_time,
-            audit=audits,
-        )
+        record = self._decision_record(decision, p_all, reasons, rounds, predictor_failed, decision_time, audits)
         if decision.accepted:
             obs, reward, terminated, truncated, info = self._execute(chunk_actions(pool[decision.index]), record)
         else:
@@ -195,6 +189,15 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             record["episode"] = self.stats.to_dict(with_times=self.record_times)
         info[self.info_key] = record
         return obs, reward, terminated, truncated, info
+
+    def _decision_record(self, decision, p_all, reasons, rounds, predictor_failed, decision_time, audits) -> dict:
+        return dict(
+            p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
+            p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
+            executed=decision.accepted, chosen=-1 if decision.index is None else decision.index, replans=rounds,
+            reason=decision.reason, candidate_reasons=reasons, predictor_failed=predictor_failed,
+            decision_time_s=decision_time, proposal_time_s=self._proposal_time, audit=audits,
+        )
 
     # ----- deciding ------------------------------------------------------------------------------
     def _decide(self, first):
