@@ -50,3 +50,13 @@ def test_threshold_and_groups():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="1-D of one length"):
         binary_metrics(np.zeros(3), np.zeros(4))
+
+
+def test_temperature_scaling_recovers_an_overconfident_model():
+    from tmsp.metrics import fit_temperature
+
+    rng = np.random.default_rng(0)
+    true_logits = rng.normal(0.0, 1.5, 20_000)
+    y = rng.random(20_000) < 1.0 / (1.0 + np.exp(-true_logits))
+    assert abs(fit_temperature(3.0 * true_logits, y) - 3.0) < 0.15  # 3x too confident -> T ~ 3
+    assert abs(fit_temperature(true_logits, y) - 1.0) < 0.05

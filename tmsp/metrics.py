@@ -83,6 +83,15 @@ def best_accuracy_threshold(p: np.ndarray, y: np.ndarray) -> float:
     return float(grid[best[np.argmin(np.abs(grid[best] - 0.5))]])
 
 
+def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
+    """The temperature T minimising the log loss of sigmoid(logits / T) (temperature scaling:
+    ranking and thresholded decisions stay the same, probabilities become calibrated)."""
+    z, y = np.asarray(logits, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    grid = np.exp(np.linspace(np.log(0.2), np.log(5.0), 401))
+    losses = [np.mean(np.logaddexp(0.0, z / t) - y * z / t) for t in grid]  # BCE with logits
+    return float(grid[int(np.argmin(losses))])
+
+
 def grouped_metrics(p: np.ndarray, y: np.ndarray, groups: Sequence[str], threshold: float) -> dict[str, dict]:
     groups = np.asarray(groups)
     return {g: binary_metrics(p[groups == g], y[groups == g], threshold) for g in sorted(set(groups.tolist()))}

@@ -37,6 +37,8 @@ class TMSPPredictor:
         self.model = model.eval()
         self.metadata = metadata
         self.threshold = float(metadata.get("threshold", 0.5))
+        # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
+        self.temperature = float(metadata.get("temperature", 1.0))
         self.image_size = int(metadata.get("image_size", 128))
         self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
         self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
@@ -137,7 +139,7 @@ class TMSPPredictor:
             dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
                  img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
         )
-        p = torch.sigmoid(logits).double().numpy()
+        p = torch.sigmoid(logits.double() / self.temperature).numpy()
         if not np.isfinite(p).all():
             raise FloatingPointError("the model returned a non-finite probability")
         return p

@@ -21,7 +21,7 @@ from tmsp.checkpoint import load_checkpoint, save_checkpoint
 from tmsp.config import ModelConfig, TrainConfig, config_to_dict
 from tmsp.data import load_manifest
 from tmsp.features import batch_from_features, load_or_extract
-from tmsp.metrics import best_accuracy_threshold, binary_metrics, grouped_metrics
+from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
 from tmsp.model import TMSPModel
 
 log = logging.getLogger(__name__)
@@ -53,20 +53,25 @@ def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
 
 
 @torch.no_grad()
-def predict_features(model: TMSPModel, feats: dict, batch_size: int = 256) -> np.ndarray:
-    """p(success) for every sample of a split's cached features."""
+def predict_logits(model: TMSPModel, feats: dict, batch_size: int = 256) -> np.ndarray:
+    """Logits for every sample of a split's cached features."""
     model.eval()
     n = len(feats["tensors"]["label"])
     out = []
     for i in range(0, n, batch_size):
         idx = torch.arange(i, min(n, i + batch_size))
-        out.append(torch.sigmoid(model(batch_from_features(feats, idx, model.cfg.camera_traj))))
-    return torch.cat(out).numpy() if out else np.zeros(0)
+        out.append(model(batch_from_features(feats, idx, model.cfg.camera_traj)))
+    return torch.cat(out).double().numpy() if out else np.zeros(0)
 
 
-def evaluate_features(model: TMSPModel, feats: dict, threshold: float) -> dict[str, Any]:
+def predict_features(model: TMSPModel, feats: dict, temperature: float = 1.0) -> np.ndarray:
+    """p(success) = sigmoid(logit / temperature) for every sample of a split's cached features."""
+    return 1.0 / (1.0 + np.exp(-predict_logits(model, feats) / temperature))
+
+
+def evaluate_features(model: TMSPModel, feats: dict, threshold: float, temperature: float = 1.0) -> dict[str, Any]:
     """Metrics overall, per task family and per failure mode."""
-    p = predict_features(model, feats)
+    p = predict_features(model, feats, temperature)
     y = feats["tensors"]["label"].numpy() > 0.5
     return dict(
         overall=binary_metrics(p, y, threshold),
@@ -115,10 +120,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             t0 = time.perf_counter()
             train_loss = _epoch(model, feats["train"], opt, loss_fn, cfg, gen)
             sched.step()
-            p_val = predict_features(model, feats["val"])
+            logits_val = predict_logits(model, feats["val"])
             y_val = feats["val"]["tensors"]["label"].numpy()
-            val_loss = float(loss_fn(torch.logit(torch.from_numpy(p_val).clamp(1e-6, 1 - 1e-6)), torch.from_numpy(y_val)))
-            m = binary_metrics(p_val, y_val > 0.5)
+            val_loss = float(loss_fn(torch.from_numpy(logits_val).float(), torch.from_numpy(y_val)))
+            m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
             writer.writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}", f"{m['auroc']:.4f}",
                              f"{time.perf_counter() - t0:.1f}"])
             f.flush()
@@ -131,16 +136,19 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 break
     bar.close()
     model, _ = load_checkpoint(out / "best")
-    p_val = predict_features(model, feats["val"])
-    threshold = best_accuracy_threshold(p_val, feats["val"]["tensors"]["label"].numpy() > 0.5)
+    y_val = feats["val"]["tensors"]["label"].numpy() > 0.5
+    temperature = fit_temperature(predict_logits(model, feats["val"]), y_val)
+    threshold = best_accuracy_threshold(predict_features(model, feats["val"], temperature), y_val)
     results = dict(
         best_epoch=best["epoch"],
         threshold=threshold,
-        val=evaluate_features(model, feats["val"], threshold),
-        test=evaluate_features(model, feats["test"], threshold),
+        temperature=temperature,
+        val=evaluate_features(model, feats["val"], threshold, temperature),
+        test=evaluate_features(model, feats["test"], threshold, temperature),
     )
     meta = dict(
         threshold=threshold,
+        temperature=temperature,
         epoch=best["epoch"],
         variant=cfg.variant,
         train_config=config_to_dict(cfg),

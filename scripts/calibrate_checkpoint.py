@@ -1,0 +1,54 @@
+"""Fit temperature scaling on the validation split for an existing checkpoint and write it into
+the checkpoint's config.json (atomically). The decision threshold is mapped through the same
+transform, so every accept/reject decision stays exactly what it was; only p_success changes.
+
+    python scripts/calibrate_checkpoint.py --checkpoint checkpoints/tmsp-default --data data/paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    from tmsp.checkpoint import META, load_checkpoint
+    from tmsp.features import load_or_extract
+    from tmsp.metrics import binary_metrics, fit_temperature
+    from tmsp.train import predict_features, predict_logits
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="checkpoint folder (model.safetensors + config.json)")
+    p.add_argument("--data", required=True, help="the dataset it was trained on (val and test splits are read)")
+    a = p.parse_args(argv)
+    model, meta = load_checkpoint(a.checkpoint)
+    if "temperature" in meta:
+        raise SystemExit(f"{a.checkpoint} is already calibrated (temperature {meta['temperature']:.3f})")
+    feats = {s: load_or_extract(a.data, s, model.cfg.traj_resample) for s in ("val", "test")}
+    y = {s: feats[s]["tensors"]["label"].numpy() > 0.5 for s in feats}
+    temperature = fit_temperature(predict_logits(model, feats["val"]), y["val"])
+    old = float(meta["threshold"])
+    threshold = 1.0 / (1.0 + math.exp(-math.log(old / (1.0 - old)) / temperature))
+    test = binary_metrics(predict_features(model, feats["test"], temperature), y["test"], threshold)
+    before = binary_metrics(predict_features(model, feats["test"]), y["test"], old)
+    if test["confusion"] != before["confusion"]:
+        raise SystemExit("temperature scaling changed decisions (it must not); nothing written")
+    meta.update(temperature=temperature, threshold=threshold, threshold_before_calibration=old)
+    meta["metrics"]["test"] = test
+    path = Path(a.checkpoint) / META
+    tmp = path.with_name(META + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+    print(f"calibrated {a.checkpoint}: temperature {temperature:.3f}, threshold {old:.2f} -> {threshold:.3f}, "
+          f"test ECE {before['ece']:.3f} -> {test['ece']:.3f}, accuracy {test['accuracy']:.3f} (unchanged)")
+    return 0 if np.isfinite(temperature) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
