@@ -59,3 +59,12 @@ def test_validate_trajectory_errors(bad, message):
 def test_bad_action_shape_is_refused():
     with pytest.raises(ValueError, match=r"\(T, 7\)"):
         pd_ee_pose_to_trajectory(np.zeros((4, 8)), (0, 0, 0))
+
+
+def test_pd_ee_pose_targets_follow_a_rotated_robot_root():
+    actions = np.array([[0.3, 0.0, 0.2, np.pi, 0.0, 0.0, 1.0]])
+    plain = pd_ee_pose_to_trajectory(actions, (-0.6, 0.0, 0.0))
+    np.testing.assert_allclose(pd_ee_pose_to_trajectory(actions, (-0.6, 0.0, 0.0), (1.0, 0, 0, 0)), plain, atol=1e-6)
+    yaw90 = (np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4))  # the root turned 90 degrees about z
+    turned = pd_ee_pose_to_trajectory(actions, (-0.6, 0.0, 0.0), yaw90)
+    np.testing.assert_allclose(turned[0, :3], [-0.6, 0.3, 0.2], atol=1e-6)  # root x now points along world y

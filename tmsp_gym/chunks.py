@@ -22,7 +22,13 @@ from mani_skill.utils.geometry.rotation_conversions import (
 )
 
 from tmsp_gym.kinematics import TCPKinematics
-from tmsp_gym.trajectory import FINGER_HIGH, FINGER_LOW, canonical_quaternions, gripper_opening_from_action
+from tmsp_gym.trajectory import (
+    FINGER_HIGH,
+    FINGER_LOW,
+    canonical_quaternions,
+    gripper_opening_from_action,
+    pd_ee_pose_to_trajectory,
+)
 
 SUPPORTED_CONTROL_MODES = ("pd_ee_delta_pose", "pd_ee_pose", "pd_joint_pos", "pd_joint_delta_pos")
 # ManiSkill's Panda: delta actions in [-1, 1] scale to 0.1 m / 0.1 rad per step; the delta pose
@@ -70,10 +76,8 @@ def _assemble(pos: np.ndarray, quat: np.ndarray, gripper_action: np.ndarray) -> 
 
 def ee_pose_chunk_to_trajectory(env, actions: np.ndarray, i: int = 0) -> np.ndarray:
     """pd_ee_pose: (T, 7) root-frame xyz, XYZ Euler angles, gripper -> world targets (of sub-env ``i``)."""
-    a = torch.as_tensor(np.asarray(actions, dtype=np.float64))
-    quat = matrix_to_quaternion(euler_angles_to_matrix(a[:, 3:6], "XYZ"))
-    pos, quat = _root_to_world(a[:, :3], quat, *_root_pose(env, i))
-    return _assemble(pos, quat, actions[:, 6])
+    root_p, root_q = _root_pose(env, i)
+    return pd_ee_pose_to_trajectory(actions, root_p.numpy(), root_q.numpy())
 
 
 def ee_delta_pose_chunk_to_trajectory(env, actions: np.ndarray, i: int = 0) -> np.ndarray:

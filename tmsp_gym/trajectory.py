@@ -13,6 +13,7 @@ from mani_skill.utils.geometry.rotation_conversions import (
     euler_angles_to_matrix,
     matrix_to_euler_angles,
     matrix_to_quaternion,
+    quaternion_to_matrix,
 )
 
 from tmsp.features import validate_trajectory  # noqa: F401  (re-exported: one check for both packages)
@@ -71,14 +72,21 @@ def pd_ee_pose_actions(positions: np.ndarray, yaws: np.ndarray, gripper: np.ndar
     return np.concatenate([xyz, euler, np.asarray(gripper)[:, None]], axis=1).astype(np.float32)
 
 
-def pd_ee_pose_to_trajectory(actions: np.ndarray, base_xyz) -> np.ndarray:
-    """Planned (T, 8) trajectory from (T, 7) ``pd_ee_pose`` actions: the targets the controller tracks."""
+def pd_ee_pose_to_trajectory(actions: np.ndarray, base_xyz, base_quat=None) -> np.ndarray:
+    """Planned (T, 8) trajectory from (T, 7) ``pd_ee_pose`` actions: the targets the controller
+    tracks, in the world frame of a robot root at ``base_xyz`` turned by ``base_quat`` (wxyz; None:
+    not rotated, as in the TMSP tasks)."""
     actions = np.asarray(actions, dtype=np.float64)
     if actions.ndim != 2 or actions.shape[1] != 7:
         raise ValueError(f"expected pd_ee_pose actions of shape (T, 7), got {actions.shape}")
     rot = euler_angles_to_matrix(torch.as_tensor(actions[:, 3:6]), "XYZ")
+    xyz = actions[:, :3]
+    if base_quat is not None:
+        base_rot = quaternion_to_matrix(torch.as_tensor(np.asarray(base_quat, dtype=np.float64)))
+        rot = base_rot @ rot
+        xyz = xyz @ base_rot.numpy().T
     quat = canonical_quaternions(matrix_to_quaternion(rot).numpy())
-    xyz = actions[:, :3] + np.asarray(base_xyz, dtype=np.float64)
+    xyz = xyz + np.asarray(base_xyz, dtype=np.float64)
     opening = gripper_opening_from_action(actions[:, 6])
     return np.concatenate([xyz, quat, opening[:, None]], axis=1).astype(np.float32)
 
