@@ -55,8 +55,10 @@ class FakeAdapter:
 
     def __init__(self, env=None):
         self.audits = 0
+        self.frames = 0
 
     def frame(self):
+        self.frames += 1
         return np.zeros((8, 8, 3), np.uint8)
 
     def camera(self):

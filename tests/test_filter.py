@@ -54,6 +54,7 @@ def test_replan_scores_each_round_in_one_batch_and_runs_the_best_passing():
     assert rec["p_success"] == pytest.approx(0.9)  # the best of the passing round, not the first
     assert proposer.feedback[0]["round"] == 1 and proposer.feedback[0]["reason"] == "below_threshold"
     assert env.steps == 5 + 2
+    assert f.adapter.frames == 1  # one frame for the proposal and every replanning round
 
 
 @pytest.mark.parametrize("fallback, executed", [("reject", False), ("best", True)])

@@ -129,6 +129,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_obs: Any = None
         self._last_success = False
         self._proposal_time = 0.0
+        self._scene: tuple | None = None
 
     # ----- construction checks ---------------------------------------------------------------------
     @staticmethod
@@ -166,7 +167,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         t0 = time.perf_counter()
-        self._proposal_time = 0.0
+        self._proposal_time, self._scene = 0.0, None
         decision, pool, p_all, reasons, rounds, predictor_failed = self._decide(action)
         decision_time = time.perf_counter() - t0 - self._proposal_time  # the policy's own time is not the filter's
         self.stats.decisions += 1
@@ -274,10 +275,15 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         except ValueError as error:
             return f"no_trajectory: {error}", None
 
+    def _scene_inputs(self) -> tuple[np.ndarray, str, Any]:
+        """The frame, instruction and camera of this step, fetched once: replanning rounds share them
+        (rendering is most of a decision's time)."""
+        if self._scene is None:
+            self._scene = (self.adapter.frame(), self.adapter.instruction(), self.adapter.camera())
+        return self._scene
+
     def _predict(self, trajectories: list[np.ndarray]) -> np.ndarray:
-        frame = self.adapter.frame()
-        instruction = self.adapter.instruction()
-        camera = self.adapter.camera()
+        frame, instruction, camera = self._scene_inputs()
         n = len(trajectories)
         cameras = [camera] * n if camera is not None else None
         p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras))
