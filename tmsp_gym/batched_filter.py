@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from tmsp_gym.decision import check_threshold, decide_batch
+from tmsp_gym.filter import chunk_problem
 
 
 class ManiSkillBatchedAdapter:
@@ -122,8 +123,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         trajectories, valid = [], []
         for i in range(n):
             c = chunks[i]
-            if not np.isfinite(c).all() or (c < self.single_low).any() or (c > self.single_high).any():
-                reasons[i] = "unscorable: non-finite or out-of-bounds actions"
+            problem = chunk_problem(c, self.action_space.low[i], self.action_space.high[i])
+            if problem:
+                reasons[i] = f"unscorable: {problem}"
                 continue
             trajectories.append(self.adapter.trajectory(c.astype(np.float32), i))
             valid.append(i)

@@ -35,6 +35,20 @@ def _max_or_nan(p: np.ndarray) -> float:
     return float(finite.max()) if len(finite) else float("nan")
 
 
+def chunk_problem(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> str | None:
+    """Why a (T, A) chunk cannot be scored against (chunk_len, A) bounds, or None if it can."""
+    max_len, dim = low.shape
+    if actions.ndim != 2 or actions.shape[1] != dim or not 1 <= len(actions) <= max_len:
+        return f"bad_shape: expected (1..{max_len}, {dim}), got {actions.shape}"
+    if not np.issubdtype(actions.dtype, np.number):
+        return f"bad_dtype: expected a numeric array, got {actions.dtype}"
+    if not np.isfinite(actions).all():
+        return "non_finite: the chunk holds NaN or inf"
+    if (actions < low[: len(actions)]).any() or (actions > high[: len(actions)]).any():
+        return "out_of_bounds: actions outside the env's action space"
+    return None
+
+
 def chunk_actions(proposal: Any) -> np.ndarray:
     """Actions of a proposal: an ``agents.base.Chunk`` or anything array-like."""
     return np.asarray(getattr(proposal, "actions", proposal))
@@ -260,16 +274,9 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _trajectory_or_problem(self, proposal) -> tuple[str | None, np.ndarray | None]:
         actions = chunk_actions(proposal)
-        space = self.action_space
-        if actions.ndim != 2 or actions.shape[1] != space.shape[1] or not 1 <= len(actions) <= space.shape[0]:
-            return f"bad_shape: expected (1..{space.shape[0]}, {space.shape[1]}), got {actions.shape}", None
-        if not np.issubdtype(actions.dtype, np.number):
-            return f"bad_dtype: expected a numeric array, got {actions.dtype}", None
-        if not np.isfinite(actions).all():
-            return "non_finite: the chunk holds NaN or inf", None
-        low, high = space.low[: len(actions)], space.high[: len(actions)]
-        if (actions < low).any() or (actions > high).any():
-            return "out_of_bounds: actions outside the env's action space", None
+        problem = chunk_problem(actions, self.action_space.low, self.action_space.high)
+        if problem:
+            return problem, None
         try:
             return None, self.adapter.trajectory(actions.astype(np.float32))
         except ValueError as error:
