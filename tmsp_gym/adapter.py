@@ -13,6 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from tmsp_gym.chunks import ChunkConverter
+from tmsp_gym.sim import sensor_cameras, sensor_frames
 
 
 @runtime_checkable
@@ -67,12 +68,11 @@ class ManiSkillAdapter:
         return self._convert.control_mode
 
     def frame(self) -> np.ndarray:
-        rgb = self.env.unwrapped.get_sensor_images()[self.sensor]["rgb"]
-        return np.asarray(rgb[0].cpu().numpy(), dtype=np.uint8)
+        return sensor_frames(self.env, self.sensor)[0]
 
     def camera(self) -> tuple[np.ndarray, np.ndarray]:
-        params = self.env.unwrapped.get_sensor_params()[self.sensor]
-        return params["intrinsic_cv"][0].cpu().numpy(), params["extrinsic_cv"][0].cpu().numpy()
+        k, e = sensor_cameras(self.env, self.sensor)
+        return k[0], e[0]
 
     def instruction(self) -> str:
         if isinstance(self._instruction, str):

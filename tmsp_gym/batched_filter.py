@@ -19,6 +19,7 @@ import torch
 
 from tmsp_gym.decision import check_threshold, decide_batch
 from tmsp_gym.filter import chunk_problem
+from tmsp_gym.sim import sensor_cameras, sensor_frames
 
 
 class ManiSkillBatchedAdapter:
@@ -36,11 +37,10 @@ class ManiSkillBatchedAdapter:
         self.converter = ChunkConverter(env)
 
     def frames(self) -> np.ndarray:
-        return self.env.unwrapped.get_sensor_images()[self.sensor]["rgb"].cpu().numpy().astype(np.uint8)
+        return sensor_frames(self.env, self.sensor)
 
     def cameras(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        params = self.env.unwrapped.get_sensor_params()[self.sensor]
-        k, e = params["intrinsic_cv"].cpu().numpy(), params["extrinsic_cv"].cpu().numpy()
+        k, e = sensor_cameras(self.env, self.sensor)
         return [(k[i], e[i]) for i in range(self.num_envs)]
 
     def instructions(self) -> list[str]:

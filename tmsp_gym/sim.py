@@ -8,13 +8,21 @@ import numpy as np
 from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
 
 
-def render_frame(env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(frame (H, W, 3) uint8, intrinsics (3, 3), extrinsics (3, 4)) of the base camera now."""
-    base = env.unwrapped
-    images = base.get_sensor_images()["base_camera"]["rgb"]
-    params = base.get_sensor_params()["base_camera"]
-    frame = images[0].cpu().numpy().astype(np.uint8)
-    return frame, params["intrinsic_cv"][0].cpu().numpy(), params["extrinsic_cv"][0].cpu().numpy()
+def sensor_frames(env, sensor: str = "base_camera") -> np.ndarray:
+    """(N, H, W, 3) uint8: what camera ``sensor`` of each sub-env sees now (renders)."""
+    return env.unwrapped.get_sensor_images()[sensor]["rgb"].cpu().numpy().astype(np.uint8)
+
+
+def sensor_cameras(env, sensor: str = "base_camera") -> tuple[np.ndarray, np.ndarray]:
+    """(intrinsics (N, 3, 3), extrinsics (N, 3, 4)) of camera ``sensor``, OpenCV convention."""
+    params = env.unwrapped.get_sensor_params()[sensor]
+    return params["intrinsic_cv"].cpu().numpy(), params["extrinsic_cv"].cpu().numpy()
+
+
+def render_frame(env, sensor: str = "base_camera") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame (H, W, 3) uint8, intrinsics (3, 3), extrinsics (3, 4)) of a single env's camera now."""
+    k, e = sensor_cameras(env, sensor)
+    return sensor_frames(env, sensor)[0], k[0], e[0]
 
 
 def run_chunk(env, actions: np.ndarray, settle_steps: int) -> tuple[np.ndarray, bool]:
