@@ -13,7 +13,7 @@ import sys
 import gymnasium as gym
 import numpy as np
 
-from tmsp_gym.benchmark import POLICIES, make_policy
+from tmsp_gym.benchmark import POLICIES, BenchConfig, ProposalLog, make_policy, run_episode
 
 HOLD_FRAMES = 12  # how long a verdict stays on screen (frames at 10 fps)
 
@@ -36,25 +36,23 @@ class FrameRecorder(gym.Wrapper):
 
 
 def record_episode(env, predictor, policy_name, seed, threshold, budget, max_proposals) -> tuple[list, list]:
+    """The benchmark's episode loop (``run_episode``), watched: a verdict still per proposal, then
+    the frames of its execution."""
     from tmsp_gym.filter import TMSPSafetyFilter
 
     recorder = FrameRecorder(env)
     filtered = TMSPSafetyFilter(recorder, predictor, threshold=threshold, max_rejections=None)
-    obs, _ = filtered.reset(seed=seed)
     policy = make_policy(policy_name, env, np.random.default_rng(seed), *_bc(policy_name, predictor))
-    frames, verdicts, feedback = [], [], None
-    for _ in range(max_proposals):
-        before = filtered.adapter.frame()
-        proposal = policy.propose(obs, feedback)
-        recorder.frames = []
-        obs, _, terminated, truncated, info = filtered.step(proposal)
-        record = info["tmsp"]
-        feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
-        still = verdict_frame(filtered, proposal, record, before)
+    frames, verdicts = [], []
+
+    def watch(proposal, record, frame_before):
+        still = verdict_frame(filtered, proposal, record, frame_before)
         verdicts.append(still)
-        frames += [still] * HOLD_FRAMES + [_pad_caption(f, still.shape) for f in recorder.frames]
-        if info["is_success"] or terminated or truncated or filtered.stats.executed >= budget:
-            break
+        frames.extend([still] * HOLD_FRAMES + [_pad_caption(f, still.shape) for f in recorder.frames])
+        recorder.frames = []
+
+    cfg = BenchConfig(budget=budget, max_proposals=max_proposals, progress=False)
+    run_episode(filtered, policy, seed, cfg, ProposalLog(), watch=watch)
     return frames, verdicts
 
 

@@ -87,13 +87,20 @@ def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=
     return BCPolicy(env, bc_net, rng=rng, image_encoder=encoders[0], text_encoder=encoders[1])
 
 
-def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig, proposals: ProposalLog) -> dict[str, Any]:
+def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig, proposals: ProposalLog,
+                watch=None) -> dict[str, Any]:
+    """One episode: propose, filter, repeat until success, the budget or the proposal cap.
+    ``watch(proposal, record, frame_before)``, if given, sees every step (for videos)."""
     obs, _ = filtered.reset(seed=seed)
     feedback = None
     for _ in range(cfg.max_proposals):
-        obs, _, terminated, truncated, info = filtered.step(policy.propose(obs, feedback))
+        frame_before = filtered.adapter.frame() if watch is not None else None
+        proposal = policy.propose(obs, feedback)
+        obs, _, terminated, truncated, info = filtered.step(proposal)
         record = info[filtered.info_key]
         proposals.add(record)
+        if watch is not None:
+            watch(proposal, record, frame_before)
         feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
         if info["is_success"] or terminated or truncated or filtered.stats.executed >= cfg.budget:
             break
