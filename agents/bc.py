@@ -257,17 +257,17 @@ DEFAULT_BC = Path(__file__).resolve().parent.parent / "checkpoints" / "bc-defaul
 
 
 def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
-    import json
     import os
 
     from safetensors.torch import save_file
+
+    from tmsp.storage import write_json_atomic
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(folder / (WEIGHTS + ".tmp")))
     os.replace(folder / (WEIGHTS + ".tmp"), folder / WEIGHTS)
-    (folder / (META + ".tmp")).write_text(json.dumps(dict(config=asdict(net.cfg), **metadata), indent=2, default=str))
-    os.replace(folder / (META + ".tmp"), folder / META)
+    write_json_atomic(folder / META, dict(config=asdict(net.cfg), **metadata))
 
 
 def load_bc(folder: str | Path | None = None) -> BCNet:

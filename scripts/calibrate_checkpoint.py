@@ -8,9 +8,7 @@ transform, so every accept/reject decision stays exactly what it was; only p_suc
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -21,6 +19,7 @@ def main(argv=None) -> int:
     from tmsp.checkpoint import META, load_checkpoint
     from tmsp.features import load_or_extract
     from tmsp.metrics import binary_metrics, fit_temperature
+    from tmsp.storage import write_json_atomic
     from tmsp.train import predict_features, predict_logits
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,10 +40,7 @@ def main(argv=None) -> int:
         raise SystemExit("temperature scaling changed decisions (it must not); nothing written")
     meta.update(temperature=temperature, threshold=threshold, threshold_before_calibration=old)
     meta["metrics"]["test"] = test
-    path = Path(a.checkpoint) / META
-    tmp = path.with_name(META + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    write_json_atomic(Path(a.checkpoint) / META, meta)
     print(f"calibrated {a.checkpoint}: temperature {temperature:.3f}, threshold {old:.2f} -> {threshold:.3f}, "
           f"test ECE {before['ece']:.3f} -> {test['ece']:.3f}, accuracy {test['accuracy']:.3f} (unchanged)")
     return 0 if np.isfinite(temperature) else 1
