@@ -147,13 +147,19 @@ class BCPolicy:
         from tmsp_gym.sim import render_frame
 
         frame, k, e = render_frame(self.env)
-        logits, yaw_vec, dest_z = self.infer(frame, get_instruction(self.env))
-        sample = feedback is not None  # the first proposal is the mode; re-asked, it samples
+        # The first proposal is the mode; re-asked, it samples.
+        return self.propose_for_frame(frame, k, e, get_instruction(self.env), sample=feedback is not None)
+
+    def propose_for_frame(self, frame: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
+                          instruction: str, sample: bool) -> Chunk:
+        """The chunk for an already rendered frame of the env's current state (the data engine
+        renders each scene once and asks several times)."""
+        logits, yaw_vec, dest_z = self.infer(frame, instruction)
         scale = frame.shape[0] / GRID
         target_uv = local_soft_argmax(logits[0], self.choose_cell(logits[0], sample)) * scale
         dest_uv = local_soft_argmax(logits[1], self.choose_cell(logits[1], sample)) * scale
-        target = pixel_to_plane(target_uv, OBJECT_CENTRE_Z, k, e)
-        destination = pixel_to_plane(dest_uv, dest_z, k, e)
+        target = pixel_to_plane(target_uv, OBJECT_CENTRE_Z, intrinsics, extrinsics)
+        destination = pixel_to_plane(dest_uv, dest_z, intrinsics, extrinsics)
         yaw = math.atan2(yaw_vec[1], yaw_vec[0]) / 4.0
         family = self.env.unwrapped.task_spec().family
         plan = plan_keyframes(family, target, yaw, destination)

@@ -30,15 +30,18 @@ def parse_args(argv=None) -> CollectConfig:
     p.add_argument("--env-ids", nargs="+", default=None, help="tasks to cycle through (default: the 3 TMSP tasks)")
     p.add_argument(
         "--candidates", nargs="+", default=None,
-        help="candidate slots per scene: expert, failure (a drawn mode) or a mode name "
-        "(default: expert noise noise failure failure)",
+        help="candidate slots per scene: expert, failure (a drawn mode), a mode name, or bc / bc_sample "
+        "(the BC policy's most likely / a sampled chunk) (default: expert noise noise failure failure)",
     )
+    p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots (default: checkpoints/bc-default)")
     p.add_argument("--settle-steps", type=int, default=10, help="steps holding the last action before labelling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     kwargs = dict(PRESETS[a.preset]) if a.preset else {}
     if a.scenes is not None:
-        n_val = max(1, a.scenes // 10)
+        if a.scenes < 1:
+            p.error(f"--scenes must be >= 1, got {a.scenes}")
+        n_val = max(1, a.scenes // 10) if a.scenes >= 3 else 0  # 1 or 2 scenes: all train
         kwargs["split_scenes"] = (a.scenes - 2 * n_val, n_val, n_val)
     if a.env_ids:
         kwargs["env_ids"] = tuple(a.env_ids)
@@ -50,7 +53,8 @@ def parse_args(argv=None) -> CollectConfig:
         p.error(f"--shard must look like i/n, got {a.shard!r}")
     return CollectConfig(
         out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n,
-        scenes_per_shard=a.scenes_per_shard, settle_steps=a.settle_steps, camera_size=a.camera_size, progress=not a.no_progress, **kwargs,
+        scenes_per_shard=a.scenes_per_shard, settle_steps=a.settle_steps, camera_size=a.camera_size, progress=not a.no_progress,
+        bc_checkpoint=a.bc_checkpoint, **kwargs,
     )
 
 

@@ -33,6 +33,8 @@ def parse_overrides(pairs: list[str]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + shards)")
+    p.add_argument("--extra-data", nargs="+", default=[], metavar="DIR",
+                   help="more datasets whose train/val splits join --data's (e.g. a policy's rollouts)")
     p.add_argument("--out", required=True, help="run folder: best/ checkpoint, log.csv, results.json")
     p.add_argument("--variant", choices=VARIANTS, default="full", help="model variant or baseline (default full)")
     p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
@@ -47,7 +49,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = TrainConfig(
-        data=a.data, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
+        data=a.data, extra_data=tuple(a.extra_data), out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
         batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
         model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )

@@ -56,3 +56,18 @@ def test_cli_parses_scenes_shard_and_candidates(tmp_path):
     assert cfg.candidates == ("expert", "noise")
     with pytest.raises(SystemExit):
         parse_args(["--out", str(tmp_path), "--shard", "one"])
+
+
+@pytest.mark.parametrize("scenes, split", [(1, (1, 0, 0)), (2, (2, 0, 0)), (3, (1, 1, 1)), (25, (21, 2, 2))])
+def test_cli_splits_small_scene_counts(tmp_path, scenes, split):
+    assert parse_args(["--out", str(tmp_path), "--scenes", str(scenes)]).split_scenes == split
+
+
+def test_cli_refuses_no_scenes_and_names_bc_slots(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        parse_args(["--out", str(tmp_path), "--scenes", "0"])
+    assert "--scenes must be >= 1, got 0" in capsys.readouterr().err
+    cfg = parse_args(["--out", str(tmp_path), "--candidates", "bc", "bc_sample", "--bc-checkpoint", "x"])
+    assert cfg.candidates == ("bc", "bc_sample") and cfg.bc_checkpoint == "x"
+    with pytest.raises(ValueError, match="bc_sample"):
+        parse_args(["--out", str(tmp_path), "--candidates", "bc_greedy"])

@@ -89,3 +89,16 @@ def test_resume_after_sigkill_gives_the_same_dataset(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "already done" in resumed.stdout and not list(killed.glob("*.tmp"))
     assert shard_contents(killed) == shard_contents(reference)
+
+
+def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        subprocess.run(collect_cmd(out, 1, env_ids=("TMSPPlace-v1",), candidates=("bc", "bc_sample", "bc_sample")),
+                       cwd=REPO, stdin=subprocess.DEVNULL, check=True, capture_output=True, timeout=600)
+        runs.append(shard_contents(out))
+    assert runs[0] == runs[1]  # the sampled proposals draw from the scene seed only
+    (samples,) = [sc[2] for shard in runs[0].values() for sc in shard]
+    assert [s[0] for s in samples] == ["bc", "bc_sample", "bc_sample"]
+    assert len({s[2] for s in samples}) >= 2  # sampling moves the target

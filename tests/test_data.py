@@ -10,8 +10,8 @@ from tmsp.data import TMSPDataset, collate_padded
 from tmsp.storage import write_shard
 
 
-def make_dataset(root, frame_size=16):
-    rng = np.random.default_rng(0)
+def make_dataset(root, frame_size=16, seed=0):
+    rng = np.random.default_rng(seed)
     counts = {}
     shards = []
     for split, n in (("train", 3), ("val", 1), ("test", 1)):

@@ -89,6 +89,9 @@ class TrainConfig:
 
     data: str
     out: str
+    # More datasets whose train and val splits join the primary's (e.g. a policy's own rollouts);
+    # test metrics stay on the primary's test split, each extra test split is reported beside it.
+    extra_data: tuple[str, ...] = ()
     variant: str = "full"
     seed: int = 0
     epochs: int = 40
@@ -103,6 +106,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
             self.model = ModelConfig(**self.model)
+        self.extra_data = tuple(self.extra_data)
+        if self.data in self.extra_data:
+            raise ValueError(f"extra_data repeats the primary dataset {self.data!r}: {self.extra_data}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
             raise ValueError(
                 f"epochs, batch_size, patience must be >= 1 and lr > 0; got {self.epochs}, "

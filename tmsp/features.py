@@ -158,3 +158,32 @@ def batch_from_features(feats: dict, idx: torch.Tensor, camera_traj: bool) -> di
         traj_len=t["traj_len"][idx],
         label=t["label"][idx],
     )
+
+
+def concat_features(parts: list[dict]) -> dict:
+    """One split's features from several datasets' (e.g. the preset plus a policy's own rollouts):
+    per-sample tensors are stacked, scene and instruction indices offset, text padded to one width."""
+    if len(parts) == 1:
+        return parts[0]
+    width = max(p["tensors"]["text"].shape[1] for p in parts)
+    per_scene = ("img_global", "img_high", "img_mid", "img_fine", "img_rgb")
+    per_sample = ("traj", "traj_cam", "traj_len", "label")
+    out: dict[str, list] = {k: [] for k in per_scene + per_sample + ("text", "text_mask", "scene", "instruction")}
+    scenes = texts = 0
+    for p in parts:
+        t = p["tensors"]
+        for k in per_scene + per_sample:
+            out[k].append(t[k])
+        pad = width - t["text"].shape[1]
+        out["text"].append(torch.nn.functional.pad(t["text"], (0, 0, 0, pad)))
+        out["text_mask"].append(torch.nn.functional.pad(t["text_mask"], (0, pad)))
+        out["scene"].append(t["scene"] + scenes)
+        out["instruction"].append(t["instruction"] + texts)
+        scenes += len(t["img_global"])
+        texts += len(t["text"])
+    strings = dict(
+        mode=[m for p in parts for m in p["strings"]["mode"]],
+        family=[f for p in parts for f in p["strings"]["family"]],
+        instructions=[s for p in parts for s in p["strings"]["instructions"]],
+    )
+    return dict(tensors={k: torch.cat(v) for k, v in out.items()}, strings=strings)

@@ -20,7 +20,7 @@ from torch import nn
 from tmsp.checkpoint import load_checkpoint, save_checkpoint
 from tmsp.config import ModelConfig, TrainConfig, config_to_dict
 from tmsp.data import load_manifest
-from tmsp.features import batch_from_features, load_or_extract
+from tmsp.features import batch_from_features, concat_features, load_or_extract
 from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
 from tmsp.model import TMSPModel
 
@@ -41,6 +41,15 @@ def training_camera(root: str | Path, split: str = "train") -> dict[str, list] |
     if all(np.array_equal(s.intrinsics, k) and np.array_equal(s.extrinsics, e) for s in scenes):
         return dict(intrinsics=np.asarray(k).tolist(), extrinsics=np.asarray(e).tolist())
     return None
+
+
+def _shared_camera(roots) -> dict[str, list] | None:
+    cameras = [training_camera(r) for r in roots]
+    return cameras[0] if all(c == cameras[0] for c in cameras) else None
+
+
+def _split_features(cfg: TrainConfig, split: str) -> dict:
+    return concat_features([load_or_extract(d, split, cfg.model.traj_resample) for d in (cfg.data,) + cfg.extra_data])
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -101,7 +110,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    feats = {s: load_or_extract(cfg.data, s, cfg.model.traj_resample) for s in ("train", "val", "test")}
+    feats = {s: _split_features(cfg, s) for s in ("train", "val")}
+    feats["test"] = load_or_extract(cfg.data, "test", cfg.model.traj_resample)
     # Seed after feature extraction: building the encoders draws from torch's global RNG.
     torch.manual_seed(cfg.seed)
     model = TMSPModel(cfg.model)
@@ -146,6 +156,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         val=evaluate_features(model, feats["val"], threshold, temperature),
         test=evaluate_features(model, feats["test"], threshold, temperature),
     )
+    if cfg.extra_data:
+        results["test_extra"] = {d: evaluate_features(model, load_or_extract(d, "test", cfg.model.traj_resample),
+                                                      threshold, temperature) for d in cfg.extra_data}
     meta = dict(
         threshold=threshold,
         temperature=temperature,
@@ -154,7 +167,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         train_config=config_to_dict(cfg),
         data_manifest_sha256=manifest_hash(cfg.data),
         data_splits=load_manifest(cfg.data)["splits"],
-        camera=training_camera(cfg.data) if cfg.model.camera_traj else None,
+        extra_data_manifest_sha256=[manifest_hash(d) for d in cfg.extra_data],
+        camera=_shared_camera((cfg.data,) + cfg.extra_data) if cfg.model.camera_traj else None,
         metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
     )
     save_checkpoint(out / "best", model, meta)

@@ -23,6 +23,7 @@ from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
 SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
+POLICY_SLOTS = ("bc", "bc_sample")  # candidates proposed by the behaviour-cloned policy
 SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
 
 
@@ -35,8 +36,10 @@ class CollectConfig:
     split_scenes: tuple[int, int, int] = (16, 2, 2)
     seed: int = 0
     env_ids: tuple[str, ...] = DEFAULT_ENV_IDS
-    # One entry per candidate: "expert", a failure mode, or "failure" (a mode drawn per scene).
+    # One entry per candidate: "expert", a failure mode, "failure" (a mode drawn per scene), or a
+    # learned policy's proposal: "bc" (its most likely chunk) or "bc_sample" (a draw).
     candidates: tuple[str, ...] = ("expert", "noise", "noise", "failure", "failure")
+    bc_checkpoint: str | None = None  # for "bc" slots; None: the shipped checkpoints/bc-default
     scenes_per_shard: int = 20
     settle_steps: int = 10
     camera_size: int = 128
@@ -53,9 +56,11 @@ class CollectConfig:
         self.candidates = tuple(self.candidates)
         if len(self.split_scenes) != 3 or min(self.split_scenes) < 0 or sum(self.split_scenes) == 0:
             raise ValueError(f"split_scenes must be 3 counts (train, val, test), not all 0, got {self.split_scenes}")
-        unknown = [c for c in self.candidates if c not in FAILURE_MODES + ("expert", "failure")]
+        unknown = [c for c in self.candidates if c not in FAILURE_MODES + ("expert", "failure") + POLICY_SLOTS]
         if not self.candidates or unknown:
-            raise ValueError(f"candidates must name 'expert', 'failure' or {FAILURE_MODES}; got {self.candidates}")
+            raise ValueError(
+                f"candidates must name 'expert', 'failure', {POLICY_SLOTS} or {FAILURE_MODES}; got {self.candidates}"
+            )
         if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0:
             raise ValueError(
                 f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
@@ -111,7 +116,7 @@ def shard_is_done(path: str) -> bool:
 
 
 # ----- one scene -------------------------------------------------------------------------------
-def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> SceneRecord:
+def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter, bc_policy=None) -> SceneRecord:
     from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
     from tmsp_gym.make import get_instruction
 
@@ -124,14 +129,20 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter) -> 
     scene = SceneRecord(scene_seed, env.unwrapped.spec.id, task.family, get_instruction(env), frame, intrinsics, extrinsics)
     rng = np.random.default_rng(scene_seed)
     injector = FailureInjector(env, rng)
+    if bc_policy is not None:
+        bc_policy.rng = rng  # its draws depend on the scene seed only
     drawable = [m for m in FAILURE_MODES if m != "noise" and m in MODES_BY_FAMILY[task.family]]
     snapshot = Snapshot(env)
     for k, slot in enumerate(cfg.candidates):
         snapshot.restore()  # before every branch, the first too: the live state differs by ~1e-5
-        mode = str(rng.choice(drawable)) if slot == "failure" else slot
-        if mode not in MODES_BY_FAMILY[task.family] and mode != "expert":
-            mode = str(rng.choice(drawable))  # a named mode this family lacks (push has no grasp)
-        chunk = injector.propose(mode=mode)
+        if slot in POLICY_SLOTS:
+            chunk = bc_policy.propose_for_frame(frame, intrinsics, extrinsics, scene.instruction, slot == "bc_sample")
+            mode = slot
+        else:
+            mode = str(rng.choice(drawable)) if slot == "failure" else slot
+            if mode not in MODES_BY_FAMILY[task.family] and mode != "expert":
+                mode = str(rng.choice(drawable))  # a named mode this family lacks (push has no grasp)
+            chunk = injector.propose(mode=mode)
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
     t3 = time.perf_counter()
@@ -154,13 +165,22 @@ def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
 
     timing: Counter = Counter()
     envs: dict[str, Any] = {}
+    bc_policies: dict[str, Any] = {}
+    uses_bc = any(c in POLICY_SLOTS for c in cfg.candidates)
+    if uses_bc:
+        from agents.bc import BCPolicy, load_bc
+        from tmsp.encoders import ImageEncoder, TextEncoder
+
+        bc_net, encoders = load_bc(cfg.bc_checkpoint), (ImageEncoder(), TextEncoder())
     scenes = []
     try:
         for i in range(job.first, job.first + job.count):
             env_id = cfg.env_ids[i % len(cfg.env_ids)]
             if env_id not in envs:
                 envs[env_id] = make_env(env_id, camera_size=cfg.camera_size)
-            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing))
+                if uses_bc:
+                    bc_policies[env_id] = BCPolicy(envs[env_id], bc_net, image_encoder=encoders[0], text_encoder=encoders[1])
+            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing, bc_policies.get(env_id)))
     finally:
         for env in envs.values():
             env.close()
