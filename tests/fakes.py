@@ -15,6 +15,11 @@ def would_succeed(actions: np.ndarray) -> bool:
     return bool((np.asarray(actions)[:, 0] > 0.5).any())
 
 
+def fake_frame(size: int = 8) -> np.ndarray:
+    """A (size, size, 3) uint8 frame that is not blank (the filters refuse frames of one colour)."""
+    return (np.arange(size * size * 3) % 251).astype(np.uint8).reshape(size, size, 3)
+
+
 def chunk(p: float, length: int = 5) -> np.ndarray:
     """A chunk the fake predictor scores ``p``."""
     out = np.zeros((length, 2), np.float32)
@@ -49,23 +54,26 @@ class FakeChunkEnv(gym.Env):
 
 
 class FakeAdapter:
-    """Frames of zeros, a fixed instruction; the trajectory is the chunk padded to 8 channels."""
+    """A fixed frame and instruction (``frame=`` / ``instruction=`` replace them, for bad-input
+    tests); the trajectory is the chunk padded to 8 channels."""
 
     can_audit = True
 
-    def __init__(self, env=None):
+    def __init__(self, env=None, frame=None, instruction="do the thing"):
         self.audits = 0
         self.frames = 0
+        self._frame = fake_frame() if frame is None else frame
+        self._instruction = instruction
 
     def frame(self):
         self.frames += 1
-        return np.zeros((8, 8, 3), np.uint8)
+        return self._frame
 
     def camera(self):
         return None
 
     def instruction(self):
-        return "do the thing"
+        return self._instruction
 
     def trajectory(self, actions):
         traj = np.zeros((len(actions), 8), np.float32)
@@ -78,19 +86,25 @@ class FakeAdapter:
 
 
 class FakePredictor:
+    """``fail``: "raise", or an output that is not (B,) probabilities: "nan", "inf", "logits"
+    (values outside [0, 1]), "shape" (one value too few); ``fail_after`` calls succeed first."""
+
     threshold = 0.5
 
-    def __init__(self, fail: str | None = None):
+    def __init__(self, fail: str | None = None, fail_after: int = 0):
         self.calls: list[int] = []
-        self.fail = fail
+        self.fail, self.fail_after = fail, fail_after
 
     def predict_proba(self, images, instructions, trajectories, cameras=None):
         assert len(images) == len(instructions) == len(trajectories)
         self.calls.append(len(trajectories))
+        p = np.array([np.clip(np.max(t[:, 0]), 0.0, 1.0) for t in trajectories])
+        if self.fail is None or len(self.calls) <= self.fail_after:
+            return p
         if self.fail == "raise":
             raise RuntimeError("model exploded")
-        p = np.array([np.clip(np.max(t[:, 0]), 0.0, 1.0) for t in trajectories])
-        return np.full_like(p, np.nan) if self.fail == "nan" else p
+        bad = dict(nan=np.full_like(p, np.nan), inf=np.full_like(p, np.inf), logits=p * 10 - 5, shape=p[:-1])
+        return bad[self.fail]
 
 
 class ScriptedProposer:
@@ -127,17 +141,21 @@ class FakeBatchedEnv(gym.Env):
 
 
 class FakeBatchedAdapter:
-    def __init__(self, num_envs: int):
+    """``frames=`` (N, H, W, 3) / ``instructions=`` (N strings) replace the defaults."""
+
+    def __init__(self, num_envs: int, frames=None, instructions=None):
         self.num_envs = num_envs
+        self._frames = np.stack([fake_frame()] * num_envs) if frames is None else frames
+        self._instructions = ["do the thing"] * num_envs if instructions is None else instructions
 
     def frames(self):
-        return np.zeros((self.num_envs, 8, 8, 3), np.uint8)
+        return self._frames
 
     def cameras(self):
         return [None] * self.num_envs
 
     def instructions(self):
-        return ["do the thing"] * self.num_envs
+        return list(self._instructions)
 
     def trajectory(self, actions, env_index):
         return FakeAdapter().trajectory(actions)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.fakes import FakeBatchedAdapter, FakeBatchedEnv, FakePredictor, chunk
+from tests.fakes import FakeBatchedAdapter, FakeBatchedEnv, FakePredictor, chunk, fake_frame
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
 
 
-def make(predictor=None, n=3):
+def make(predictor=None, n=3, adapter=None, **kwargs):
     env = FakeBatchedEnv(n)
     f = TMSPBatchedSafetyFilter(env, predictor or FakePredictor(), chunk_len=6, reject_reward=-1.0,
-                                adapter=FakeBatchedAdapter(n))
+                                adapter=adapter or FakeBatchedAdapter(n), **kwargs)
     f.reset(seed=0)
     return f, env
 
@@ -56,7 +56,85 @@ def test_unscorable_and_failing_predictor_reject_without_stepping():
     assert info["tmsp"]["reason"][0].startswith("predictor_error")
 
 
-def test_wrong_batch_shape_is_a_clear_error():
-    f, _ = make()
-    with pytest.raises(ValueError, match=r"chunks must be \(num_envs=3, T >= 1, 2\), got \(2, 4, 2\)"):
-        f.step(np.stack([chunk(0.9, 4)] * 2))
+@pytest.mark.parametrize(
+    "shape, message",
+    [
+        ((2, 4, 2), r"chunks must be \(num_envs=3, T >= 1, 2\), got \(2, 4, 2\)"),
+        ((3, 0, 2), r"chunks must be \(num_envs=3, T >= 1, 2\), got \(3, 0, 2\)"),  # empty
+        ((3, 4, 3), r"got \(3, 4, 3\)"),
+        ((3, 7, 2), r"chunks are longer \(7\) than chunk_len=6"),
+    ],
+)
+def test_wrong_batch_shape_is_a_clear_error(shape, message):
+    f, env = make()
+    with pytest.raises(ValueError, match=message):
+        f.step(np.zeros(shape, np.float32))
+    assert env.received == []
+
+
+def _bad(kind):
+    c = chunk(0.9, 4)
+    c[2] = dict(nan=np.nan, inf=np.inf, out=1.5)[kind]
+    return c
+
+
+@pytest.mark.parametrize("kind, reason", [("nan", "non_finite"), ("inf", "non_finite"), ("out", "out_of_bounds")])
+def test_a_sub_env_whose_chunk_cannot_be_scored_holds_while_the_others_run(kind, reason):
+    predictor = FakePredictor()
+    f, env = make(predictor, on_predictor_error="execute")  # fail-open does not apply to bad chunks
+    _, _, _, _, info = f.step(np.stack([chunk(0.9, 4), _bad(kind), chunk(0.9, 4)]))
+    rec = info["tmsp"]
+    assert predictor.calls == [2] and rec["accepted"].tolist() == [True, False, True]
+    assert rec["reason"][1].startswith(f"unscorable: {reason}") and np.isnan(rec["p_success"][1])
+    assert rec["steps"].tolist() == [4, 0, 4] and all(np.allclose(a[1], [-0.5, -0.5]) for a in env.received)
+
+
+def test_a_batch_of_another_dtype_is_unscorable_everywhere():
+    f, env = make()
+    _, _, _, _, info = f.step(np.full((3, 4, 2), "a"))
+    assert env.received == [] and all(r.startswith("unscorable: bad_dtype") for r in info["tmsp"]["reason"])
+
+
+def test_a_blank_frame_a_bad_instruction_or_an_unconvertible_chunk_rejects_its_sub_env_only():
+    frames = np.stack([fake_frame()] * 3)
+    frames[1] = 0  # sub-env 1's camera failed
+    adapter = FakeBatchedAdapter(3, frames=frames, instructions=["do the thing", "do the thing", ""])
+    original = adapter.trajectory
+
+    def trajectory(actions, env_index):
+        if env_index == 0:
+            raise ValueError("no inverse kinematics solution")
+        return original(actions, env_index)
+
+    adapter.trajectory = trajectory
+    predictor = FakePredictor()
+    f, env = make(predictor, adapter=adapter)
+    _, _, _, _, info = f.step(np.stack([chunk(0.9, 4)] * 3))
+    reasons = info["tmsp"]["reason"].tolist()
+    assert reasons == [
+        "unscorable: no_trajectory: no inverse kinematics solution",
+        "unscorable: blank_frame: every pixel is (0, 0, 0); the camera likely failed",
+        "unscorable: bad_instruction: expected a non-empty string, got ''",
+    ]
+    assert predictor.calls == [] and env.received == []
+
+
+@pytest.mark.parametrize("fail", ["raise", "nan", "inf", "logits", "shape"])
+@pytest.mark.parametrize("policy", ["reject", "execute"])
+def test_predictor_failure_fails_closed_or_open_and_is_counted(fail, policy):
+    f, env = make(FakePredictor(fail=fail), on_predictor_error=policy)
+    chunks = np.stack([chunk(0.9, 4), chunk(0.9, 4), _bad("nan")])
+    _, _, _, _, info = f.step(chunks)
+    rec = info["tmsp"]
+    opened = policy == "execute"
+    assert rec["predictor_failed"].tolist() == [True, True, False] and f.predictor_errors == 1
+    assert rec["accepted"].tolist() == [opened, opened, False]  # the unscorable chunk never runs
+    assert rec["reason"][0] == ("predictor_error_fail_open" if opened else
+                                f"predictor_error: {'RuntimeError' if fail == 'raise' else 'FloatingPointError'}")
+    assert rec["reason"][2].startswith("unscorable: non_finite")
+    assert len(env.received) == (4 if opened else 0)
+
+
+def test_bad_predictor_error_policy_is_refused():
+    with pytest.raises(ValueError, match=r"on_predictor_error must be one of \('reject', 'execute'\), got 'shrug'"):
+        make(on_predictor_error="shrug")

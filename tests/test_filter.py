@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import logging
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
-from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, ScriptedProposer, chunk
+from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, ScriptedProposer, chunk, fake_frame
 from tmsp_gym.filter import TMSPSafetyFilter
 from tmsp_gym.flatten import FlattenChunkActions
 
 
-def make(mode="reject", predictor=None, **kwargs):
+def make(mode="reject", predictor=None, adapter=None, time_limit=None, **kwargs):
     env = FakeChunkEnv()
     kwargs.setdefault("chunk_len", 8)
     kwargs.setdefault("settle_steps", 2)
-    f = TMSPSafetyFilter(env, predictor or FakePredictor(), mode=mode, adapter=FakeAdapter(), **kwargs)
+    wrapped = gym.wrappers.TimeLimit(env, time_limit) if time_limit else env
+    f = TMSPSafetyFilter(wrapped, predictor or FakePredictor(), mode=mode, adapter=adapter or FakeAdapter(), **kwargs)
     f.reset(seed=0)
     return f, env
 
@@ -84,31 +88,163 @@ def test_audit_knows_every_rejection_true_or_false():
 @pytest.mark.parametrize(
     "bad, reason",
     [
-        (np.zeros((9, 2), np.float32), "bad_shape"),  # longer than chunk_len
-        (np.zeros((0, 2), np.float32), "bad_shape"),  # empty
-        (np.zeros((5, 3), np.float32), "bad_shape"),
+        (np.zeros((9, 2), np.float32), r"bad_shape: expected \(1..8, 2\), got \(9, 2\)"),  # longer than chunk_len
+        (np.zeros((0, 2), np.float32), r"bad_shape: expected \(1..8, 2\), got \(0, 2\)"),  # empty (T = 0)
+        (np.zeros((5, 3), np.float32), r"bad_shape: .* got \(5, 3\)"),
+        (np.zeros(2, np.float32), r"bad_shape: .* got \(2,\)"),  # one action, not a chunk
+        (np.zeros((1, 5, 2), np.float32), r"bad_shape: .* got \(1, 5, 2\)"),
+        ([[0.1, 0.2], [0.3]], "bad_shape: expected a 2-column array, got .*inhomogeneous"),  # ragged
         (np.full((5, 2), np.nan, np.float32), "non_finite"),
+        (np.full((5, 2), np.inf, np.float32), "non_finite"),
+        (np.full((5, 2), -np.inf), "non_finite"),
         (np.full((5, 2), 3.0, np.float32), "out_of_bounds"),
-        (np.array([["a", "b"]]), "bad_dtype"),
+        (np.full((5, 2), -1.0001), "out_of_bounds"),
+        (np.array([["a", "b"]]), "bad_dtype: expected real numbers .*, got <U1"),
+        (np.zeros((5, 2), bool), "bad_dtype: .* got bool"),
+        (np.zeros((5, 2), complex), "bad_dtype: .* got complex128"),
+        (np.array([[None, 0.0]] * 5), "bad_dtype: .* got object"),
     ],
 )
 def test_a_chunk_that_cannot_be_scored_is_never_executed(bad, reason):
     predictor = FakePredictor()
-    f, env = make(predictor=predictor, threshold=0.0)  # even a filter that accepts everything
+    f, env = make(predictor=predictor, threshold=0.0, on_predictor_error="execute")  # accepts everything it can score
     _, _, _, _, info = f.step(bad)
     assert env.steps == 0 and not info["tmsp"]["executed"] and predictor.calls == []
-    assert info["tmsp"]["candidate_reasons"][0].startswith(reason)
+    assert re.match(reason, info["tmsp"]["candidate_reasons"][0])
     assert info["tmsp"]["reason"] == "unscorable" and f.stats.unscorable == 1
 
 
-@pytest.mark.parametrize("fail", ["raise", "nan"])
+@pytest.mark.parametrize("value, dtype", [(-1.0, np.float32), (1.0, np.float64), (0, np.int64)])
+def test_a_chunk_on_the_bounds_or_of_another_real_dtype_is_scored_and_run(value, dtype):
+    f, env = make(threshold=0.0)
+    _, _, _, _, info = f.step(np.full((3, 2), value, dtype))
+    assert info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"] == ["scored"] and env.steps == 3 + 2
+
+
+def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run():
+    f, env = make(threshold=0.5, audit=True, time_limit=10)  # 10 steps per episode
+    f.step(chunk(0.8, 6))  # 6 steps and 2 of settling: 2 left
+    late = chunk(0.3, 6)
+    late[2:, 0] = 0.9  # the part that cannot run would succeed (and would score 0.9)
+    _, _, _, truncated, info = f.step(late)
+    rec = info["tmsp"]
+    assert rec["p_success"] == pytest.approx(0.3) and not rec["executed"]  # what can run was scored: rejected
+    assert rec["audit"]["would_succeed"] == [False] and not truncated  # ... and audited: it would fail
+    _, _, _, truncated, info = f.step(chunk(0.8, 6))
+    assert info["tmsp"]["executed"] and info["tmsp"]["steps"] == 2 and info["tmsp"]["dropped_steps"] == 4
+    assert env.steps == 10 and truncated and info["tmsp"]["episode"]["executed"] == 2
+    _, _, _, _, info = f.step(chunk(0.8, 6))  # stepped past the end without a reset
+    assert not info["tmsp"]["executed"] and env.steps == 10
+    assert info["tmsp"]["candidate_reasons"][0].startswith("episode_over: the episode has no steps left")
+    f.reset(seed=1)
+    _, _, _, _, info = f.step(chunk(0.8, 6))
+    assert info["tmsp"]["steps"] == 8 and info["tmsp"]["dropped_steps"] == 0
+
+
+BLACK, WHITE = np.zeros((8, 8, 3), np.uint8), np.full((8, 8, 3), 255, np.uint8)
+
+
+@pytest.mark.parametrize(
+    "frame, image_size, reason",
+    [
+        (BLACK, None, r"blank_frame: every pixel is \(0, 0, 0\); the camera likely failed"),
+        (WHITE, None, r"blank_frame: every pixel is \(255, 255, 255\)"),
+        (fake_frame().astype(np.float32), None, r"bad_frame: expected uint8 \(H >= 1, W >= 1, 3\), got float32 \(8, 8, 3\)"),
+        (fake_frame()[..., 0], None, r"bad_frame: .* got uint8 \(8, 8\)"),  # grey
+        (np.zeros((8, 8, 4), np.uint8), None, r"bad_frame: .* got uint8 \(8, 8, 4\)"),  # RGBA
+        (np.zeros((0, 0, 3), np.uint8), None, r"bad_frame: .* got uint8 \(0, 0, 3\)"),
+        ("no signal", None, r"bad_frame: .* got <U9 \(\)"),
+        (fake_frame(), 16, r"bad_frame: expected uint8 \(16, 16, 3\), got uint8 \(8, 8, 3\)"),  # not the predictor's size
+    ],
+)
+def test_a_bad_or_blank_frame_is_never_scored_nor_executed(frame, image_size, reason, caplog):
+    predictor = FakePredictor()
+    predictor.image_size = image_size
+    # Fail-open is for the predictor: an input it was never given a fair chance to score still fails closed.
+    f, env = make(predictor=predictor, adapter=FakeAdapter(frame=frame), threshold=0.0, on_predictor_error="execute")
+    with caplog.at_level(logging.WARNING, logger="tmsp_gym.filter"):
+        _, _, _, _, info = f.step(chunk(0.9))
+        f.step(chunk(0.9))
+    rec = info["tmsp"]
+    assert env.steps == 0 and predictor.calls == [] and not rec["executed"] and not rec["predictor_failed"]
+    assert re.match(reason, rec["candidate_reasons"][0]) and rec["reason"] == "unscorable"
+    assert f.stats.unscorable == 2 and f.stats.predictor_errors == 0
+    assert len(caplog.records) == 1 and re.search(reason, caplog.records[0].getMessage())  # warned once
+
+
+def test_a_camera_of_another_size_than_the_predictor_reads_is_refused_at_construction():
+    adapter, predictor = FakeAdapter(), FakePredictor()
+    adapter.frame_size, predictor.image_size = (64, 64), 128
+    with pytest.raises(ValueError, match=r"camera renders 64x64 frames but the predictor reads 128x128.*camera_size=128"):
+        TMSPSafetyFilter(FakeChunkEnv(), predictor, adapter=adapter)
+
+
+def test_an_adapter_that_raises_stops_the_step_before_anything_runs():
+    adapter = FakeAdapter()
+    adapter.frame = lambda: (_ for _ in ()).throw(RuntimeError("camera unplugged"))
+    f, env = make(adapter=adapter, threshold=0.0, on_predictor_error="execute")
+    with pytest.raises(RuntimeError, match="camera unplugged"):
+        f.step(chunk(0.9))
+    assert env.steps == 0
+
+
+@pytest.mark.parametrize(
+    "instruction, reason",
+    [
+        ("", "bad_instruction: expected a non-empty string, got ''"),
+        (" \n\t", "bad_instruction: expected a non-empty string, got ' \\n\\t'"),
+        (None, "bad_instruction: expected a non-empty string, got NoneType None"),
+        (42, "bad_instruction: expected a non-empty string, got int 42"),
+        (b"pick", "bad_instruction: expected a non-empty string, got bytes b'pick'"),
+        (["pick", "up"], "bad_instruction: expected a non-empty string, got list ['pick', 'up']"),
+    ],
+)
+def test_a_bad_instruction_is_never_scored_nor_executed(instruction, reason):
+    predictor = FakePredictor()
+    f, env = make(predictor=predictor, adapter=FakeAdapter(instruction=instruction), threshold=0.0)
+    _, _, _, _, info = f.step(chunk(0.9))
+    assert env.steps == 0 and predictor.calls == [] and not info["tmsp"]["executed"]
+    assert info["tmsp"]["candidate_reasons"] == [reason]
+
+
+def test_a_very_long_instruction_is_passed_on_whole():
+    # The predictor's text encoder truncates it, with a warning (tests/test_predictor.py).
+    long = "pick up the red cube " * 50
+    seen = []
+    predictor = FakePredictor()
+    predictor.predict_proba = lambda images, texts, trajs, cameras=None: seen.extend(texts) or np.array([0.9])
+    f, env = make(predictor=predictor, adapter=FakeAdapter(instruction=long))
+    _, _, _, _, info = f.step(chunk(0.9))
+    assert info["tmsp"]["executed"] and seen == [long]
+
+
+@pytest.mark.parametrize("fail", ["raise", "nan", "inf", "logits", "shape"])
 @pytest.mark.parametrize("policy, executed", [("reject", False), ("execute", True)])
 def test_predictor_failure_fails_closed_or_open(fail, policy, executed):
     f, env = make(predictor=FakePredictor(fail=fail), on_predictor_error=policy)
     _, _, _, _, info = f.step(chunk(0.9))
     rec = info["tmsp"]
     assert rec["predictor_failed"] and rec["executed"] is executed and f.stats.predictor_errors == 1
+    assert rec["candidate_reasons"] == ["predictor_error"] and np.isnan(rec["p_success"])
+    assert rec["reason"] == ("predictor_error_fail_open" if executed else "unscorable")
     assert env.steps == (7 if executed else 0)
+
+
+@pytest.mark.parametrize("fail", ["raise", "nan"])
+@pytest.mark.parametrize("policy", ["reject", "execute"])
+def test_a_predictor_failure_mid_episode_is_counted_in_info_and_the_episode_summary(fail, policy):
+    # 14 steps per episode: each executed chunk takes 5 + 2; a rejection truncates (max_rejections=1).
+    predictor = FakePredictor(fail=fail, fail_after=1)
+    f, env = make(predictor=predictor, on_predictor_error=policy, time_limit=14, max_rejections=1)
+    _, _, _, _, info = f.step(chunk(0.9))
+    assert info["tmsp"]["executed"] and not info["tmsp"]["predictor_failed"]
+    _, _, terminated, truncated, info = f.step(chunk(0.9))
+    rec = info["tmsp"]
+    assert rec["predictor_failed"] and rec["executed"] is (policy == "execute") and truncated
+    ep = rec["episode"]
+    assert ep["predictor_errors"] == 1 and ep["decisions"] == 2 and ep["proposals"] == 2
+    assert (ep["executed"], ep["rejected"]) == ((2, 0) if policy == "execute" else (1, 1))
+    assert env.steps == (14 if policy == "execute" else 7)
 
 
 def test_episode_summary_and_truncation_after_max_rejections():
@@ -137,6 +273,29 @@ def test_info_key_collision_is_refused():
     f.reset(seed=0)
     with pytest.raises(KeyError, match="info already has a 'echo' entry"):
         f.step(chunk(0.9))
+
+
+class HalfAdapter:
+    can_audit = False
+
+    def frame(self):
+        return fake_frame()
+
+
+def test_an_adapter_without_the_hooks_is_refused_naming_what_it_lacks():
+    with pytest.raises(TypeError, match=r"HalfAdapter lacks the tmsp_gym.adapter.EnvAdapter methods "
+                                        r"\['camera', 'instruction', 'trajectory'\]; an adapter needs frame\(\)"):
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=HalfAdapter())
+    half = FakeAdapter()
+    half.can_audit = False
+    with pytest.raises(ValueError, match="audit=True needs an adapter that can audit; FakeAdapter cannot"):
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=half, audit=True)
+
+
+def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
+    with pytest.raises(TypeError, match=r"needs a ManiSkill env, got FakeChunkEnv.*EnvAdapter methods: frame\(\) "
+                                        r"-> uint8 \(H, W, 3\), camera\(\).*instruction\(\).*trajectory\(actions"):
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor())
 
 
 @pytest.mark.parametrize(

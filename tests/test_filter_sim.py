@@ -107,3 +107,58 @@ def test_filtered_envs_run_in_a_sync_vector_env(tmsp_gym_module, predictor):
         assert info["is_success"].tolist() == [True, True]
     finally:
         envs.close()
+
+
+def test_bad_sensor_or_instruction_is_refused_naming_the_real_cameras(env, predictor):
+    from tmsp_gym.adapter import ManiSkillAdapter
+    from tmsp_gym.checks import frame_problem
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    with pytest.raises(ValueError, match=r"env has no camera 'hand_camera'; its cameras: \['base_camera'\] \(pass sensor="):
+        TMSPSafetyFilter(env, predictor, sensor="hand_camera")
+    with pytest.raises(ValueError, match=r"instruction= must be a non-empty string.*got ' '"):
+        TMSPSafetyFilter(env, predictor, instruction=" ")
+    adapter = ManiSkillAdapter(env)
+    env.reset(seed=5)
+    # The real camera passes the checks the filter makes at construction and at every step.
+    assert adapter.frame_size == (predictor.image_size, predictor.image_size)
+    assert frame_problem(adapter.frame(), predictor.image_size) is None
+
+
+def test_an_env_without_cameras_is_refused_at_construction(tmsp_gym_module, predictor):
+    from tmsp_gym.envs import TMSPPickEnv
+    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.make import CPU_DEFAULTS
+
+    class NoCameraPick(TMSPPickEnv):
+        @property
+        def _default_sensor_configs(self):
+            return []
+
+    e = NoCameraPick(**CPU_DEFAULTS)
+    try:
+        with pytest.raises(ValueError, match=r"NoCameraPick has no cameras; the safety filter scores each chunk "
+                                             r"against an RGB camera frame: .*CameraConfig.*'base_camera'"):
+            TMSPSafetyFilter(e, predictor)
+    finally:
+        e.close()
+
+
+def test_a_chunk_longer_than_the_episode_has_left_runs_only_what_fits(env, predictor):
+    from agents.expert import ScriptedExpert
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    f = TMSPSafetyFilter(env, predictor, threshold=0.0)
+    f.reset(seed=5)
+    assert f.adapter.steps_left() == 200  # TMSPPick-v1's time limit, read through ManiSkill's wrapper
+    proposal = ScriptedExpert(env).propose()
+    env.unwrapped._elapsed_steps[:] = 195  # 5 steps left
+    a = f.adapter
+    fits = np.asarray(proposal.actions, np.float32)[:5]
+    expected = predictor.predict_proba(a.frame()[None], [a.instruction()], [a.trajectory(fits)], cameras=[a.camera()])[0]
+    _, _, _, truncated, info = f.step(proposal)
+    rec = info["tmsp"]
+    assert rec["executed"] and rec["steps"] == 5 and rec["dropped_steps"] == len(proposal) - 5 and truncated
+    assert rec["p_success"] == pytest.approx(expected, abs=1e-6)  # the part that runs is what was scored
+    _, _, _, _, info = f.step(proposal)
+    assert not info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"][0].startswith("episode_over")

@@ -74,6 +74,7 @@ def test_the_trajectory_changes_the_prediction(predictor):
         (lambda i, t, r: (i[:, :64], t, r), r"\(B, 128, 128, 3\)"),
         (lambda i, t, r: (i, t[:-1], r), "list of 4 strings"),
         (lambda i, t, r: (i, ["", *t[1:]], r), "non-empty string"),
+        (lambda i, t, r: (i, [42, *t[1:]], r), "instruction 0 must be a non-empty string, got 42"),
         (lambda i, t, r: (i, "pick", r), "list of 4 strings"),
         (lambda i, t, r: (i, t, [x[:, :7] for x in r]), r"\(T >= 1, 8\)"),
         (lambda i, t, r: (i, t, [np.full((5, 8), np.nan)] * 4), "NaN"),
@@ -83,6 +84,28 @@ def test_the_trajectory_changes_the_prediction(predictor):
 def test_bad_input_is_a_clear_error(predictor, change, message):
     with pytest.raises(ValueError, match=message):
         predictor.predict_proba(*change(*inputs()))
+
+
+def test_a_long_instruction_is_truncated_to_the_encoder_window_with_a_warning(predictor, recwarn):
+    images, _, trajs = inputs(b=1, seed=5)
+    predictor.predict_proba(images, ["put the green cylinder on the plate"], trajs)
+    assert not [w for w in recwarn if "truncated" in str(w.message)]  # a short one: no warning
+    long = "pick up the red cube that is next to the blue one and " * 5
+    with pytest.warns(UserWarning, match=r"instruction truncated to its first 32 tokens \(it has 6\d; the rest is not read\)"):
+        p1 = predictor.predict_proba(images, [long], trajs)
+    with pytest.warns(UserWarning, match="truncated"):
+        p2 = predictor.predict_proba(images, [long + "then lift it high"], trajs)
+    np.testing.assert_array_equal(p1, p2)  # the words past the window are not read
+    assert np.isfinite(p1).all()
+
+
+def test_unknown_words_are_still_scored(predictor):
+    tokenizer = predictor.text_encoder.tokenizer
+    texts = ["pick up the \N{UNICORN FACE} florbix", "grab the zorblaxian qwfpgj"]
+    assert tokenizer.unk_token_id in tokenizer(texts[0])["input_ids"]  # the emoji is [UNK], the rest word pieces
+    images, _, trajs = inputs(b=2, seed=6)
+    p = predictor.predict_proba(images, texts, trajs)
+    assert p.shape == (2,) and np.all((p >= 0) & (p <= 1))
 
 
 def test_the_shipped_checkpoint_loads_and_scores():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import warnings
 
 import numpy as np
 import torch
@@ -24,7 +25,12 @@ IMAGE_FEATURES = ("global", "high", "mid", "fine", "rgb")
 
 
 class TextEncoder(nn.Module):
-    """Token features of instructions; frozen. ``encode`` caches per distinct string."""
+    """Token features of instructions; frozen. ``encode`` caches per distinct string.
+
+    An instruction longer than ``max_tokens`` tokens (special tokens included) is truncated to its
+    first ``max_tokens``, with a ``UserWarning`` (once per string and encoder, since ``encode``
+    caches); words the vocabulary lacks are split into word pieces (or ``[UNK]``) and still encoded.
+    """
 
     def __init__(self, max_tokens: int = MAX_TEXT_TOKENS):
         super().__init__()
@@ -43,6 +49,7 @@ class TextEncoder(nn.Module):
     @torch.no_grad()
     def forward(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(features (B, L, 384), mask (B, L) True at real tokens) for a batch of strings."""
+        self._warn_if_truncated(texts)
         batch = self.tokenizer(
             list(texts), padding="max_length", truncation=True, max_length=self.max_tokens, return_tensors="pt"
         )
@@ -63,6 +70,16 @@ class TextEncoder(nn.Module):
 
     def token_count(self, text: str) -> int:
         return len(self.tokenizer(text)["input_ids"])
+
+    def _warn_if_truncated(self, texts: list[str]) -> None:
+        counts = [len(ids) for ids in self.tokenizer(list(texts), verbose=False)["input_ids"]]
+        for text, count in zip(texts, counts):
+            if count > self.max_tokens:
+                warnings.warn(
+                    f"instruction truncated to its first {self.max_tokens} tokens (it has {count}; the rest is "
+                    f"not read): {text[:60]!r}{'...' if len(text) > 60 else ''}",
+                    UserWarning, stacklevel=3,
+                )
 
 
 class ImageEncoder(nn.Module):

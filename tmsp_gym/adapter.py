@@ -8,12 +8,46 @@ adapter object that has the same methods (``EnvAdapter`` lists them).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 
+from tmsp_gym.checks import instruction_problem
 from tmsp_gym.chunks import ChunkConverter
 from tmsp_gym.sim import sensor_cameras, sensor_frames
+
+ADAPTER_METHODS = ("frame", "camera", "instruction", "trajectory")  # what every adapter needs
+HOOKS_NOTE = (
+    "frame() -> uint8 (H, W, 3), camera() -> (K, E) or None, instruction() -> str, "
+    "trajectory(actions (T, A)) -> (T, 8); with audit=True also can_audit = True and audit(actions) -> bool"
+)
+
+
+def missing_adapter_methods(adapter: Any) -> list[str]:
+    """The ``EnvAdapter`` methods ``adapter`` lacks (audit is needed only for auditing)."""
+    return [name for name in ADAPTER_METHODS if not callable(getattr(adapter, name, None))]
+
+
+def episode_steps_left(env: gym.Env) -> int | None:
+    """Steps before the env's time limit truncates the episode, or None if it has no known limit.
+
+    Reads the outermost wrapper with a ``_max_episode_steps`` (Gymnasium's ``TimeLimit`` counts its
+    own steps; ManiSkill's ``TimeLimitWrapper`` reads the base env's ``elapsed_steps``).
+    """
+    e = env
+    while isinstance(e, gym.Wrapper):
+        limit = vars(e).get("_max_episode_steps")
+        if limit is not None:
+            if isinstance(e, gym.wrappers.TimeLimit):
+                elapsed = e._elapsed_steps
+            else:
+                elapsed = getattr(e.unwrapped, "elapsed_steps", None)
+            if elapsed is None:
+                return None
+            return int(limit) - int(np.asarray(elapsed).reshape(-1)[0])
+        e = e.env
+    return None
 
 
 @runtime_checkable
@@ -34,6 +68,10 @@ class EnvAdapter(Protocol):
 
     def audit(self, actions: np.ndarray) -> bool: ...
 
+    # Optional: ``steps_left() -> int | None`` (steps before the episode's time limit; without it the
+    # filter reads a TimeLimit wrapper, see ``episode_steps_left``) and ``frame_size`` ((H, W), checked
+    # against the predictor's ``image_size`` when the filter is built).
+
 
 class ManiSkillAdapter:
     """The hooks for a (single-env) ManiSkill env.
@@ -52,13 +90,15 @@ class ManiSkillAdapter:
         if not isinstance(base, BaseEnv):
             raise TypeError(
                 f"ManiSkillAdapter needs a ManiSkill env, got {type(base).__name__}; for another env pass "
-                f"adapter= an object with the tmsp_gym.adapter.EnvAdapter methods"
+                f"adapter= an object with the tmsp_gym.adapter.EnvAdapter methods: {HOOKS_NOTE}"
             )
         if base.num_envs != 1:
             raise ValueError(f"this adapter reads one env; got num_envs={base.num_envs} (use TMSPBatchedSafetyFilter)")
-        cameras = sorted(base.get_sensor_params().keys())
-        if sensor not in cameras:
-            raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras}")
+        check_camera(base, sensor)
+        if isinstance(instruction, str) or not (instruction is None or callable(instruction)):
+            problem = instruction_problem(instruction)
+            if problem:
+                raise ValueError(f"instruction= must be a non-empty string, a callable env -> str or None; {problem}")
         self.env, self.sensor, self.settle_steps = env, sensor, int(settle_steps)
         self._instruction = instruction
         self._convert = ChunkConverter(env)
@@ -66,6 +106,15 @@ class ManiSkillAdapter:
     @property
     def control_mode(self) -> str:
         return self._convert.control_mode
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(H, W) of the camera's frames."""
+        config = self.env.unwrapped._sensors[self.sensor].config
+        return int(config.height), int(config.width)
+
+    def steps_left(self) -> int | None:
+        return episode_steps_left(self.env)
 
     def frame(self) -> np.ndarray:
         return sensor_frames(self.env, self.sensor)[0]
@@ -96,3 +145,15 @@ class ManiSkillAdapter:
         finally:
             snapshot.restore()
         return success
+
+
+def check_camera(base, sensor: str) -> None:
+    """Refuse a ManiSkill env without camera ``sensor``, saying which cameras it has."""
+    cameras = sorted(base.get_sensor_params().keys())
+    if not cameras:
+        raise ValueError(
+            f"{type(base).__name__} has no cameras; the safety filter scores each chunk against an RGB camera "
+            f"frame: give the task a sensor camera (a CameraConfig in _default_sensor_configs, e.g. {sensor!r})"
+        )
+    if sensor not in cameras:
+        raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras} (pass sensor= one of them)")

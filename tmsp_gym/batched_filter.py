@@ -5,11 +5,18 @@ sub-env gets its own accept mask. A batched simulator steps every sub-env togeth
 whose chunk is rejected (or which terminated part-way) holds its robot where it is (see
 ``ChunkConverter.hold_actions``) while the accepted chunks run; its reward is ``reject_reward``.
 Reject mode only: replanning needs a proposer that can re-sample for a subset of sub-envs.
+
+Bad input is handled as in ``TMSPSafetyFilter``, per sub-env: a chunk, frame or instruction the
+checks of ``tmsp_gym.checks`` refuse, or a chunk the adapter cannot convert, is not scored and not
+executed (its reason is ``"unscorable: <kind>: ..."``); a predictor that raises or returns anything
+but finite probabilities in [0, 1] fails closed (default) or open, per ``on_predictor_error``. A
+batch whose shape is not (num_envs, 1..chunk_len, A) is a ValueError: there is no sub-env to blame.
 """
 
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from typing import Any
 
@@ -17,9 +24,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from tmsp_gym.adapter import check_camera
+from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
 from tmsp_gym.decision import check_threshold, decide_batch
-from tmsp_gym.filter import chunk_problem
+from tmsp_gym.filter import PREDICTOR_ERROR_POLICIES
 from tmsp_gym.sim import sensor_cameras, sensor_frames
+
+log = logging.getLogger(__name__)
 
 
 class ManiSkillBatchedAdapter:
@@ -29,9 +40,7 @@ class ManiSkillBatchedAdapter:
         from tmsp_gym.chunks import ChunkConverter
 
         base = env.unwrapped
-        cameras = sorted(base.get_sensor_params().keys())
-        if sensor not in cameras:
-            raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras}")
+        check_camera(base, sensor)
         self.env, self.sensor, self.num_envs = env, sensor, int(base.num_envs)
         self._instruction = instruction
         self.converter = ChunkConverter(env)
@@ -65,14 +74,22 @@ def _as_numpy(x) -> np.ndarray:
 
 class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Reject-mode safety filter over N sub-envs. ``info[info_key]`` holds per-env arrays:
-    p_success (N,), accepted (N,), reason (N strings), steps (N,), and the decision time."""
+    p_success (N,), accepted (N,), reason (N strings), predictor_failed (N,), steps (N,), and the
+    decision time. ``on_predictor_error``: "reject" (fail closed, default) or "execute" (fail
+    open: the chunks the failed call was to score run); ``predictor_errors`` counts failed calls."""
 
     def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *, chunk_len: int = 256,
-                 reject_reward: float = 0.0, info_key: str = "tmsp", sensor: str = "base_camera",
-                 instruction: str | list[str] | None = None, adapter: Any = None):
+                 reject_reward: float = 0.0, on_predictor_error: str = "reject", info_key: str = "tmsp",
+                 sensor: str = "base_camera", instruction: str | list[str] | None = None, adapter: Any = None):
         gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, chunk_len=chunk_len,
-                                                 reject_reward=reject_reward, info_key=info_key, sensor=sensor)
+                                                 reject_reward=reject_reward, on_predictor_error=on_predictor_error,
+                                                 info_key=info_key, sensor=sensor)
         gym.Wrapper.__init__(self, env)
+        if on_predictor_error not in PREDICTOR_ERROR_POLICIES:
+            raise ValueError(
+                f"on_predictor_error must be one of {PREDICTOR_ERROR_POLICIES}, got {on_predictor_error!r}"
+            )
+        self.on_predictor_error, self.predictor_errors = on_predictor_error, 0
         self.adapter = adapter if adapter is not None else ManiSkillBatchedAdapter(env, sensor, instruction)
         self.num_envs = int(self.adapter.num_envs)
         if predictor is None:
@@ -80,6 +97,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
             predictor = TMSPPredictor.from_pretrained()
         self.predictor = predictor
+        self.image_size = getattr(predictor, "image_size", None)
         self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
         self.reject_reward, self.info_key = float(reject_reward), info_key
         single = getattr(env.unwrapped, "single_action_space", env.action_space)
@@ -99,47 +117,76 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, chunks):
         t0 = time.perf_counter()
         chunks = _as_numpy(chunks)
-        p, reasons = self._score(chunks)
-        accept = decide_batch(p, self.threshold)
+        p, reasons, failed = self._score(chunks)
+        accept = decide_batch(p, self.threshold) | (failed & (self.on_predictor_error == "execute"))
         decision_time = time.perf_counter() - t0
         obs, reward, terminated, truncated, info, steps = self._execute(chunks, accept)
         info = dict(info)
         if self.info_key in info:
             raise KeyError(f"info already has a {self.info_key!r} entry from the wrapped env; pass another info_key=")
+        verdicts = ["predictor_error_fail_open" if a and f else "accepted" if a else r
+                    for a, f, r in zip(accept, failed, reasons)]
         info[self.info_key] = dict(
-            p_success=p, accepted=accept, threshold=self.threshold, steps=steps,
-            reason=np.array(["accepted" if a else r for a, r in zip(accept, reasons)]), decision_time_s=decision_time,
+            p_success=p, accepted=accept, threshold=self.threshold, steps=steps, reason=np.array(verdicts),
+            predictor_failed=failed, decision_time_s=decision_time,
         )
         return obs, reward, terminated, truncated, info
 
-    def _score(self, chunks: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        """p (N,) with NaN for a chunk that cannot be scored, and a reason per sub-env."""
+    def _score(self, chunks: np.ndarray) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """p (N,) with NaN for a chunk that cannot be scored, a reason per sub-env, and (N,) True
+        where the predictor failed on the sub-env's chunk."""
         n = self.num_envs
-        p, reasons = np.full(n, np.nan), ["below_threshold"] * n
+        p, reasons, failed = np.full(n, np.nan), ["below_threshold"] * n, np.zeros(n, dtype=bool)
         if chunks.ndim != 3 or chunks.shape[0] != n or chunks.shape[2] != len(self.single_low) or chunks.shape[1] < 1:
             raise ValueError(f"chunks must be (num_envs={n}, T >= 1, {len(self.single_low)}), got {chunks.shape}")
         if chunks.shape[1] > self.action_space.shape[1]:
             raise ValueError(f"chunks are longer ({chunks.shape[1]}) than chunk_len={self.action_space.shape[1]}")
-        trajectories, valid = [], []
+        pending = []  # sub-envs whose chunk passes the checks
         for i in range(n):
-            c = chunks[i]
-            problem = chunk_problem(c, self.action_space.low[i], self.action_space.high[i])
+            problem = chunk_problem(chunks[i], self.action_space.low[i], self.action_space.high[i])
+            if problem:
+                reasons[i] = f"unscorable: {problem}"
+            else:
+                pending.append(i)
+        if not pending:
+            return p, reasons, failed  # nothing to score: no render
+        frames, cameras, instructions = self.adapter.frames(), self.adapter.cameras(), self.adapter.instructions()
+        trajectories, valid = [], []
+        for i in pending:
+            problem, traj = self._check(chunks[i], i, frames[i], instructions[i])
             if problem:
                 reasons[i] = f"unscorable: {problem}"
                 continue
-            trajectories.append(self.adapter.trajectory(c.astype(np.float32), i))
+            trajectories.append(traj)
             valid.append(i)
-        if valid:
-            frames, cameras = self.adapter.frames(), self.adapter.cameras()
-            instructions = self.adapter.instructions()
-            try:
-                scores = np.asarray(self.predictor.predict_proba(
-                    frames[valid], [instructions[i] for i in valid], trajectories, cameras=[cameras[i] for i in valid]))
-                p[valid] = np.where(np.isfinite(scores), scores, np.nan)
-            except Exception as error:  # fail closed: no sub-env runs an unscored chunk
-                for i in valid:
-                    reasons[i] = f"predictor_error: {type(error).__name__}"
-        return p, reasons
+        if not valid:
+            return p, reasons, failed
+        try:
+            scores = np.asarray(self.predictor.predict_proba(
+                np.stack([frames[i] for i in valid]), [instructions[i] for i in valid], trajectories,
+                cameras=[cameras[i] for i in valid]))
+            problem = probability_problem(scores, len(valid))
+            if problem:
+                raise FloatingPointError(f"predictor output: {problem}")
+            p[valid] = scores
+        except Exception as error:  # fail closed or open, as configured; never execute silently
+            log.warning("predictor failed (%s: %s); on_predictor_error=%s", type(error).__name__, error, self.on_predictor_error)
+            self.predictor_errors += 1
+            failed[valid] = True
+            for i in valid:
+                reasons[i] = f"predictor_error: {type(error).__name__}"
+        return p, reasons, failed
+
+    def _check(self, chunk: np.ndarray, i: int, frame, instruction) -> tuple[str | None, np.ndarray | None]:
+        """(problem, None) for a sub-env whose frame, instruction or chunk conversion fails, else
+        (None, its trajectory)."""
+        problem = frame_problem(frame, self.image_size) or instruction_problem(instruction)
+        if problem:
+            return problem, None
+        try:
+            return None, self.adapter.trajectory(chunk.astype(np.float32), i)
+        except ValueError as error:
+            return f"no_trajectory: {error}", None
 
     def _execute(self, chunks: np.ndarray, accept: np.ndarray):
         n, length = chunks.shape[:2]

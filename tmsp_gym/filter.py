@@ -18,14 +18,18 @@ import copy
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from tmsp_gym.accounting import EpisodeStats
+from tmsp_gym.adapter import HOOKS_NOTE, ManiSkillAdapter, episode_steps_left, missing_adapter_methods
+from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
 from tmsp_gym.decision import FALLBACKS, MODES, Decision, best_passing, check_threshold, fallback_decision
 
+__all__ = ["TMSPSafetyFilter", "chunk_problem", "chunk_actions", "PREDICTOR_ERROR_POLICIES"]
 log = logging.getLogger(__name__)
 PREDICTOR_ERROR_POLICIES = ("reject", "execute")
 
@@ -35,23 +39,26 @@ def _max_or_nan(p: np.ndarray) -> float:
     return float(finite.max()) if len(finite) else float("nan")
 
 
-def chunk_problem(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> str | None:
-    """Why a (T, A) chunk cannot be scored against (chunk_len, A) bounds, or None if it can."""
-    max_len, dim = low.shape
-    if actions.ndim != 2 or actions.shape[1] != dim or not 1 <= len(actions) <= max_len:
-        return f"bad_shape: expected (1..{max_len}, {dim}), got {actions.shape}"
-    if not np.issubdtype(actions.dtype, np.number):
-        return f"bad_dtype: expected a numeric array, got {actions.dtype}"
-    if not np.isfinite(actions).all():
-        return "non_finite: the chunk holds NaN or inf"
-    if (actions < low[: len(actions)]).any() or (actions > high[: len(actions)]).any():
-        return "out_of_bounds: actions outside the env's action space"
-    return None
-
-
 def chunk_actions(proposal: Any) -> np.ndarray:
     """Actions of a proposal: an ``agents.base.Chunk`` or anything array-like."""
     return np.asarray(getattr(proposal, "actions", proposal))
+
+
+@dataclass
+class _Candidates:
+    """The candidates of one step: what each would run (None: unscorable), how many of its actions
+    were dropped because the episode ends first, its probability (NaN: not scored) and reason."""
+
+    runs: list[np.ndarray | None] = field(default_factory=list)
+    dropped: list[int] = field(default_factory=list)
+    p: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    reasons: list[str] = field(default_factory=list)
+
+    def extend(self, other: _Candidates) -> None:
+        self.runs += other.runs
+        self.dropped += other.dropped
+        self.p = np.concatenate([self.p, other.p])
+        self.reasons += other.reasons
 
 
 class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -60,9 +67,24 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Chunks of any length 1..chunk_len are accepted. ``info[info_key]`` per step: p_success (of the
     executed candidate, else the best scored), p_candidates, threshold, accepted/executed, chosen
     (candidate index, -1: none), replans, reason, candidate_reasons, predictor_failed,
-    decision_time_s, execution_time_s, steps, chunk_success (False when nothing ran),
+    decision_time_s, execution_time_s, steps, dropped_steps, chunk_success (False when nothing ran),
     replan_wanted, audit; at episode end also ``episode`` (``EpisodeStats``). Every value has one
-    type across steps, so ``gymnasium.vector`` can stack infos. Args:
+    type across steps, so ``gymnasium.vector`` can stack infos.
+
+    Bad input never runs. A candidate the filter cannot score is not executed, and
+    ``candidate_reasons`` says why, as ``"kind: expected ..., got ..."`` (``tmsp_gym.checks``):
+    bad_shape (not (1..chunk_len, A), empty included), bad_dtype (not real numbers), non_finite,
+    out_of_bounds (outside the env's action space), no_trajectory (the adapter cannot convert it),
+    episode_over (no steps left: reset), bad_frame (the camera frame is not uint8 (H, W, 3) of the
+    predictor's size), blank_frame (every pixel the same: the camera failed; fail closed, warned once
+    in the log), bad_instruction (not a non-empty string). These are refused whatever
+    ``on_predictor_error`` says: fail-open is for the predictor, not for inputs. A chunk longer than
+    the episode has left (the env's time limit, ``tmsp_gym.adapter.episode_steps_left``) is cut to
+    the part that can run, and that part is what is scored, audited and executed (the robot could
+    not run the rest before the episode is truncated); ``dropped_steps`` counts what was cut.
+    Exceptions raised by the env or the adapter itself propagate (nothing is executed). Instructions
+    longer than the text encoder's window are truncated by it, with a warning; unknown words are
+    scored (the tokenizer splits them into word pieces). Args:
         env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
         predictor: anything with ``predict_proba(images, instructions, trajectories, cameras=)``;
             None loads the shipped checkpoint (``tmsp.TMSPPredictor.from_pretrained()``).
@@ -80,7 +102,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         audit: measurement only; every candidate not executed is also run from a snapshot to learn
             its true outcome (the state is restored), so each rejection is known true or false.
         on_predictor_error: "reject" (fail closed, default) or "execute" (fail open) when the
-            predictor raises or returns a non-finite probability; counted either way.
+            predictor raises or returns anything but (n,) finite probabilities in [0, 1]; counted
+            either way, in ``predictor_failed`` and the episode's ``predictor_errors``.
         info_key: where the decision record goes in ``info`` (refused if the env uses it).
         record_times: put wall-clock decision/execution times in ``info`` (False: None there,
             for checkers that require equal infos for equal seeds, like gymnasium's ``check_env``;
@@ -121,17 +144,16 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         self._check_options(mode, fallback, on_predictor_error, chunk_len, max_replans, candidates_per_round, proposer)
         if adapter is None:
-            from tmsp_gym.adapter import ManiSkillAdapter
-
             adapter = ManiSkillAdapter(env, sensor=sensor, instruction=instruction, settle_steps=settle_steps)
-        if audit and not getattr(adapter, "can_audit", False):
-            raise ValueError(f"audit=True needs an adapter that can audit; {type(adapter).__name__} cannot")
+        self._check_adapter(adapter, audit)
         self.adapter = adapter
         if predictor is None:
             from tmsp import TMSPPredictor
 
             predictor = TMSPPredictor.from_pretrained()
         self.predictor = predictor
+        self.image_size = getattr(predictor, "image_size", None)  # the frame side it reads; None: any
+        self._check_frame_size(adapter, self.image_size)
         self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
         self.mode, self.proposer, self.fallback = mode, proposer, fallback
         self.max_replans, self.candidates_per_round = max_replans, candidates_per_round
@@ -144,6 +166,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_success = False
         self._proposal_time = 0.0
         self._scene: tuple | None = None
+        self._steps_left: int | None = None
+        self._warned: set[str] = set()
 
     # ----- construction checks ---------------------------------------------------------------------
     @staticmethod
@@ -161,6 +185,26 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         if mode == "replan" and proposer is None:
             raise ValueError("mode='replan' needs a proposer (a ChunkPolicy or a callable (obs, feedback) -> chunk)")
+
+    @staticmethod
+    def _check_adapter(adapter, audit: bool) -> None:
+        missing = missing_adapter_methods(adapter)
+        if missing:
+            raise TypeError(
+                f"adapter {type(adapter).__name__} lacks the tmsp_gym.adapter.EnvAdapter methods {missing}; "
+                f"an adapter needs {HOOKS_NOTE}"
+            )
+        if audit and not (getattr(adapter, "can_audit", False) and callable(getattr(adapter, "audit", None))):
+            raise ValueError(f"audit=True needs an adapter that can audit; {type(adapter).__name__} cannot")
+
+    @staticmethod
+    def _check_frame_size(adapter, image_size: int | None) -> None:
+        size = getattr(adapter, "frame_size", None)
+        if image_size is not None and size is not None and tuple(size) != (image_size, image_size):
+            raise ValueError(
+                f"the camera renders {size[0]}x{size[1]} frames but the predictor reads {image_size}x{image_size}; "
+                f"make the env with a {image_size}x{image_size} camera (TMSP* tasks: camera_size={image_size})"
+            )
 
     @staticmethod
     def _chunk_space(space: gym.Space, chunk_len: int) -> gym.spaces.Box:
@@ -182,14 +226,16 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         t0 = time.perf_counter()
         self._proposal_time, self._scene = 0.0, None
-        decision, pool, p_all, reasons, rounds, predictor_failed = self._decide(action)
+        hook = getattr(self.adapter, "steps_left", None)
+        self._steps_left = hook() if callable(hook) else episode_steps_left(self.env)
+        decision, cands, rounds, predictor_failed = self._decide(action)
         decision_time = time.perf_counter() - t0 - self._proposal_time  # the policy's own time is not the filter's
         self.stats.decisions += 1
         self.stats.decision_time_s += decision_time
-        audits = self._audit_rejected(pool, p_all, reasons, decision) if self.audit else {}
-        record = self._decision_record(decision, p_all, reasons, rounds, predictor_failed, decision_time, audits)
+        audits = self._audit_rejected(cands, decision) if self.audit else {}
+        record = self._decision_record(decision, cands, rounds, predictor_failed, decision_time, audits)
         if decision.accepted:
-            obs, reward, terminated, truncated, info = self._execute(chunk_actions(pool[decision.index]), record)
+            obs, reward, terminated, truncated, info = self._execute(cands.runs[decision.index], record)
         else:
             # A copy: gymnasium users may keep and modify what they were given (the checker tests it).
             obs, reward, terminated, info = copy.deepcopy(self._last_obs), self.reject_reward, False, {}
@@ -205,40 +251,38 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info[self.info_key] = record
         return obs, reward, terminated, truncated, info
 
-    def _decision_record(self, decision, p_all, reasons, rounds, predictor_failed, decision_time, audits) -> dict:
+    def _decision_record(self, decision, cands: _Candidates, rounds, predictor_failed, decision_time, audits) -> dict:
+        p_all = cands.p
         return dict(
             p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
             p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
             executed=decision.accepted, chosen=-1 if decision.index is None else decision.index, replans=rounds,
-            reason=decision.reason, candidate_reasons=reasons, predictor_failed=predictor_failed,
+            reason=decision.reason, candidate_reasons=list(cands.reasons), predictor_failed=predictor_failed,
+            dropped_steps=cands.dropped[decision.index] if decision.accepted else 0,
             decision_time_s=decision_time, proposal_time_s=self._proposal_time, audit=audits,
         )
 
     # ----- deciding ------------------------------------------------------------------------------
-    def _decide(self, first):
-        pool = [first]
-        p_all, reasons, predictor_failed = self._score(pool)
-        decision = best_passing(p_all, self.threshold)
-        if predictor_failed and self.on_predictor_error == "execute" and reasons[0] == "predictor_error":
-            return Decision(0, "predictor_error_fail_open"), pool, p_all, reasons, 0, True
+    def _decide(self, first) -> tuple[Decision, _Candidates, int, bool]:
+        cands, predictor_failed = self._score([first])
+        decision = best_passing(cands.p, self.threshold)
+        if predictor_failed and self.on_predictor_error == "execute" and cands.reasons[0] == "predictor_error":
+            return Decision(0, "predictor_error_fail_open"), cands, 0, True
         rounds = 0
         if self.mode == "replan":
             while not decision.accepted and rounds < self.max_replans:
                 rounds += 1
                 self.stats.replans += 1
-                feedback = dict(round=rounds, p_success=list(p_all), threshold=self.threshold, reason=decision.reason)
-                new = [self._propose(feedback) for _ in range(self.candidates_per_round)]
-                p_new, r_new, failed = self._score(new)
+                feedback = dict(round=rounds, p_success=list(cands.p), threshold=self.threshold, reason=decision.reason)
+                new, failed = self._score([self._propose(feedback) for _ in range(self.candidates_per_round)])
                 predictor_failed |= failed
-                round_decision = best_passing(p_new, self.threshold)
+                round_decision = best_passing(new.p, self.threshold)
                 if round_decision.accepted:
-                    decision = Decision(len(pool) + round_decision.index, "accepted_after_replan")
-                pool += new
-                p_all = np.concatenate([p_all, p_new])
-                reasons += r_new
+                    decision = Decision(len(cands.p) + round_decision.index, "accepted_after_replan")
+                cands.extend(new)
             if not decision.accepted:
-                decision = fallback_decision(p_all, self.fallback)
-        return decision, pool, p_all, reasons, rounds, predictor_failed
+                decision = fallback_decision(cands.p, self.fallback)
+        return decision, cands, rounds, predictor_failed
 
     def _propose(self, feedback: dict) -> Any:
         t0 = time.perf_counter()
@@ -249,38 +293,55 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         finally:
             self._proposal_time += time.perf_counter() - t0
 
-    def _score(self, proposals: list) -> tuple[np.ndarray, list[str], bool]:
-        """p per proposal (NaN when it cannot be scored), a reason per proposal, predictor failed."""
-        p = np.full(len(proposals), np.nan)
-        reasons, trajectories = [], []
+    def _score(self, proposals: list) -> tuple[_Candidates, bool]:
+        """The candidates (p NaN where a proposal cannot be scored), and whether the predictor failed."""
+        cands = _Candidates(p=np.full(len(proposals), np.nan))
+        trajectories = []
         for proposal in proposals:
-            problem, traj = self._trajectory_or_problem(proposal)
-            reasons.append(problem or "scored")
+            problem, run, dropped, traj = self._runnable(proposal)
+            cands.reasons.append(problem or "scored")
+            cands.runs.append(run)
+            cands.dropped.append(dropped)
             trajectories.append(traj)
+        valid = [i for i, r in enumerate(cands.reasons) if r == "scored"]
+        scene_problem = self._scene_problem() if valid else None
+        if scene_problem:  # the frame or instruction is bad: nothing can be scored
+            for i in valid:
+                cands.reasons[i] = scene_problem
+            valid = []
         self.stats.proposals += len(proposals)
-        self.stats.unscorable += sum(r != "scored" for r in reasons)
-        valid = [i for i, r in enumerate(reasons) if r == "scored"]
+        self.stats.unscorable += sum(r != "scored" for r in cands.reasons)
         if not valid:
-            return p, reasons, False
+            return cands, False
         try:
-            p[valid] = self._predict([trajectories[i] for i in valid])
+            cands.p[valid] = self._predict([trajectories[i] for i in valid])
         except Exception as error:  # fail closed or open, as configured; never execute silently
             log.warning("predictor failed (%s: %s); on_predictor_error=%s", type(error).__name__, error, self.on_predictor_error)
             self.stats.predictor_errors += 1
             for i in valid:
-                reasons[i] = "predictor_error"
-            return np.full(len(proposals), np.nan), reasons, True
-        return p, reasons, False
+                cands.reasons[i] = "predictor_error"
+            cands.p[:] = np.nan
+            return cands, True
+        return cands, False
 
-    def _trajectory_or_problem(self, proposal) -> tuple[str | None, np.ndarray | None]:
-        actions = chunk_actions(proposal)
+    def _runnable(self, proposal) -> tuple[str | None, np.ndarray | None, int, np.ndarray | None]:
+        """(problem, the float32 actions that would run, how many were cut, their planned trajectory):
+        the chunk cut to the steps the episode has left; a problem and Nones when it cannot be scored."""
+        try:
+            actions = chunk_actions(proposal)
+        except (TypeError, ValueError) as error:  # ragged lists, objects numpy cannot read
+            return f"bad_shape: expected a {self.action_space.shape[1]}-column array, got {error}", None, 0, None
         problem = chunk_problem(actions, self.action_space.low, self.action_space.high)
         if problem:
-            return problem, None
+            return problem, None, 0, None
+        if self._steps_left is not None and self._steps_left < 1:
+            return "episode_over: the episode has no steps left (truncated); call reset()", None, 0, None
+        run = actions[: self._steps_left].astype(np.float32)
         try:
-            return None, self.adapter.trajectory(actions.astype(np.float32))
+            traj = self.adapter.trajectory(run)
         except ValueError as error:
-            return f"no_trajectory: {error}", None
+            return f"no_trajectory: {error}", None, 0, None
+        return None, run, len(actions) - len(run), traj
 
     def _scene_inputs(self) -> tuple[np.ndarray, str, Any]:
         """The frame, instruction and camera of this step, fetched once: replanning rounds share them
@@ -289,27 +350,38 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._scene = (self.adapter.frame(), self.adapter.instruction(), self.adapter.camera())
         return self._scene
 
+    def _scene_problem(self) -> str | None:
+        """Why this step's frame or instruction cannot be scored (warned once per kind), or None."""
+        frame, instruction, _ = self._scene_inputs()
+        problem = frame_problem(frame, self.image_size) or instruction_problem(instruction)
+        kind = problem.split(":")[0] if problem else None
+        if kind and kind not in self._warned:
+            self._warned.add(kind)
+            log.warning("safety filter: %s; its candidates are not scored nor executed (warned once)", problem)
+        return problem
+
     def _predict(self, trajectories: list[np.ndarray]) -> np.ndarray:
         frame, instruction, camera = self._scene_inputs()
         n = len(trajectories)
         cameras = [camera] * n if camera is not None else None
         p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras))
-        if p.shape != (n,) or not np.isfinite(p).all():
-            raise FloatingPointError(f"predictor returned {p.shape} with non-finite values; expected ({n},) finite")
-        return p
+        problem = probability_problem(p, n)
+        if problem:
+            raise FloatingPointError(f"predictor output: {problem}")
+        return p.astype(np.float64)
 
     # ----- acting ----------------------------------------------------------------------------------
-    def _audit_rejected(self, pool: list, p_all: np.ndarray, reasons: list[str], decision: Decision) -> dict[str, list]:
+    def _audit_rejected(self, cands: _Candidates, decision: Decision) -> dict[str, list]:
         """True outcome of each rejected candidate (below threshold or unscorable by the predictor).
         The executed one and those that passed but lost to a better one are not rejections: None."""
         outcomes: list[bool | None] = []
-        for i, proposal in enumerate(pool):
-            passed = np.isfinite(p_all[i]) and p_all[i] >= self.threshold
-            runnable = reasons[i] in ("scored", "predictor_error")
+        for i, run in enumerate(cands.runs):
+            passed = np.isfinite(cands.p[i]) and cands.p[i] >= self.threshold
+            runnable = cands.reasons[i] in ("scored", "predictor_error")
             if i == decision.index or passed or not runnable:
                 outcomes.append(None)
                 continue
-            would_succeed = bool(self.adapter.audit(chunk_actions(proposal).astype(np.float32)))
+            would_succeed = bool(self.adapter.audit(run))
             self.stats.record_audit(would_succeed)
             outcomes.append(would_succeed)
         return dict(would_succeed=outcomes)
