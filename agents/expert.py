@@ -143,15 +143,18 @@ class ScriptedExpert:
 
     def start_keyframe(self) -> Keyframe:
         """Where the chunk starts: the TCP as it is now."""
-        tcp = self.env.unwrapped.agent.tcp.pose
+        base: Any = self.env.unwrapped  # a ManiSkill BaseEnv
+        tcp = base.agent.tcp.pose
         w, x, y, z = tcp.q[0].cpu().numpy()
         # For R = Rz(yaw) Rx(pi), the TCP x axis is (cos yaw, sin yaw, 0).
         yaw = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-        return Keyframe(tuple(float(v) for v in tcp.p[0].cpu().numpy()), float(yaw), GRIPPER_OPEN)
+        x, y, z = (float(v) for v in tcp.p[0].cpu().numpy())
+        return Keyframe((x, y, z), float(yaw), GRIPPER_OPEN)
 
     def plan(self, target_actor=None, target_shape: str | None = None) -> list[Keyframe]:
         """Keyframes for the current task; ``target_actor`` overrides which object is handled."""
-        task = self.env.unwrapped.task_spec()
+        base: Any = self.env.unwrapped
+        task = base.task_spec()
         actor = target_actor if target_actor is not None else task.target_actor
         shape = target_shape if target_shape is not None else task.target.shape
         xyz = actor.pose.p[0].cpu().numpy()

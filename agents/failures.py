@@ -73,7 +73,8 @@ def midair_release(plan: list[Keyframe], family: str, rng: np.random.Generator) 
     for k in plan:
         if k.phase == phase and not released:
             t = rng.uniform(0.4, 0.8) if family == "pick" else rng.uniform(0.3, 0.7)
-            mid = tuple(float(a + t * (b - a)) for a, b in zip(prev.pos, k.pos))
+            mid = (float(prev.pos[0] + t * (k.pos[0] - prev.pos[0])), float(prev.pos[1] + t * (k.pos[1] - prev.pos[1])),
+                   float(prev.pos[2] + t * (k.pos[2] - prev.pos[2])))
             out.append(replace(k, pos=mid, hold=0))
             out.append(replace(k, pos=mid, gripper=GRIPPER_OPEN, hold=3, phase="release_midair"))
             released = True

@@ -51,8 +51,9 @@ class MotionPlanningExpert:
         env_id = env.unwrapped.spec.id if env.unwrapped.spec else None
         if env_id not in SOLUTIONS:
             raise ValueError(f"no motion-planning solution for {env_id!r}; available: {sorted(SOLUTIONS)}")
-        if env.unwrapped.control_mode != self.control_mode:
-            raise ValueError(f"the motion planner needs control_mode='pd_joint_pos', env has {env.unwrapped.control_mode!r}")
+        base: Any = env.unwrapped  # a ManiSkill BaseEnv
+        if base.control_mode != self.control_mode:
+            raise ValueError(f"the motion planner needs control_mode='pd_joint_pos', env has {base.control_mode!r}")
         module = importlib.import_module(f"mani_skill.examples.motionplanning.panda.solutions.{SOLUTIONS[env_id]}")
         self.solve = module.solve
         self.env = env

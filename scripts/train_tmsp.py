@@ -2,7 +2,8 @@
 
     python scripts/train_tmsp.py --data data/paper --out runs/full-s0 --variant full --seed 0
 
-Frozen features are extracted once into DATA/features/; later runs reuse them.
+Frozen features are extracted once into DATA/features/; later runs reuse them. Each epoch saves
+OUT/last; run the same command again after a kill and training continues where it stopped.
 """
 
 from __future__ import annotations
@@ -46,11 +47,14 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-resume", action="store_true",
+                   help="start over even if OUT/last holds the state of an interrupted run (default: resume it; "
+                        "it must have been started with the same options, --threads aside)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cfg = TrainConfig(
         data=a.data, extra_data=tuple(a.extra_data), out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
-        batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
+        batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress, resume=not a.no_resume,
         model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )
     results = train(cfg)

@@ -3,16 +3,28 @@
 from __future__ import annotations
 
 import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
 
+import tmsp.train
 from tests.test_data import make_dataset
 from tmsp.config import ModelConfig, TrainConfig
 from tmsp.features import batch_from_features, concat_features, load_or_extract
 from tmsp.predictor import TMSPPredictor
 from tmsp.train import train
+from tmsp.train_state import META_KEY, STATE_FILE
+
+ROOT = Path(__file__).resolve().parents[1]
+EPOCHS = 12  # resume tests: long enough that a SIGKILL lands mid-run, patience EPOCHS so none stops early
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +41,11 @@ def other_dataset(tmp_path_factory):
     return root
 
 
-def run(dataset, out, seed=0, variant="full", extra_data=()):
+def run(dataset, out, seed=0, variant="full", extra_data=(), **overrides):
+    options = {**dict(epochs=2, batch_size=8, num_threads=1, progress=False), **overrides}
     cfg = TrainConfig(
-        data=str(dataset), out=str(out), seed=seed, epochs=2, batch_size=8, num_threads=1, progress=False,
-        variant=variant, model=ModelConfig.for_variant(variant), extra_data=tuple(map(str, extra_data)),
+        data=str(dataset), out=str(out), seed=seed, variant=variant, model=ModelConfig.for_variant(variant),
+        extra_data=tuple(map(str, extra_data)), **options,
     )
     return train(cfg)
 
@@ -91,3 +104,108 @@ def test_extra_data_joins_training_and_is_tested_apart(dataset, other_dataset, t
     assert len(meta["extra_data_manifest_sha256"]) == 1
     with pytest.raises(ValueError, match="repeats the primary"):
         TrainConfig(data=str(dataset), out=str(tmp_path), extra_data=(str(dataset),))
+
+
+# ----- resuming after a kill -------------------------------------------------------------------
+class Killed(Exception):
+    """Stands for a kill at a chosen moment of an epoch."""
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(dataset, tmp_path_factory):
+    # Extract first: a run that extracts the features itself differs at ~1e-7 from runs on the cache.
+    for split in ("train", "val", "test"):
+        load_or_extract(dataset, split)
+    out = tmp_path_factory.mktemp("uninterrupted")
+    return run(dataset, out, epochs=EPOCHS, patience=EPOCHS), out
+
+
+def log_rows(out: Path) -> list[dict[str, str]]:
+    """log.csv without its timing column."""
+    return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(open(out / "log.csv"))]
+
+
+def saved_epoch(out: Path) -> int:
+    with safe_open(str(out / "last" / STATE_FILE), framework="pt") as f:
+        return json.loads(f.metadata()[META_KEY])["epoch"]
+
+
+def assert_same_run(result: dict, out: Path, reference: dict, reference_out: Path, atol: float = 0.0) -> None:
+    """Same best epoch, test metrics to 1e-6, log and final weights of every epoch."""
+    assert result["best_epoch"] == reference["best_epoch"]
+    a, b = result["test"]["overall"], reference["test"]["overall"]
+    assert a["confusion"] == b["confusion"]
+    for key in ("accuracy", "auroc", "f1", "precision", "recall", "ece"):
+        assert a[key] == pytest.approx(b[key], abs=1e-6, nan_ok=True), key
+    for key in ("threshold", "temperature"):
+        assert result[key] == pytest.approx(reference[key], abs=1e-6), key
+    assert log_rows(out) == log_rows(reference_out)
+    last, ref = load_file(str(out / "last" / STATE_FILE)), load_file(str(reference_out / "last" / STATE_FILE))
+    assert last.keys() == ref.keys()
+    for k in ref:
+        torch.testing.assert_close(last[k], ref[k], rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize(("kill_epoch", "before_save"), [(0, False), (3, True)])
+def test_killed_then_resumed_run_equals_an_uninterrupted_one(dataset, uninterrupted, tmp_path, monkeypatch,
+                                                              kill_epoch, before_save):
+    """Killed right after epoch k's state was saved, or after its log row but before its state."""
+    real_save = tmsp.train.save_train_state
+
+    def save_then_die(folder, state, *args):
+        if before_save and state.epoch == kill_epoch:
+            raise Killed
+        path = real_save(folder, state, *args)
+        if state.epoch == kill_epoch:
+            raise Killed
+        return path
+
+    monkeypatch.setattr(tmsp.train, "save_train_state", save_then_die)
+    out = tmp_path / "killed"
+    with pytest.raises(Killed):
+        run(dataset, out, epochs=EPOCHS, patience=EPOCHS)
+    saved = kill_epoch - 1 if before_save else kill_epoch
+    assert saved_epoch(out) == saved and len(log_rows(out)) == kill_epoch + 1
+    monkeypatch.undo()
+    result = run(dataset, out, epochs=EPOCHS, patience=EPOCHS)
+    reference, reference_out = uninterrupted
+    assert_same_run(result, out, reference, reference_out)
+    assert [int(r["epoch"]) for r in log_rows(out)] == list(range(EPOCHS))  # the re-run epoch logged once
+
+
+def test_resume_checks_the_config(dataset, uninterrupted, tmp_path):
+    reference, reference_out = uninterrupted
+    out = tmp_path / "copy"
+    out.mkdir()
+    (out / "last").mkdir()
+    (out / "last" / STATE_FILE).write_bytes((reference_out / "last" / STATE_FILE).read_bytes())
+    with pytest.raises(ValueError, match=r"another train config; differing fields: lr \(saved 0.0003, now 0.001\)"):
+        run(dataset, out, epochs=EPOCHS, patience=EPOCHS, lr=1e-3)
+    # A finished run resumes with nothing left to train (threads may differ), and ends the same.
+    again = run(dataset, out, epochs=EPOCHS, patience=EPOCHS, num_threads=2)
+    assert again["best_epoch"] == reference["best_epoch"] and log_rows(out) == []  # no epoch was re-run
+    assert again["test"]["overall"]["confusion"] == reference["test"]["overall"]["confusion"]
+    # resume=False starts over.
+    fresh = run(dataset, out, epochs=2, lr=1e-3, resume=False)
+    assert len(log_rows(out)) == 2 and fresh["best_epoch"] in (0, 1) and saved_epoch(out) == 1
+
+
+def test_sigkilled_script_resumes_to_the_same_result(dataset, uninterrupted, tmp_path):
+    out = tmp_path / "sigkill"
+    args = [sys.executable, str(ROOT / "scripts" / "train_tmsp.py"), "--data", str(dataset), "--out", str(out),
+            "--epochs", str(EPOCHS), "--patience", str(EPOCHS), "--batch-size", "8", "--threads", "1", "--no-progress"]
+    with open(tmp_path / "first.log", "w") as log:
+        proc = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 180
+        while not (out / "last" / STATE_FILE).is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        proc.kill()  # SIGKILL: no cleanup of any kind
+        proc.wait()
+    assert proc.returncode == -9, (tmp_path / "first.log").read_text()[-2000:]
+    assert not (out / "results.json").exists() and saved_epoch(out) < EPOCHS - 1
+    second = subprocess.run(args, cwd=ROOT, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "resuming" in second.stderr
+    reference, reference_out = uninterrupted
+    result = json.loads((out / "results.json").read_text())
+    assert_same_run(result, out, reference, reference_out, atol=1e-6)  # bitwise in practice

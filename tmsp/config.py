@@ -101,6 +101,9 @@ class TrainConfig:
     patience: int = 6  # epochs without validation improvement before stopping
     num_threads: int = 2
     progress: bool = True
+    # Continue from out/last (saved every epoch) when it is there. A resumed run may change only
+    # out, progress, num_threads and resume; any other difference is a ValueError naming the fields.
+    resume: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from tmsp.storage import read_shard
+from tmsp.storage import SceneRecord, read_shard
 
 SPLITS = ("train", "val", "test")
 
@@ -36,7 +36,7 @@ class TMSPDataset(Dataset):
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         self.root = Path(root)
         self.manifest = load_manifest(root)
-        self.scenes = []
+        self.scenes: list[SceneRecord] = []
         self.index: list[tuple[int, int]] = []  # (scene, sample) per item
         for name in self.manifest["shards"]:
             if not name.startswith(split + "-"):

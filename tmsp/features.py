@@ -68,7 +68,7 @@ def cache_key(root: str | Path, resample: int) -> str:
 def extract_split(ds: TMSPDataset, image_encoder, text_encoder, resample: int, batch: int = 32) -> dict:
     """All features of one split: scene images once, each distinct instruction once."""
     frames = np.stack([s.frame for s in ds.scenes])
-    img = {k: [] for k in IMAGE_FEATURES}
+    img: dict[str, list[torch.Tensor]] = {k: [] for k in IMAGE_FEATURES}
     for i in range(0, len(frames), batch):
         out = image_encoder(frames[i : i + batch])
         for k in img:

@@ -1,7 +1,8 @@
 """Training on cached frozen features: seeded, early-stopped on validation, CSV-logged.
 
 ``train(cfg)`` returns a plain dict (best epoch, validation and test metrics, paths) and writes a
-checkpoint (safetensors + JSON) with the decision threshold calibrated on validation.
+checkpoint (safetensors + JSON) with the decision threshold calibrated on validation, and, every
+epoch, a resumable state ``out/last`` from which a killed run continues (``tmsp.train_state``).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -23,8 +25,17 @@ from tmsp.data import load_manifest
 from tmsp.features import batch_from_features, concat_features, load_or_extract
 from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
 from tmsp.model import TMSPModel
+from tmsp.train_state import (
+    TrainState,
+    has_train_state,
+    load_train_state,
+    remove_train_state,
+    save_train_state,
+)
 
 log = logging.getLogger(__name__)
+LAST = "last"  # the resumable state's folder in out/
+LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"]
 
 
 def manifest_hash(root: str | Path) -> str:
@@ -107,6 +118,14 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator) -
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Train, early-stopped on validation loss; calibrate on validation; evaluate on test.
+
+    Every epoch also saves ``out/last`` (see ``tmsp.train_state``). With ``cfg.resume`` and a saved
+    state, training continues after the state's epoch and ``log.csv`` keeps the rows of completed
+    epochs, so a killed-then-resumed run ends as an uninterrupted one would. The saved config must
+    equal ``cfg`` except ``out``, ``progress``, ``num_threads`` and ``resume`` (ValueError naming
+    the fields otherwise), and the datasets' manifests must be unchanged.
+    """
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -120,13 +139,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
     loss_fn = nn.BCEWithLogitsLoss()
     gen = torch.Generator().manual_seed(cfg.seed)
-    best = dict(loss=float("inf"), epoch=-1)
+    state = _start_or_resume(cfg, model, opt, sched, gen)
     log_path = out / "log.csv"
-    bar = _progress(cfg)
-    with open(log_path, "w", newline="") as f:
+    bar = _progress(cfg, done=state.epoch + 1)
+    with _open_log(log_path, completed=state.epoch + 1) as f:
         writer = csv.writer(f)
-        writer.writerow(["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"])
-        for epoch in range(cfg.epochs):
+        while (epoch := state.next_epoch(cfg.epochs)) is not None:
             t0 = time.perf_counter()
             train_loss = _epoch(model, feats["train"], opt, loss_fn, cfg, gen)
             sched.step()
@@ -139,18 +157,19 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             f.flush()
             bar.update(1)
             bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
-            if val_loss < best["loss"]:
-                best = dict(loss=val_loss, epoch=epoch)
+            if val_loss < state.best_loss:
+                state.best_loss, state.best_epoch = val_loss, epoch
+                state.best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 save_checkpoint(out / "best", model, dict(epoch=epoch))
-            elif epoch - best["epoch"] >= cfg.patience:
-                break
+            state.epoch, state.stopped = epoch, epoch - state.best_epoch >= cfg.patience
+            save_train_state(out / LAST, state, model, opt, sched, gen)
     bar.close()
     model, _ = load_checkpoint(out / "best")
     y_val = feats["val"]["tensors"]["label"].numpy() > 0.5
     temperature = fit_temperature(predict_logits(model, feats["val"]), y_val)
     threshold = best_accuracy_threshold(predict_features(model, feats["val"], temperature), y_val)
     results = dict(
-        best_epoch=best["epoch"],
+        best_epoch=state.best_epoch,
         threshold=threshold,
         temperature=temperature,
         val=evaluate_features(model, feats["val"], threshold, temperature),
@@ -162,7 +181,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     meta = dict(
         threshold=threshold,
         temperature=temperature,
-        epoch=best["epoch"],
+        epoch=state.best_epoch,
         variant=cfg.variant,
         train_config=config_to_dict(cfg),
         data_manifest_sha256=manifest_hash(cfg.data),
@@ -175,7 +194,41 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     return dict(checkpoint=str(out / "best"), log=str(log_path), variant=cfg.variant, seed=cfg.seed, **results)
 
 
-def _progress(cfg: TrainConfig):
+def _start_or_resume(cfg: TrainConfig, model: TMSPModel, opt, sched, gen: torch.Generator) -> TrainState:
+    """A fresh state, or (with ``cfg.resume`` and ``out/last`` present) the saved one, restored into
+    model, optimizer, scheduler and RNGs once checked to be this config's and these datasets'."""
+    folder = Path(cfg.out) / LAST
+    fresh = TrainState(config=config_to_dict(cfg), data_sha256=[manifest_hash(d) for d in (cfg.data,) + cfg.extra_data])
+    if not cfg.resume:
+        remove_train_state(folder)  # a stale state must not be resumed by a later run of this out folder
+    if not cfg.resume or not has_train_state(folder):
+        return fresh
+    saved = load_train_state(folder, fresh, model, opt, sched, gen)
+    if saved.best_weights:  # out/best is written apart from out/last: make it the state's best again
+        with torch.random.fork_rng(devices=[]):  # building a model draws: keep the restored RNG state
+            best = TMSPModel(cfg.model)
+        best.load_state_dict(saved.best_weights)
+        save_checkpoint(Path(cfg.out) / "best", best, dict(epoch=saved.best_epoch))
+    log.info("resuming %s after epoch %d (best epoch %d)", cfg.out, saved.epoch, saved.best_epoch)
+    return saved
+
+
+def _open_log(path: Path, completed: int):
+    """``log.csv`` opened for appending, holding its header and the rows of the first ``completed``
+    epochs only (a killed run may have logged an epoch whose state it did not save)."""
+    rows: list[list[str]] = []
+    if completed and path.is_file():
+        with open(path, newline="") as f:
+            rows = [r for r in list(csv.reader(f))[1:] if r and r[0].isdigit() and int(r[0]) < completed]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows([LOG_COLUMNS, *rows])
+    os.replace(tmp, path)
+    return open(path, "a", newline="")
+
+
+def _progress(cfg: TrainConfig, done: int = 0):
     from tqdm import tqdm
 
-    return tqdm(total=cfg.epochs, unit="epoch", disable=not cfg.progress, desc=f"train {cfg.variant} s{cfg.seed}")
+    return tqdm(total=cfg.epochs, initial=done, unit="epoch", disable=not cfg.progress,
+                desc=f"train {cfg.variant} s{cfg.seed}")

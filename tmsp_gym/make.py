@@ -37,7 +37,8 @@ def make_env(env_id: str, cpu_gym_wrapper: bool = False, **kwargs: Any) -> gym.E
 
 def episode_seed(env: gym.Env) -> int:
     """The seed ManiSkill drew for the current episode."""
-    return int(np.asarray(env.unwrapped._episode_seed).ravel()[0])
+    base: Any = env.unwrapped  # a ManiSkill BaseEnv
+    return int(np.asarray(base._episode_seed).ravel()[0])
 
 
 def get_instruction(env: gym.Env) -> str:

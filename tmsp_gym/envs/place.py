@@ -15,7 +15,7 @@ from tmsp_gym.envs.base import (
     sample_object_specs,
     sample_separated_xy,
 )
-from tmsp_gym.envs.objects import COLORS, OBJECT_HALF_SIZE
+from tmsp_gym.envs.objects import COLORS, OBJECT_HALF_SIZE, ObjectSpec
 from tmsp_gym.instructions import place_instruction
 
 PAD_HALF = (0.045, 0.045, 0.005)
@@ -26,13 +26,16 @@ NEXT_TO_DISTANCE = 0.07  # where the expert puts it
 
 def free_spot_next_to(ref_xy: np.ndarray, occupied: list[np.ndarray], distance: float) -> np.ndarray:
     """The point ``distance`` from ``ref_xy`` (8 directions) farthest from ``occupied`` and on the table."""
-    best, best_clearance = None, -np.inf
+    best: np.ndarray | None = None
+    best_clearance = -np.inf
     for angle in np.linspace(0, 2 * np.pi, 8, endpoint=False):
         p = ref_xy + distance * np.array([np.cos(angle), np.sin(angle)])
         inside = OBJECT_REGION[0][0] - 0.03 <= p[0] <= OBJECT_REGION[0][1] + 0.03 and abs(p[1]) <= 0.25
-        clearance = min((np.linalg.norm(p - q) for q in occupied), default=1.0)
+        clearance = float(min((np.linalg.norm(p - q) for q in occupied), default=1.0))
         if inside and clearance > best_clearance:
             best, best_clearance = p, clearance
+    if best is None:
+        raise RuntimeError(f"no spot {distance} m from {ref_xy} is on the table")
     return best
 
 
@@ -57,6 +60,7 @@ class TMSPPlaceEnv(InstructedTabletopEnv):
             pad.set_pose(sapien.Pose(p=[xy[0], xy[1], PAD_HALF[2]]))
         actors = self.place_objects(specs, xys, rng)
         relation = "on" if rng.random() < 0.5 else "next_to"
+        reference: str | ObjectSpec  # a pad colour or an object
         if relation == "on":
             reference = pad_colors[0]
             dest_xy = pad_xys[0]
