@@ -233,8 +233,11 @@ def encode_bc_inputs(data: dict, image_encoder, text_encoder, batch: int = 32) -
     return dict(**{k: torch.cat(v) for k, v in parts.items()}, text=text)
 
 
-def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None) -> tuple[BCNet, dict[str, Any]]:
+def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None,
+             progress: bool = False) -> tuple[BCNet, dict[str, Any]]:
     """Fit a BCNet to collected scenes; returns it and the per-epoch training loss."""
+    from tqdm import tqdm
+
     from tmsp.encoders import ImageEncoder, TextEncoder
 
     inputs = encode_bc_inputs(data, image_encoder or ImageEncoder(), text_encoder or TextEncoder())
@@ -244,7 +247,8 @@ def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None) -
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     gen = torch.Generator().manual_seed(cfg.seed)
     n, losses = len(targets["yaw"]), []
-    for _ in range(cfg.epochs):
+    bar = tqdm(range(cfg.epochs), desc="train bc", unit="epoch", disable=not progress)
+    for _ in bar:
         net.train()
         perm, total = torch.randperm(n, generator=gen), 0.0
         for i in range(0, n, cfg.batch_size):
@@ -255,6 +259,7 @@ def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None) -
             opt.step()
             total += loss.item() * len(idx)
         losses.append(total / n)
+        bar.set_postfix(loss=f"{losses[-1]:.3f}")
     return net.eval(), dict(train_loss=losses)
 
 

@@ -61,6 +61,22 @@ class FilterStatsCallback(BaseCallback):
         self.accepted, self.p = [], []
 
 
+class TqdmCallback(BaseCallback):
+    """A plain tqdm bar over training timesteps (SB3's own ``progress_bar=True`` needs ``rich``)."""
+
+    def _on_training_start(self) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=self.locals["total_timesteps"] - self.model.num_timesteps, desc="ppo", unit="chunk")
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
 def make_filtered_env(cfg: PPOConfig, predictor=None):
     from stable_baselines3.common.monitor import Monitor
 
@@ -75,7 +91,7 @@ def make_filtered_env(cfg: PPOConfig, predictor=None):
     return Monitor(FlattenChunkActions(filtered), filename=monitor_file, info_keywords=("is_success",))
 
 
-def train_ppo(cfg: PPOConfig, predictor=None) -> dict[str, Any]:
+def train_ppo(cfg: PPOConfig, predictor=None, progress: bool = False) -> dict[str, Any]:
     """Train PPO briefly through the filter; returns counts of what happened."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
@@ -86,7 +102,7 @@ def train_ppo(cfg: PPOConfig, predictor=None) -> dict[str, Any]:
         if cfg.log_dir:
             model.set_logger(configure(cfg.log_dir, ["csv"]))
         callback = FilterStatsCallback()
-        model.learn(total_timesteps=cfg.total_timesteps, callback=callback)
+        model.learn(total_timesteps=cfg.total_timesteps, callback=[callback, TqdmCallback()] if progress else callback)
         return dict(config=asdict(cfg), timesteps=int(model.num_timesteps), episodes=len(env.get_episode_rewards()),
                     episode_rewards=[float(r) for r in env.get_episode_rewards()], filter=callback.totals, model=model)
     finally:

@@ -9,23 +9,22 @@ included, as a user sees it) and in steady state (worker busy time without the f
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from tmsp.storage import write_json_atomic
-from tmsp_gym.collect import CollectConfig, collect
-from tmsp_gym.provenance import provenance
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 
-def run(workers: int, scenes: int, seed: int) -> dict:
+def run(workers: int, scenes: int, seed: int, progress: bool = False) -> dict:
+    from tmsp_gym.collect import CollectConfig, collect
+
     with tempfile.TemporaryDirectory() as tmp:
         cfg = CollectConfig(
             out=str(Path(tmp) / "ds"), split_scenes=(scenes, 0, 0), seed=seed, workers=workers,
-            scenes_per_shard=max(1, scenes // (4 * workers)), progress=False,
+            scenes_per_shard=max(1, scenes // (4 * workers)), progress=progress,
         )
         t0 = time.perf_counter()
         summary = collect(cfg)
@@ -52,9 +51,10 @@ def run(workers: int, scenes: int, seed: int) -> dict:
     )
 
 
-def stage_medians(scenes: int, seed: int) -> dict:
+def stage_medians(scenes: int, seed: int, progress: bool = False) -> dict:
     """Median ms per stage over ``scenes`` scenes, after a warm-up render (shader compilation)."""
     import numpy as np
+    from tqdm import tqdm
 
     import tmsp_gym
     from agents.failures import FailureInjector
@@ -67,7 +67,7 @@ def stage_medians(scenes: int, seed: int) -> dict:
     render_frame(envs[DEFAULT_ENV_IDS[0]])
     compile_s = time.perf_counter() - t0
     stages: dict[str, list[float]] = {"reset": [], "render": [], "execute_k": [], "snapshot_restore": []}
-    for i in range(scenes):
+    for i in tqdm(range(scenes), desc="stages", unit="scene", disable=not progress):
         env = envs[DEFAULT_ENV_IDS[i % 3]]
         t0 = time.perf_counter()
         env.reset(seed=seed + i)
@@ -92,16 +92,23 @@ def stage_medians(scenes: int, seed: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", type=int, default=24, help="scenes per run (default 24)")
-    p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts to compare (default 1 2)")
-    p.add_argument("--seed", type=int, default=99, help="collection seed (default 99)")
+    p = make_parser(__doc__)
+    p.add_argument("--scenes", type=int, default=24, help="scenes per run")
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="worker counts to compare")
+    p.add_argument("--seed", type=int, default=99, help="collection seed")
     p.add_argument("--json", required=True, help="where to write the results")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
-    runs = [run(w, a.scenes, a.seed) for w in a.workers]
-    stages = stage_medians(a.scenes, a.seed)
+    if a.scenes < 1 or min(a.workers) < 1:
+        p.error(f"--scenes and --workers must be >= 1, got {a.scenes} and {a.workers}")
+    setup_logging(a.verbose)
+    prepare_outputs(a.json)
+    from tmsp.storage import write_json_atomic
+    from tmsp_gym.provenance import provenance
+
+    runs = [run(w, a.scenes, a.seed, progress=not a.no_progress) for w in a.workers]
+    stages = stage_medians(a.scenes, a.seed, progress=not a.no_progress)
     result = dict(benchmark="collect", runs=runs, stages=stages, **provenance())
-    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(a.json, result)
     for r in runs:
         print(
@@ -110,11 +117,14 @@ def main(argv=None) -> int:
             f"render {r['seconds_per_scene']['render']*1e3:.0f} ms (incl. shader compile), "
             f"execute {r['seconds_per_scene']['execute']:.2f} s"
         )
-    print(json.dumps({"speedup_wall": runs[-1]["samples_per_s_wall"] / runs[0]["samples_per_s_wall"],
-                      "speedup_steady": runs[-1]["samples_per_s_steady"] / runs[0]["samples_per_s_steady"]}))
+    speedup = {"speedup_wall": runs[-1]["samples_per_s_wall"] / runs[0]["samples_per_s_wall"],
+               "speedup_steady": runs[-1]["samples_per_s_steady"] / runs[0]["samples_per_s_steady"]}
+    print(json.dumps(speedup))
     print(json.dumps(stages))
+    print(f"bench_collect: {a.workers[-1]} vs {a.workers[0]} workers: {speedup['speedup_wall']:.2f}x wall, "
+          f"{speedup['speedup_steady']:.2f}x steady; results in {a.json}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -10,17 +10,11 @@ All figures are medians over ``--runs`` repetitions after warm-up.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
 
-import numpy as np
-import torch
-
-from tmsp.predictor import TMSPPredictor
-from tmsp.storage import write_json_atomic
-from tmsp_gym.provenance import provenance
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 
 def median_ms(fn, runs: int, warmup: int = 5) -> float:
@@ -34,7 +28,9 @@ def median_ms(fn, runs: int, warmup: int = 5) -> float:
     return statistics.median(times)
 
 
-def feature_batch(cfg, b: int) -> dict[str, torch.Tensor]:
+def feature_batch(cfg, b: int) -> dict:
+    import torch
+
     return dict(
         img_global=torch.randn(b, 1280), img_high=torch.randn(b, 1280, 4, 4), img_mid=torch.randn(b, 112, 8, 8),
         img_fine=torch.randn(b, 40, 16, 16), img_rgb=torch.rand(b, 3, 32, 32),
@@ -44,12 +40,22 @@ def feature_batch(cfg, b: int) -> dict[str, torch.Tensor]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser(__doc__)
     p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
-    p.add_argument("--runs", type=int, default=200)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", required=True)
+    p.add_argument("--runs", type=int, default=200, help="timed repetitions per figure")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--json", required=True, help="where to write the results")
     a = p.parse_args(argv)
+    if a.runs < 1 or a.threads < 1:
+        p.error(f"--runs and --threads must be >= 1, got {a.runs} and {a.threads}")
+    setup_logging(a.verbose)
+    prepare_outputs(a.json)
+    import numpy as np
+    import torch
+
+    from tmsp.predictor import TMSPPredictor
+    from tmsp.storage import write_json_atomic
+
     torch.set_num_threads(a.threads)
     predictor = TMSPPredictor.from_pretrained(a.checkpoint)
     model, cfg = predictor.model, predictor.model.cfg
@@ -69,6 +75,7 @@ def main(argv=None) -> int:
 
     result["end_to_end_ms_per_decision_batch1"] = median_ms(decision, a.runs)
     import tmsp_gym
+    from tmsp_gym.provenance import provenance
     from tmsp_gym.sim import render_frame
 
     env = tmsp_gym.make_env("TMSPPick-v1")
@@ -81,8 +88,10 @@ def main(argv=None) -> int:
     for k, v in result.items():
         if isinstance(v, float):
             print(f"{k}: {v:.3f}")
+    print(f"bench_predictor: {result['end_to_end_ms_per_decision_batch1']:.1f} ms a decision, "
+          f"{result['end_to_end_over_render']:.2f}x a frame render; results in {a.json}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -7,28 +7,32 @@ transform, so every accept/reject decision stays exactly what it was; only p_suc
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
 
-import numpy as np
+from tmsp.cli import make_parser, run_main, setup_logging
 
 
 def main(argv=None) -> int:
+    p = make_parser(__doc__)
+    p.add_argument("--checkpoint", required=True, help="checkpoint folder (model.safetensors + config.json)")
+    p.add_argument("--data", required=True, help="the dataset it was trained on (val and test splits are read)")
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    import numpy as np
+
     from tmsp.checkpoint import META, load_checkpoint
+    from tmsp.data import load_manifest
     from tmsp.features import load_or_extract
     from tmsp.metrics import binary_metrics, fit_temperature
     from tmsp.storage import write_json_atomic
     from tmsp.train import predict_features, predict_logits
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="checkpoint folder (model.safetensors + config.json)")
-    p.add_argument("--data", required=True, help="the dataset it was trained on (val and test splits are read)")
-    a = p.parse_args(argv)
     model, meta = load_checkpoint(a.checkpoint)
     if "temperature" in meta:
-        raise SystemExit(f"{a.checkpoint} is already calibrated (temperature {meta['temperature']:.3f})")
+        raise ValueError(f"{a.checkpoint} is already calibrated (temperature {meta['temperature']:.3f}); nothing written")
+    load_manifest(a.data)  # a missing dataset fails here, before any feature extraction
     feats = {s: load_or_extract(a.data, s, model.cfg.traj_resample) for s in ("val", "test")}
     y = {s: feats[s]["tensors"]["label"].numpy() > 0.5 for s in feats}
     temperature = fit_temperature(predict_logits(model, feats["val"]), y["val"])
@@ -37,7 +41,7 @@ def main(argv=None) -> int:
     test = binary_metrics(predict_features(model, feats["test"], temperature), y["test"], threshold)
     before = binary_metrics(predict_features(model, feats["test"]), y["test"], old)
     if test["confusion"] != before["confusion"]:
-        raise SystemExit("temperature scaling changed decisions (it must not); nothing written")
+        raise SystemExit("error: temperature scaling changed decisions (it must not); nothing written")
     meta.update(temperature=temperature, threshold=threshold, threshold_before_calibration=old)
     meta["metrics"]["test"] = test
     write_json_atomic(Path(a.checkpoint) / META, meta)
@@ -47,4 +51,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

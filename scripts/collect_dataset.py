@@ -11,32 +11,42 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 
+from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp_gym.collect import PRESETS, CollectConfig, collect
 
+D = CollectConfig  # the dataclass's field defaults are the options' defaults
 
-def parse_args(argv=None) -> CollectConfig:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def build_parser() -> argparse.ArgumentParser:
+    p = make_parser(__doc__)
     p.add_argument("--out", required=True, help="dataset folder (created; resumed if it exists)")
     p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="a named size (paper: 13,915 samples)")
     p.add_argument("--scenes", type=int, default=None, help="total scenes, split 80/10/10 (overrides the preset)")
-    p.add_argument("--seed", type=int, default=0, help="collection seed (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
-    p.add_argument("--shard", default="0/1", help="i/n: collect only shard i of n (default 0/1)")
-    p.add_argument("--scenes-per-shard", type=int, default=20, help="scenes per HDF5 shard (default 20)")
-    p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels (default 128)")
-    p.add_argument("--env-ids", nargs="+", default=None, help="tasks to cycle through (default: the 3 TMSP tasks)")
+    p.add_argument("--seed", type=int, default=D.seed, help="collection seed")
+    p.add_argument("--workers", type=int, default=D.workers, help="parallel processes")
+    p.add_argument("--shard", default="0/1", help="i/n: collect only shard i of n")
+    p.add_argument("--scenes-per-shard", type=int, default=D.scenes_per_shard, help="scenes per HDF5 shard")
+    p.add_argument("--camera-size", type=int, default=D.camera_size, help="frame width = height in pixels")
+    p.add_argument("--env-ids", nargs="+", default=None, help=f"tasks to cycle through (default: {' '.join(D.env_ids)})")
     p.add_argument(
         "--candidates", nargs="+", default=None,
         help="candidate slots per scene: expert, failure (a drawn mode), a mode name, or bc / bc_sample "
-        "(the BC policy's most likely / a sampled chunk) (default: expert noise noise failure failure)",
+        f"(the BC policy's most likely / a sampled chunk) (default: {' '.join(D.candidates)})",
     )
     p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots (default: checkpoints/bc-default)")
-    p.add_argument("--settle-steps", type=int, default=10, help="steps holding the last action before labelling")
+    p.add_argument("--settle-steps", type=int, default=D.settle_steps, help="steps holding the last action before labelling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    a = p.parse_args(argv)
+    return p
+
+
+def parse_args(argv=None) -> CollectConfig:
+    p = build_parser()
+    return config_from_args(p, p.parse_args(argv))
+
+
+def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> CollectConfig:
     kwargs = dict(PRESETS[a.preset]) if a.preset else {}
     if a.scenes is not None:
         if a.scenes < 1:
@@ -59,20 +69,22 @@ def parse_args(argv=None) -> CollectConfig:
 
 
 def main(argv=None) -> int:
-    logging.basicConfig(level=logging.WARNING)
-    cfg = parse_args(argv)
+    p = build_parser()
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    cfg = config_from_args(p, a)
     summary = collect(cfg)
     m = summary["manifest"]
     splits = ", ".join(f"{s} {m['splits'][s].get('samples', 0)}" for s in ("train", "val", "test"))
     frac = summary["success_fraction"]
+    print(json.dumps(summary["timing"]))
     print(
         f"collected {summary['samples_collected']} samples in {summary['shards_collected']} shards "
         f"({summary['shards_skipped']} already done); success {frac if frac is None else round(frac, 3)}; "
         f"dataset: {splits}; complete={m['complete']}"
     )
-    print(json.dumps(summary["timing"]))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

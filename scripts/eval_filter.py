@@ -9,10 +9,9 @@ Prints a markdown table; the JSON holds every count per task and policy, the poo
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 from tmsp.storage import write_json_atomic
 from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, run_benchmark
 from tmsp_gym.provenance import provenance
@@ -75,22 +74,23 @@ def plot_curve(result: dict, path: str) -> None:
 
 def main(argv=None) -> int:
     d = BenchConfig()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env-ids", nargs="+", default=list(d.env_ids), help=f"tasks (default {' '.join(d.env_ids)})")
-    p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(d.policies), help=f"(default {' '.join(d.policies)})")
-    p.add_argument("--modes", nargs="+", choices=MODES, default=list(d.modes), help="(default off reject replan)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help=f"episodes per task and policy (default {d.episodes})")
-    p.add_argument("--budget", type=int, default=d.budget, help=f"executed chunks per episode (default {d.budget})")
-    p.add_argument("--max-proposals", type=int, default=d.max_proposals, help=f"step() calls per episode (default {d.max_proposals})")
+    p = make_parser(__doc__)
+    p.add_argument("--env-ids", nargs="+", default=list(d.env_ids), help="tasks")
+    p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(d.policies), help="proposing policies")
+    p.add_argument("--modes", nargs="+", choices=MODES, default=list(d.modes), help="filter modes (off: no filter)")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes per task and policy")
+    p.add_argument("--budget", type=int, default=d.budget, help="executed chunks per episode")
+    p.add_argument("--max-proposals", type=int, default=d.max_proposals, help="step() calls per episode")
     p.add_argument("--threshold", type=float, default=None, help="decision threshold (default: the checkpoint's)")
     p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
     p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: checkpoints/bc-default)")
-    p.add_argument("--seed", type=int, default=0, help="episode seed block (default 0)")
+    p.add_argument("--seed", type=int, default=d.seed, help="episode seed block")
     p.add_argument("--json", default=None, help="write everything here")
     p.add_argument("--curve", default=None, help="write the trade-off curve PNG here")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING)
+    setup_logging(a.verbose)
+    prepare_outputs(a.json, a.curve)
     cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(a.policies), modes=tuple(a.modes), episodes=a.episodes,
                       budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold, seed=a.seed,
                       checkpoint=a.checkpoint, bc_checkpoint=a.bc_checkpoint, progress=not a.no_progress)
@@ -109,4 +109,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

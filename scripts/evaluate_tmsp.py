@@ -6,31 +6,37 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from tmsp.evaluate import evaluate_checkpoint
-from tmsp.storage import write_json_atomic
-from tmsp_gym.provenance import provenance
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="dataset folder")
-    p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split (default test)")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split")
     p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
     p.add_argument("--json", required=True, help="where to write the metrics")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    result = evaluate_checkpoint(a.data, a.split, a.checkpoint)
+    setup_logging(a.verbose)
+    from tmsp.evaluate import evaluate_checkpoint
+    from tmsp.storage import write_json_atomic
+
+    prepare_outputs(a.json)
+    result = evaluate_checkpoint(a.data, a.split, a.checkpoint, progress=not a.no_progress)
+    # Imports ManiSkill (seconds): after the evaluation, so a bad path fails fast.
+    from tmsp_gym.provenance import provenance
+
     result.update(provenance())
     write_json_atomic(a.json, result)
     m = result["overall"]
-    print(f"{a.split}: n={m['n']} accuracy {m['accuracy']:.4f} AUROC {m['auroc']:.4f} F1 {m['f1']:.4f} "
-          f"ECE {m['ece']:.4f} at threshold {result['threshold']:.2f}; confusion {m['confusion']}")
     for fam, fm in result["per_family"].items():
         print(f"  {fam:<8} n={fm['n']:<5} accuracy {fm['accuracy']:.4f} AUROC {fm['auroc']:.4f}")
+    print(f"{a.split}: n={m['n']} accuracy {m['accuracy']:.4f} AUROC {m['auroc']:.4f} F1 {m['f1']:.4f} "
+          f"ECE {m['ece']:.4f} at threshold {result['threshold']:.2f}; confusion {m['confusion']}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -7,13 +7,14 @@ proposal's planned trajectory drawn on the frame with p_success and the verdict,
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import gymnasium as gym
 import numpy as np
 
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 from tmsp_gym.benchmark import POLICIES, BenchConfig, ProposalLog, make_policy, run_episode
+from tmsp_gym.envs import TASK_FAMILIES
 
 HOLD_FRAMES = 12  # how long a verdict stays on screen (frames at 10 fps)
 
@@ -87,15 +88,21 @@ def _bc(policy_name, predictor):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env-id", default="TMSPPick-v1", help="(default TMSPPick-v1)")
-    p.add_argument("--policy", choices=POLICIES, default="noisy_expert", help="(default noisy_expert)")
-    p.add_argument("--seed", type=int, default=700_003, help="episode seed (default 700003)")
-    p.add_argument("--budget", type=int, default=3, help="executed chunks per episode (default 3)")
-    p.add_argument("--max-proposals", type=int, default=6, help="(default 6)")
-    p.add_argument("--out", default="runs/filter_side_by_side.mp4", help="video path (default runs/filter_side_by_side.mp4)")
+    p = make_parser(__doc__)
+    p.add_argument("--env-id", default="TMSPPick-v1", help="task")
+    p.add_argument("--policy", choices=POLICIES, default="noisy_expert", help="proposing policy")
+    p.add_argument("--seed", type=int, default=700_003, help="episode seed")
+    p.add_argument("--budget", type=int, default=3, help="executed chunks per episode")
+    p.add_argument("--max-proposals", type=int, default=6, help="step() calls per episode")
+    p.add_argument("--out", default="runs/filter_side_by_side.mp4", help="video path")
     p.add_argument("--still", default=None, help="also write the filter-on verdicts as one PNG")
     a = p.parse_args(argv)
+    if a.env_id not in gym.registry:
+        p.error(f"--env-id {a.env_id!r} is not a registered env (the TMSP tasks: {', '.join(TASK_FAMILIES.values())})")
+    if a.budget < 1 or a.max_proposals < a.budget:
+        p.error(f"--budget must be >= 1 and --max-proposals >= --budget, got {a.budget} and {a.max_proposals}")
+    setup_logging(a.verbose)
+    prepare_outputs(a.out, a.still)
     import os
 
     import cv2
@@ -130,4 +137,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

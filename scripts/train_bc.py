@@ -6,22 +6,21 @@ then measure it on held-out scenes: localisation error and task success of its c
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-import numpy as np
-
-from tmsp.storage import write_json_atomic
-from tmsp_gym.provenance import provenance
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 TRAIN_SEED_BASE = 500_000  # BC's scenes: disjoint from the dataset's and from eval_filter's seeds
 HELD_OUT_SEED_BASE = 600_000
 ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
 
 
-def evaluate_bc(net, env_ids, seeds, settle_steps: int = 10) -> dict:
+def evaluate_bc(net, env_ids, seeds, settle_steps: int = 10, progress: bool = False) -> dict:
     """Per family: success of the BC policy's first proposal, and its target error in metres."""
+    import numpy as np
+    from tqdm import tqdm
+
     from agents.bc import BCPolicy
     from tmsp_gym import make_env
     from tmsp_gym.sim import Snapshot, run_chunk
@@ -31,7 +30,7 @@ def evaluate_bc(net, env_ids, seeds, settle_steps: int = 10) -> dict:
         env = make_env(env_id)
         policy = BCPolicy(env, net)
         successes, errors = [], []
-        for seed in seeds:
+        for seed in tqdm(seeds, desc=f"held out {env_id}", unit="scene", disable=not progress):
             env.reset(seed=seed)
             Snapshot(env).restore()
             chunk = policy.propose()
@@ -47,19 +46,28 @@ def evaluate_bc(net, env_ids, seeds, settle_steps: int = 10) -> dict:
 def main(argv=None) -> int:
     from agents.bc import BCConfig, collect_bc_data, save_bc, train_bc
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="checkpoints/bc-default", help="checkpoint folder (default checkpoints/bc-default)")
-    p.add_argument("--scenes", type=int, default=200, help="training scenes per task family (default 200)")
-    p.add_argument("--eval-scenes", type=int, default=20, help="held-out scenes per family (default 20)")
-    p.add_argument("--epochs", type=int, default=BCConfig.epochs, help=f"epochs (default {BCConfig.epochs})")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    p = make_parser(__doc__)
+    p.add_argument("--out", default="checkpoints/bc-default", help="checkpoint folder")
+    p.add_argument("--scenes", type=int, default=200, help="training scenes per task family")
+    p.add_argument("--eval-scenes", type=int, default=20, help="held-out scenes per family")
+    p.add_argument("--epochs", type=int, default=BCConfig.epochs, help="epochs")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
+    if a.scenes < 1 or a.eval_scenes < 1:
+        p.error(f"--scenes and --eval-scenes must be >= 1, got {a.scenes} and {a.eval_scenes}")
+    setup_logging(a.verbose)
+    cfg = BCConfig(epochs=a.epochs, seed=a.seed)  # validates before the collection starts
+    prepare_outputs(f"{a.out}/metrics.json")
+    from tmsp.storage import write_json_atomic
+    from tmsp_gym.provenance import provenance
+
+    progress = not a.no_progress
     t0 = time.perf_counter()
-    data = collect_bc_data(list(ENV_IDS), list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + a.scenes)), progress=True)
-    cfg = BCConfig(epochs=a.epochs, seed=a.seed)
-    net, log = train_bc(data, cfg)
+    data = collect_bc_data(list(ENV_IDS), list(range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + a.scenes)), progress=progress)
+    net, log = train_bc(data, cfg, progress=progress)
     held_out = list(range(HELD_OUT_SEED_BASE, HELD_OUT_SEED_BASE + a.eval_scenes))
-    metrics = evaluate_bc(net, ENV_IDS, held_out)
+    metrics = evaluate_bc(net, ENV_IDS, held_out, progress=progress)
     meta = dict(scenes_per_family=a.scenes, train_seed_base=TRAIN_SEED_BASE, held_out=metrics,
                 final_train_loss=log["train_loss"][-1], seconds=time.perf_counter() - t0, **provenance())
     save_bc(a.out, net, meta)
@@ -70,4 +78,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

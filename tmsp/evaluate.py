@@ -13,10 +13,12 @@ from tmsp.metrics import binary_metrics, grouped_metrics, reliability_curve
 from tmsp.predictor import TMSPPredictor
 
 
-def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64) -> np.ndarray:
+def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, progress: bool = False) -> np.ndarray:
     """p(success) for every sample of ``ds``, scene by scene (a frame's candidates share one encoding)."""
+    from tqdm import tqdm
+
     p = np.zeros(len(ds))
-    for start in range(0, len(ds), batch):
+    for start in tqdm(range(0, len(ds), batch), desc="evaluate", unit="batch", disable=not progress):
         items = [ds[i] for i in range(start, min(len(ds), start + batch))]
         cameras = [(it["intrinsics"], it["extrinsics"]) for it in items] if predictor.needs_camera else None
         p[start : start + len(items)] = predictor.predict_proba(
@@ -28,10 +30,11 @@ def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64) ->
     return p
 
 
-def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None) -> dict[str, Any]:
+def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None,
+                        progress: bool = False) -> dict[str, Any]:
+    ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)
-    ds = TMSPDataset(data, split)
-    p = predict_split(predictor, ds)
+    p = predict_split(predictor, ds, progress=progress)
     y = ds.labels()
     families = [ds[i]["family"] for i in range(len(ds))]
     modes = [ds[i]["mode"] for i in range(len(ds))]

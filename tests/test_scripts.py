@@ -1,0 +1,141 @@
+"""Every script's command line, as a user meets it: ``--help`` exits 0 and shows the defaults; known
+failures (a missing folder, a nonexistent checkpoint, a bad value) end in one ``error:`` line on
+stderr with exit status 2, never a traceback.
+
+New scripts in scripts/ are covered by the glob. The --help runs go four at a time: the scripts whose
+options take their defaults from the packages' config dataclasses import ManiSkill for it (seconds
+each on two cores).
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SCRIPTS = sorted(p for p in (REPO / "scripts").glob("*.py") if not p.name.startswith("_"))
+TIMEOUT_S = 120  # per process; far above what any takes, so only a hang fails on it
+# Scripts whose --help must stay fast: their work imports torch or ManiSkill, their parser does not.
+FAST_HELP = {
+    "bench_collect.py", "bench_predictor.py", "calibrate_checkpoint.py", "dataset_report.py", "evaluate_tmsp.py",
+    "measure_object_pixels.py", "results_figures.py", "results_table.py",
+}
+HEAVY_MODULES = ("torch", "mani_skill", "sapien")
+
+
+def run(args: list[str], importtime: bool = False) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, *(["-X", "importtime"] if importtime else []), *args]
+    return subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=TIMEOUT_S)
+
+
+def has_defaults(script: Path) -> bool:
+    """Whether the script declares an option with a default other than None (then --help shows it)."""
+    for node in ast.walk(ast.parse(script.read_text())):
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "add_argument":
+            for kw in node.keywords:
+                if kw.arg == "default" and not (isinstance(kw.value, ast.Constant) and kw.value.value is None):
+                    return True
+    return False
+
+
+@pytest.fixture(scope="module")
+def help_runs() -> dict[str, subprocess.CompletedProcess]:
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        done = pool.map(lambda p: run([str(p.relative_to(REPO)), "--help"], importtime=True), SCRIPTS)
+        return {p.name: r for p, r in zip(SCRIPTS, done)}
+
+
+def split_importtime(stderr: str) -> tuple[set[str], list[str]]:
+    """(top-level packages imported, the other stderr lines) from a ``-X importtime`` run."""
+    imported, other = set(), []
+    for line in stderr.splitlines():
+        if line.startswith("import time:"):
+            imported.add(line.rsplit("|", 1)[-1].strip().split(".")[0])
+        elif line.strip():
+            other.append(line)
+    return imported, other
+
+
+def test_the_glob_finds_the_scripts():
+    assert {"eval_filter.py", "collect_dataset.py", "results_table.py"} <= {p.name for p in SCRIPTS}
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_help_exits_0_and_shows_defaults(help_runs, script):
+    r = help_runs[script.name]
+    imported, stderr = split_importtime(r.stderr)
+    assert r.returncode == 0, "\n".join(stderr)[-2000:]
+    assert r.stdout.startswith("usage:") and not stderr, stderr  # no warnings on --help either
+    if has_defaults(script):
+        assert "default" in r.stdout
+    if script.name in FAST_HELP:
+        assert not imported & set(HEAVY_MODULES), f"--help imports {sorted(imported & set(HEAVY_MODULES))}"
+
+
+def one_error_line(r: subprocess.CompletedProcess) -> str:
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    return lines[0]
+
+
+def test_missing_runs_folder(tmp_path):
+    line = one_error_line(run(["scripts/results_table.py", "--runs", str(tmp_path / "nope"), "--json", str(tmp_path / "t.json")]))
+    assert "nope is not a folder" in line
+
+
+def test_empty_runs_folder(tmp_path):
+    line = one_error_line(run(["scripts/results_table.py", "--runs", str(tmp_path), "--json", str(tmp_path / "t.json")]))
+    assert "results.json" in line and not (tmp_path / "t.json").exists()
+
+
+def test_missing_dataset(tmp_path):
+    line = one_error_line(run(["scripts/evaluate_tmsp.py", "--data", str(tmp_path / "nope"), "--json", str(tmp_path / "e.json")]))
+    assert "manifest.json not found" in line and not (tmp_path / "e.json").exists()
+
+
+def test_nonexistent_checkpoint(tmp_path):
+    line = one_error_line(run(["scripts/calibrate_checkpoint.py", "--checkpoint", str(tmp_path / "ckpt"),
+                               "--data", str(tmp_path / "data")]))
+    assert "checkpoint file" in line and "ckpt" in line
+
+
+def test_eval_json_that_is_not_json(tmp_path):
+    (tmp_path / "eval.json").write_text("{")
+    line = one_error_line(run(["scripts/results_figures.py", "--data", str(tmp_path), "--eval-json", str(tmp_path / "eval.json"),
+                               "--out-dir", str(tmp_path / "figures")]))
+    assert "eval.json is not valid JSON" in line
+
+
+@pytest.mark.parametrize("args, message", [
+    (["scripts/evaluate_tmsp.py"], "the following arguments are required: --data, --json"),
+    (["scripts/measure_object_pixels.py", "--scenes", "0", "--json", "x.json"], "--scenes must be >= 1, got 0"),
+    (["scripts/results_table.py", "--runs", "r", "--json", "t.json", "--bogus"], "unrecognized arguments: --bogus"),
+])
+def test_bad_arguments_are_argparse_errors(args, message):
+    r = run(args)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.startswith("usage:") and r.stderr.strip().splitlines()[-1].endswith(f"error: {message}")
+
+
+def test_train_table_usage():
+    bad = subprocess.run(["bash", "scripts/train_table.sh", "data"], cwd=REPO, stdin=subprocess.DEVNULL,
+                         capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: expected 4 or 5 arguments, got 1") and "usage:" in bad.stderr
+    ok = subprocess.run(["bash", "scripts/train_table.sh", "--help"], cwd=REPO, stdin=subprocess.DEVNULL,
+                        capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert ok.returncode == 0 and ok.stdout.startswith("usage:") and "default: 40" in ok.stdout
+
+
+def test_train_table_checks_the_dataset_before_anything(tmp_path):
+    runs = tmp_path / "runs"
+    r = subprocess.run(["bash", "scripts/train_table.sh", str(tmp_path / "nope"), str(runs), "full", "0"], cwd=REPO,
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "manifest.json not found" in r.stderr
+    assert not runs.exists()
