@@ -9,10 +9,9 @@ threads do not return to their warm-up count.
 
 from __future__ import annotations
 
-import argparse
-import logging
 import sys
 
+from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp.storage import write_json_atomic
 
 
@@ -20,8 +19,7 @@ def main(argv=None) -> int:
     from tmsp_gym.soak import SoakConfig
 
     d = SoakConfig()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=type(
-        "HelpFormatter", (argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter), {}))
+    p = make_parser(__doc__)
     p.add_argument("--decisions", type=int, default=d.decisions, help="filter decisions (scored, not executed)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes: reset + one filtered chunk")
     p.add_argument("--env-id", default=d.env_id, help="task")
@@ -32,7 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write samples and verdicts here")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING)
+    setup_logging(a.verbose)
     cfg = SoakConfig(decisions=a.decisions, episodes=a.episodes, env_id=a.env_id, seed=a.seed, sample_every=a.sample_every,
                      warmup=a.warmup, rss_tolerance_mb=a.rss_tolerance_mb, progress=not a.no_progress)
 
@@ -57,4 +55,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -36,5 +36,5 @@ mkdir -p "$runs"
 for v in $variants; do for s in $seeds; do
   [ -f "$runs/$v-s$s/results.json" ] || echo "$v $s"
 done; done | xargs -P 2 -L 1 sh -c '"$0" scripts/train_tmsp.py --data "'"$data"'" --out "'"$runs"'/$1-s$2" \
-  --variant "$1" --seed "$2" --epochs '"$epochs"' --patience 4 --lr 5e-4 --threads 1 --no-progress > "'"$runs"'/$1-s$2.log" 2>&1 && tail -n 2 "'"$runs"'/$1-s$2.log" | head -n 1' "$py"
+  --variant "$1" --seed "$2" --epochs '"$epochs"' --patience 4 --lr 5e-4 --threads 1 --no-progress > "'"$runs"'/$1-s$2.log" 2>&1 && tail -n 1 "'"$runs"'/$1-s$2.log"' "$py"
 "$py" scripts/results_table.py --runs "$runs" --json "$runs/table.json"

@@ -8,15 +8,12 @@ OUT/last; run the same command again after a kill and training continues where i
 
 from __future__ import annotations
 
-import argparse
 import json
-import logging
 import sys
 
+from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp.config import VARIANTS, ModelConfig, TrainConfig
 from tmsp.storage import write_json_atomic
-from tmsp.train import train
-from tmsp_gym.provenance import provenance
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -25,47 +22,50 @@ def parse_overrides(pairs: list[str]) -> dict:
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep:
-            raise SystemExit(f"--set expects KEY=VALUE, got {pair!r}")
+            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
         value = json.loads(raw.lower()) if raw.lower() in ("true", "false") else json.loads(raw) if raw[:1].isdigit() or raw[:1] in "-." else raw
         out[key] = value
     return out
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + shards)")
     p.add_argument("--extra-data", nargs="+", default=[], metavar="DIR",
                    help="more datasets whose train/val splits join --data's (e.g. a policy's rollouts)")
     p.add_argument("--out", required=True, help="run folder: best/ checkpoint, log.csv, results.json")
-    p.add_argument("--variant", choices=VARIANTS, default="full", help="model variant or baseline (default full)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    p.add_argument("--epochs", type=int, default=40, help="maximum epochs (default 40)")
-    p.add_argument("--patience", type=int, default=6, help="early-stopping patience in epochs (default 6)")
-    p.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
-    p.add_argument("--lr", type=float, default=3e-4, help="learning rate (default 3e-4)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--variant", choices=VARIANTS, default="full", help="model variant or baseline")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--epochs", type=int, default=40, help="maximum epochs")
+    p.add_argument("--patience", type=int, default=6, help="early-stopping patience in epochs")
+    p.add_argument("--batch-size", type=int, default=64, help="batch size")
+    p.add_argument("--lr", type=float, default=3e-4, help="learning rate")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-resume", action="store_true",
-                   help="start over even if OUT/last holds the state of an interrupted run (default: resume it; "
-                        "it must have been started with the same options, --threads aside)")
+                   help="start over even if OUT/last holds the state of an interrupted run (without it, the run "
+                        "resumes; it must have been started with the same options, --threads aside)")
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging(a.verbose)
     cfg = TrainConfig(
-        data=a.data, extra_data=tuple(a.extra_data), out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs, patience=a.patience,
-        batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress, resume=not a.no_resume,
-        model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
+        data=a.data, extra_data=tuple(a.extra_data), out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
+        patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
+        resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )
+    from tmsp.train import train  # heavy (torch): after the arguments, so --help is quick
+    from tmsp_gym.provenance import provenance
+
     results = train(cfg)
     results.update(provenance())
     write_json_atomic(f"{a.out}/results.json", results)
     t = results["test"]["overall"]
     print(f"{a.variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
-          f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f})")
-    print(json.dumps({"checkpoint": results["checkpoint"]}))
+          f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f}); "
+          f"checkpoint {results['checkpoint']}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -9,24 +9,22 @@ when the dataset is valid, 1 when problems were found, 2 on bad arguments.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
+from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp.storage import write_json_atomic
 from tmsp.validate import validate_dataset
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + HDF5 shards)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the full report here (JSON)")
     p.add_argument("--allow-incomplete", action="store_true",
                    help="do not count shards the manifest lists as missing (a collection still running) as a problem")
     a = p.parse_args(argv)
-    try:
-        report = validate_dataset(a.data, allow_incomplete=a.allow_incomplete)
-    except FileNotFoundError as error:
-        p.error(str(error))
+    setup_logging(a.verbose)
+    report = validate_dataset(a.data, allow_incomplete=a.allow_incomplete)
     for problem in report["problems"]:
         print(problem["message"])
     if a.json:
@@ -36,4 +34,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -273,5 +273,5 @@ def test_script_exit_codes_and_json(copy, tmp_path):
     assert lines[0] == f"{VAL}: listed in manifest.json but missing on disk"
     assert "INVALID, 1 problem in 1 file;" in lines[-1]
     usage = script("--help")
-    assert usage.returncode == 0 and "(default: None)" in usage.stdout
+    assert usage.returncode == 0 and "--allow-incomplete" in usage.stdout
     assert script("--data", str(tmp_path / "nope")).returncode == 2
