@@ -11,13 +11,30 @@ import pytest
 pytestmark = pytest.mark.sim
 
 
-def test_eval_filter_smoke(tmp_path):
-    out, curve = tmp_path / "bench.json", tmp_path / "curve.png"
+def run_benchmark(out, curve=None):
     cmd = [sys.executable, "scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "noisy_expert", "bc",
-           "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--json", str(out), "--curve", str(curve),
-           "--no-progress"]
-    run = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=900)
+           "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--json", str(out), "--no-progress"]
+    run = subprocess.run(cmd + (["--curve", str(curve)] if curve else []), capture_output=True, text=True,
+                         stdin=subprocess.DEVNULL, timeout=900)
     assert run.returncode == 0, run.stderr[-2000:]
+    return run
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bench")
+    out, curve = tmp / "bench.json", tmp / "curve.png"
+    return run_benchmark(out, curve), out, curve
+
+
+def counts(result: dict) -> dict:
+    """Every count of every episode, wall times left out."""
+    return {cell: {mode: [{k: v for k, v in e.items() if not k.endswith("_time_s")} for e in data[mode]["episodes"]]
+                   for mode in ("off", "reject", "replan")} for cell, data in result["cells"].items()}
+
+
+def test_eval_filter_smoke(first_run):
+    run, out, curve = first_run
     assert "| task / policy | mode |" in run.stdout and "eval_filter:" in run.stdout
     result = json.loads(out.read_text())
     assert curve.stat().st_size > 1000
@@ -29,3 +46,12 @@ def test_eval_filter_smoke(tmp_path):
     for cell in result["cells"].values():  # the same seeds in every mode
         seeds = {m: [e["seed"] for e in cell[m]["episodes"]] for m in ("off", "reject", "replan")}
         assert seeds["off"] == seeds["reject"] == seeds["replan"]
+
+
+def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):
+    _, out, _ = first_run
+    again = tmp_path / "again.json"
+    run_benchmark(again)
+    first, second = json.loads(out.read_text()), json.loads(again.read_text())
+    assert counts(first) == counts(second)
+    assert first["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"] == second["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"]
