@@ -25,7 +25,9 @@ demo: setup
 
 test: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests
+	$(PY) -m mypy
 	$(PY) -m pytest -q tests < /dev/null
 
 lint: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests
+	$(PY) -m mypy

@@ -182,7 +182,8 @@ def collect_bc_data(env_ids: list[str], seeds: list[int], progress: bool = False
             for seed in tqdm(seeds, desc=f"bc data {env_id}", disable=not progress):
                 env.reset(seed=seed)
                 frame, k, e = render_frame(env)
-                task = env.unwrapped.task_spec()
+                base: Any = env.unwrapped  # a ManiSkill BaseEnv
+                task = base.task_spec()
                 target = task.target_actor.pose.p[0].cpu().numpy()
                 rows["frame"].append(frame)
                 rows["target_uv"].append(project(target, k, e) / frame.shape[0])

@@ -90,6 +90,7 @@ def plan_keyframes(family: str, xyz: np.ndarray, yaw: float, destination: np.nda
         return pick_keyframes(xyz, yaw, lift_to=OBJECT_HALF_SIZE + 0.13)
     if family == "place":
         carry = OBJECT_HALF_SIZE + 0.11
+        assert destination is not None  # every place task has one
         return pick_keyframes(xyz, yaw, lift_to=carry) + place_keyframes(destination, yaw, carry)
     if family == "push":
         return push_keyframes(np.asarray(xyz)[:2], np.asarray(destination)[:2])

@@ -10,7 +10,7 @@ import logging
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
@@ -33,7 +33,7 @@ def rates(ds: TMSPDataset) -> dict:
                 cell[0] += int(s.label)
                 cell[1] += 1
             lengths.append(len(s.planned))
-    out = {
+    out: dict[str, Any] = {
         kind: {k: dict(success=v[0], n=v[1], rate=v[0] / v[1]) for k, v in sorted(cells.items())}
         for kind, cells in table.items()
     }
@@ -50,7 +50,8 @@ def sample_figure(ds: TMSPDataset, n_scenes: int, path: Path) -> bool:
 
     from tmsp_gym.visualize import caption, draw_trajectory, grid
 
-    tiles, families = [], defaultdict(int)
+    tiles = []
+    families: defaultdict[str, int] = defaultdict(int)
     for scene in ds.scenes:
         if families[scene.family] >= n_scenes // 3 + 1:
             continue

@@ -24,7 +24,8 @@ class FrameRecorder(gym.Wrapper):
 
     def __init__(self, env, every: int = 2):
         super().__init__(env)
-        self.every, self.frames, self._count = every, [], 0
+        self.every, self._count = every, 0
+        self.frames: list[np.ndarray] = []
 
     def step(self, action):
         out = self.env.step(action)
@@ -126,7 +127,8 @@ def main(argv=None) -> int:
     tmp = a.out + ".tmp.mp4"
     with imageio.get_writer(tmp, fps=10, macro_block_size=1) as writer:
         for left, right in zip(off, on):
-            writer.append_data(np.concatenate([left, gap, right], axis=1))
+            # imageio's stub types Writer.__enter__ as returning _BaseReaderWriter, which lacks append_data
+            writer.append_data(np.concatenate([left, gap, right], axis=1))  # type: ignore[attr-defined]
     os.replace(tmp, a.out)
     if a.still:
         still = grid([_pad_to(v, max(x.shape[0] for x in verdicts)) for v in verdicts], len(verdicts))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Any
 
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
@@ -34,7 +35,8 @@ def evaluate_bc(net, env_ids, seeds, settle_steps: int = 10, progress: bool = Fa
             env.reset(seed=seed)
             Snapshot(env).restore()
             chunk = policy.propose()
-            truth = env.unwrapped.task_spec().target_actor.pose.p[0].cpu().numpy()
+            base: Any = env.unwrapped  # a ManiSkill BaseEnv
+            truth = base.task_spec().target_actor.pose.p[0].cpu().numpy()
             errors.append(float(np.linalg.norm(np.asarray(chunk.info["target"])[:2] - truth[:2])))
             successes.append(run_chunk(env, chunk.actions, settle_steps)[1])
         env.close()

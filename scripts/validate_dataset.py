@@ -10,13 +10,14 @@ when the dataset is valid, 1 when problems were found, 2 on bad arguments.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 
 from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp.storage import write_json_atomic
 from tmsp.validate import validate_dataset
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     p = make_parser(__doc__)
     p.add_argument("--data", required=True, help="dataset folder (manifest.json + HDF5 shards)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the full report here (JSON)")

@@ -193,7 +193,7 @@ def test_resume_checks_the_config(dataset, uninterrupted, tmp_path):
 def test_sigkilled_script_resumes_to_the_same_result(dataset, uninterrupted, tmp_path):
     out = tmp_path / "sigkill"
     args = [sys.executable, str(ROOT / "scripts" / "train_tmsp.py"), "--data", str(dataset), "--out", str(out),
-            "--epochs", str(EPOCHS), "--patience", str(EPOCHS), "--batch-size", "8", "--threads", "1", "--no-progress"]
+            "--epochs", str(EPOCHS), "--patience", str(EPOCHS), "--batch-size", "8", "--threads", "1", "--no-progress", "-v"]
     with open(tmp_path / "first.log", "w") as log:
         proc = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 180

@@ -71,7 +71,7 @@ class ModelConfig:
         """The config of a named row of the results table."""
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-        switches = dict(
+        switches: dict[str, dict[str, Any]] = dict(
             full={},
             no_traj_enc=dict(traj_encoder="linear"),
             no_traj=dict(use_traj=False),
@@ -79,8 +79,8 @@ class ModelConfig:
             no_text=dict(use_text=False),
             camera_traj=dict(camera_traj=True),
             traj_in_image=dict(camera_traj=True, traj_glimpses=True),
-        )[variant]
-        return cls(**{**switches, **overrides})
+        )
+        return cls(**{**switches[variant], **overrides})
 
 
 @dataclass

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,7 @@ def reliability_curve(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict[str,
     return dict(confidence=conf, accuracy=acc, count=count, edges=edges.tolist())
 
 
-def binary_metrics(p: np.ndarray, y: np.ndarray, threshold: float = 0.5) -> dict[str, float]:
+def binary_metrics(p: np.ndarray, y: np.ndarray, threshold: float = 0.5) -> dict[str, Any]:
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y).astype(bool)
     if p.shape != y.shape or p.ndim != 1:
         raise ValueError(f"p and y must be 1-D of one length, got {p.shape} and {y.shape}")
@@ -92,6 +93,6 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
     return float(grid[int(np.argmin(losses))])
 
 
-def grouped_metrics(p: np.ndarray, y: np.ndarray, groups: Sequence[str], threshold: float) -> dict[str, dict]:
+def grouped_metrics(p: np.ndarray, y: np.ndarray, groups: Sequence[str] | np.ndarray, threshold: float) -> dict[str, dict]:
     groups = np.asarray(groups)
     return {g: binary_metrics(p[groups == g], y[groups == g], threshold) for g in sorted(set(groups.tolist()))}

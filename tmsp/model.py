@@ -142,6 +142,9 @@ class TextTokens(nn.Module):
 class TMSPModel(nn.Module):
     """p(success | image, instruction, trajectory) as a logit."""
 
+    traj_mean: torch.Tensor  # buffers, registered in __init__
+    traj_std: torch.Tensor
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
@@ -189,6 +192,7 @@ class TMSPModel(nn.Module):
             tgt = self.text(batch["text"])  # (B, L, d)
             tgt_pad = ~batch["text_mask"]
         else:
+            assert self.no_text_query is not None  # set where there is no text encoder
             tgt = self.no_text_query.expand(len(src), -1, -1)
             tgt_pad = None
         out = self.transformer(src, tgt, tgt_key_padding_mask=tgt_pad)  # (B, L, d)

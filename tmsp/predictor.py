@@ -126,10 +126,11 @@ class TMSPPredictor:
         instructions = self._check_instructions(instructions, batch)
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
-        if self.needs_camera and cameras is None:
-            cameras = self._training_cameras(batch)
-        if self.needs_camera and len(cameras) != batch:
-            raise ValueError(f"expected {batch} cameras (intrinsics, extrinsics), one per image, got {len(cameras)}")
+        if self.needs_camera:
+            if cameras is None:
+                cameras = self._training_cameras(batch)
+            if len(cameras) != batch:
+                raise ValueError(f"expected {batch} cameras (intrinsics, extrinsics), one per image, got {len(cameras)}")
         img = self._encode_images(images)
         text, text_mask = self.text_encoder.encode(instructions)
         width = max(1, int(text_mask.sum(1).max()))

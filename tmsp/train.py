@@ -168,7 +168,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     y_val = feats["val"]["tensors"]["label"].numpy() > 0.5
     temperature = fit_temperature(predict_logits(model, feats["val"]), y_val)
     threshold = best_accuracy_threshold(predict_features(model, feats["val"], temperature), y_val)
-    results = dict(
+    results: dict[str, Any] = dict(
         best_epoch=state.best_epoch,
         threshold=threshold,
         temperature=temperature,

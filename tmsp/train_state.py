@@ -139,7 +139,8 @@ def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """torch.optim state as tensors ``optim/<param>/<name>`` plus JSON (param groups, non-tensor values)."""
     sd = opt.state_dict()
-    tensors, scalars = {}, {}
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
     for pid, entries in sd["state"].items():
         for name, value in entries.items():
             if isinstance(value, torch.Tensor):

@@ -164,7 +164,7 @@ def expectations_from(manifest: dict[str, Any], root: Path) -> Expectations:
     """Frame size from ``env_kwargs.camera_size`` and samples per scene from ``config.candidates``;
     where the manifest does not say, the frame size and action width most shards have."""
     expect = Expectations()
-    size = (manifest.get("env_kwargs") or {}).get("camera_size")
+    size: Any = (manifest.get("env_kwargs") or {}).get("camera_size")
     if _is_count(size):
         expect.frame_shape = (size, size, 3)
     candidates = (manifest.get("config") or {}).get("candidates")
@@ -334,6 +334,7 @@ def _check_name(f: h5py.File, name: str, n_scenes: int) -> list[Problem]:
     scenes = SCENE_RANGE.match(match["rest"]) if match else None
     if scenes is None:
         return []
+    assert match is not None  # scenes is only matched where the name matched
     problems = []
     first, last = int(scenes["first"]), int(scenes["last"])
     if last - first + 1 != n_scenes:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -139,11 +139,12 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         p, reasons, failed = np.full(n, np.nan), ["below_threshold"] * n, np.zeros(n, dtype=bool)
         if chunks.ndim != 3 or chunks.shape[0] != n or chunks.shape[2] != len(self.single_low) or chunks.shape[1] < 1:
             raise ValueError(f"chunks must be (num_envs={n}, T >= 1, {len(self.single_low)}), got {chunks.shape}")
-        if chunks.shape[1] > self.action_space.shape[1]:
-            raise ValueError(f"chunks are longer ({chunks.shape[1]}) than chunk_len={self.action_space.shape[1]}")
+        space = cast(gym.spaces.Box, self.action_space)  # set in __init__
+        if chunks.shape[1] > space.shape[1]:
+            raise ValueError(f"chunks are longer ({chunks.shape[1]}) than chunk_len={space.shape[1]}")
         pending = []  # sub-envs whose chunk passes the checks
         for i in range(n):
-            problem = chunk_problem(chunks[i], self.action_space.low[i], self.action_space.high[i])
+            problem = chunk_problem(chunks[i], space.low[i], space.high[i])
             if problem:
                 reasons[i] = f"unscorable: {problem}"
             else:
@@ -196,6 +197,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         steps = np.zeros(n, dtype=np.int64)
         terminated_any = np.zeros(n, dtype=bool)
         truncated_any = np.zeros(n, dtype=bool)
+        info: dict[str, Any]
         obs, info = copy.deepcopy(self._last_obs), {}
         if not running.any():  # nothing runs: no sim step, the same observation comes back
             total[:] = self.reject_reward

@@ -13,7 +13,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -51,7 +51,7 @@ class CollectConfig:
     def __post_init__(self) -> None:
         from agents.failures import FAILURE_MODES
 
-        self.split_scenes = tuple(int(n) for n in self.split_scenes)
+        self.split_scenes = cast("tuple[int, int, int]", tuple(int(n) for n in self.split_scenes))  # checked below
         self.env_ids = tuple(self.env_ids)
         self.candidates = tuple(self.candidates)
         if len(self.split_scenes) != 3 or min(self.split_scenes) < 0 or sum(self.split_scenes) == 0:
@@ -116,7 +116,7 @@ def shard_is_done(path: str) -> bool:
 
 
 # ----- one scene -------------------------------------------------------------------------------
-def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter, bc_policy=None) -> SceneRecord:
+def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, float], bc_policy=None) -> SceneRecord:
     from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
     from tmsp_gym.make import get_instruction
 
@@ -146,9 +146,15 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: Counter, bc_
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
     t3 = time.perf_counter()
-    timing.update(reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=sum(
+    _add_timing(timing, reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=sum(
         len(s.actions) + cfg.settle_steps for s in scene.samples))
     return scene
+
+
+def _add_timing(timing: dict[str, float], **amounts: float) -> None:
+    """Adds to the running totals as Counter.update does (counts stay ints, seconds floats)."""
+    for key, amount in amounts.items():
+        timing[key] = amount + timing.get(key, 0)
 
 
 # ----- workers ---------------------------------------------------------------------------------
@@ -163,7 +169,7 @@ def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
     import tmsp_gym  # noqa: F401  (registers the tasks, sets up Vulkan)
     from tmsp_gym.make import make_env
 
-    timing: Counter = Counter()
+    timing: dict[str, float] = {}
     envs: dict[str, Any] = {}
     bc_policies: dict[str, Any] = {}
     uses_bc = any(c in POLICY_SLOTS for c in cfg.candidates)
@@ -209,9 +215,9 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     todo = [j for j in mine if not shard_is_done(j.path)]
     results = _run_jobs(todo, cfg)
     manifest = write_manifest(cfg)
-    timing = Counter()
+    timing: dict[str, float] = {}
     for r in results:
-        timing.update(r["timing"])
+        _add_timing(timing, **r["timing"])
     samples = sum(r["samples"] for r in results)
     return dict(
         shards_collected=len(results),

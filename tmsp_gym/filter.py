@@ -19,7 +19,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -278,6 +278,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 predictor_failed |= failed
                 round_decision = best_passing(new.p, self.threshold)
                 if round_decision.accepted:
+                    assert round_decision.index is not None  # accepted: an index
                     decision = Decision(len(cands.p) + round_decision.index, "accepted_after_replan")
                 cands.extend(new)
             if not decision.accepted:
@@ -314,7 +315,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not valid:
             return cands, False
         try:
-            cands.p[valid] = self._predict([trajectories[i] for i in valid])
+            cands.p[valid] = self._predict([cast(np.ndarray, trajectories[i]) for i in valid])  # scored: has one
         except Exception as error:  # fail closed or open, as configured; never execute silently
             log.warning("predictor failed (%s: %s); on_predictor_error=%s", type(error).__name__, error, self.on_predictor_error)
             self.stats.predictor_errors += 1
@@ -327,11 +328,12 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _runnable(self, proposal) -> tuple[str | None, np.ndarray | None, int, np.ndarray | None]:
         """(problem, the float32 actions that would run, how many were cut, their planned trajectory):
         the chunk cut to the steps the episode has left; a problem and Nones when it cannot be scored."""
+        space = cast(gym.spaces.Box, self.action_space)  # set by _chunk_space
         try:
             actions = chunk_actions(proposal)
         except (TypeError, ValueError) as error:  # ragged lists, objects numpy cannot read
-            return f"bad_shape: expected a {self.action_space.shape[1]}-column array, got {error}", None, 0, None
-        problem = chunk_problem(actions, self.action_space.low, self.action_space.high)
+            return f"bad_shape: expected a {space.shape[1]}-column array, got {error}", None, 0, None
+        problem = chunk_problem(actions, space.low, space.high)
         if problem:
             return problem, None, 0, None
         if self._steps_left is not None and self._steps_left < 1:
@@ -390,6 +392,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         t0 = time.perf_counter()
         total, steps = 0.0, 0
         steps_to_run = list(actions) + [actions[-1]] * self.settle_steps
+        info: dict[str, Any]
         obs, terminated, truncated, info = self._last_obs, False, False, {}
         for a in steps_to_run:
             obs, reward, terminated, truncated, info = self.env.step(a)
