@@ -209,3 +209,15 @@ def test_sigkilled_script_resumes_to_the_same_result(dataset, uninterrupted, tmp
     reference, reference_out = uninterrupted
     result = json.loads((out / "results.json").read_text())
     assert_same_run(result, out, reference, reference_out, atol=1e-6)  # bitwise in practice
+
+
+def test_extra_repeat_weighs_the_extra_train_split_only(dataset, other_dataset, tmp_path):
+    from tmsp.train import _split_features
+
+    cfg = TrainConfig(data=str(dataset), out=str(tmp_path), extra_data=(str(other_dataset),), extra_repeat=3)
+    n = {s: len(load_or_extract(dataset, s)["tensors"]["label"]) for s in ("train", "val")}
+    m = {s: len(load_or_extract(other_dataset, s)["tensors"]["label"]) for s in ("train", "val")}
+    assert len(_split_features(cfg, "train")["tensors"]["label"]) == n["train"] + 3 * m["train"]
+    assert len(_split_features(cfg, "val")["tensors"]["label"]) == n["val"] + m["val"]
+    with pytest.raises(ValueError, match="extra_repeat must be >= 1, got 0"):
+        TrainConfig(data=str(dataset), out=str(tmp_path), extra_repeat=0)

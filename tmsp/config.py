@@ -92,6 +92,7 @@ class TrainConfig:
     # More datasets whose train and val splits join the primary's (e.g. a policy's own rollouts);
     # test metrics stay on the primary's test split, each extra test split is reported beside it.
     extra_data: tuple[str, ...] = ()
+    extra_repeat: int = 1  # each extra train split counted this many times per epoch (a small set weighs more)
     variant: str = "full"
     seed: int = 0
     epochs: int = 40
@@ -110,6 +111,8 @@ class TrainConfig:
         if isinstance(self.model, dict):
             self.model = ModelConfig(**self.model)
         self.extra_data = tuple(self.extra_data)
+        if self.extra_repeat < 1:
+            raise ValueError(f"extra_repeat must be >= 1, got {self.extra_repeat}")
         if self.data in self.extra_data:
             raise ValueError(f"extra_data repeats the primary dataset {self.data!r}: {self.extra_data}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:

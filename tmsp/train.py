@@ -60,7 +60,9 @@ def _shared_camera(roots) -> dict[str, list] | None:
 
 
 def _split_features(cfg: TrainConfig, split: str) -> dict:
-    return concat_features([load_or_extract(d, split, cfg.model.traj_resample) for d in (cfg.data,) + cfg.extra_data])
+    repeat = cfg.extra_repeat if split == "train" else 1  # validation stays as collected
+    extra = [load_or_extract(d, split, cfg.model.traj_resample) for d in cfg.extra_data]
+    return concat_features([load_or_extract(cfg.data, split, cfg.model.traj_resample)] + extra * repeat)
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
