@@ -70,24 +70,37 @@ def test_small_collection_is_real_and_labelled(small_collection):
     assert any(len(labels) == 2 for labels in by_scene.values())
 
 
-def test_resume_after_sigkill_gives_the_same_dataset(tmp_path):
+def kill_at(cmd, delay_s: float) -> None:
+    """Start a collection and SIGKILL it ``delay_s`` seconds in (at once if it ends sooner)."""
+    proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        proc.wait(timeout=delay_s)
+    except subprocess.TimeoutExpired:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def test_sigkill_at_random_moments_then_resume_gives_the_same_dataset(tmp_path):
+    from tmsp.validate import validate_dataset
+
     reference, killed = tmp_path / "ref", tmp_path / "killed"
-    subprocess.run(collect_cmd(reference, 3), cwd=REPO, stdin=subprocess.DEVNULL, check=True,
+    t0 = time.time()
+    subprocess.run(collect_cmd(reference, 4), cwd=REPO, stdin=subprocess.DEVNULL, check=True,
                    capture_output=True, timeout=600)
-    proc = subprocess.Popen(collect_cmd(killed, 3), cwd=REPO, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list(killed.glob("*.h5")):
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    partial = list(killed.glob("*.h5"))
-    assert 1 <= len(partial) < 3, "the kill should land mid-collection"
-    assert not (killed / "manifest.json").exists()
-    resumed = subprocess.run(collect_cmd(killed, 3), cwd=REPO, stdin=subprocess.DEVNULL,
+    duration = time.time() - t0
+    rng = np.random.default_rng(0)
+    # Start-up (imports, shader compilation) is most of a short run: kill across all of it.
+    for delay in sorted(rng.uniform(0.2, 1.0, size=3) * duration):
+        kill_at(collect_cmd(killed, 4), delay)
+        if (killed / "manifest.json").exists():
+            report = validate_dataset(killed, allow_incomplete=True)
+            assert report["ok"], report["problems"]  # what a kill leaves validates
+    resumed = subprocess.run(collect_cmd(killed, 4), cwd=REPO, stdin=subprocess.DEVNULL,
                              capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert "already done" in resumed.stdout and not list(killed.glob("*.tmp"))
+    assert not list(killed.glob("*.tmp"))
+    assert validate_dataset(killed)["ok"]
     assert shard_contents(killed) == shard_contents(reference)
 
 

@@ -146,9 +146,12 @@ def test_stray_shard_and_tmp_file(copy):
 def test_shard_listed_as_missing_but_present(copy):
     edit_manifest(copy, lambda m: m.update(missing_shards=[VAL], shards=[n for n in m["shards"] if n != VAL],
                                            splits={**m["splits"], "val": {"samples": 0, "scenes": 0}}))
-    assert validate_dataset(copy, allow_incomplete=True)["problems"][0]["message"] == \
-        f"{VAL}: on disk but listed in manifest.json as missing (stale manifest?)"
+    assert f"{VAL}: on disk but listed in manifest.json as missing (stale manifest?)" in problems(copy)
     assert any(p.startswith("manifest.json: collection is incomplete") for p in problems(copy))
+    # What a killed collection leaves (a shard finished after the last manifest write, the .tmp of the
+    # shard it was writing) is not a problem for an incomplete dataset; a resume sorts both out.
+    (copy / f"{TRAIN}.tmp").write_bytes(b"partial")
+    assert validate_dataset(copy, allow_incomplete=True)["ok"]
 
 
 def test_wrong_frame_shape(copy):

@@ -126,6 +126,20 @@ def read_shard(path: str | Path) -> list[SceneRecord]:
     return scenes
 
 
+def shard_labels(path: str | Path) -> dict[str, Any]:
+    """The counts a manifest needs, without reading frames or trajectories: the number of scenes and,
+    per sample, its scene's family, its label and its mode."""
+    check_shard(path)
+    with h5py.File(path, "r") as f:
+        family = _strings(f["family"])
+        return dict(
+            scenes=len(family),
+            family=[family[i] for i in f["scene_index"][()]],
+            label=[bool(v) for v in f["label"][()]],
+            mode=_strings(f["mode"]),
+        )
+
+
 def shard_meta(path: str | Path) -> dict[str, Any]:
     with h5py.File(path, "r") as f:
         return json.loads(f.attrs.get("meta", "{}"))

@@ -191,17 +191,21 @@ def _common_shapes(root: Path, names: list[str]) -> tuple[tuple[int, ...] | None
 
 
 # ----- files on disk ---------------------------------------------------------------------------
-def check_files(root: Path, manifest: dict[str, Any]) -> list[Problem]:
-    """Listed shards missing on disk, shards on disk the manifest does not list, leftover .tmp files."""
+def check_files(root: Path, manifest: dict[str, Any], allow_incomplete: bool = False) -> list[Problem]:
+    """Listed shards missing on disk, shards on disk the manifest does not list, leftover .tmp files.
+
+    ``allow_incomplete``: a collection running or killed may hold a shard finished after the manifest
+    was last written, and the .tmp file of the shard it was writing (a resume redoes it): not problems."""
     listed, missing = set(manifest["shards"]), set(manifest.get("missing_shards", []))
     problems = [Problem(n, "listed in manifest.json but missing on disk") for n in manifest["shards"]
                 if not (root / n).is_file()]
     for path in sorted(root.glob("*.h5")):
-        if path.name in missing:
+        if path.name in missing and not allow_incomplete:
             problems.append(Problem(path.name, "on disk but listed in manifest.json as missing (stale manifest?)"))
-        elif path.name not in listed:
+        elif path.name not in listed and path.name not in missing:
             problems.append(Problem(path.name, "on disk but not listed in manifest.json"))
-    problems += [Problem(p.name, "leftover temporary file of an interrupted write") for p in sorted(root.glob("*.tmp"))]
+    if not allow_incomplete:
+        problems += [Problem(p.name, "leftover temporary file of an interrupted write") for p in sorted(root.glob("*.tmp"))]
     return problems
 
 
@@ -445,7 +449,7 @@ def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[s
         if manifest.get("missing_shards") and not allow_incomplete:
             problems.append(Problem(MANIFEST, "collection is incomplete: shards are missing", "missing_shards = []",
                                     f"{len(manifest['missing_shards'])} missing"))
-        problems += check_files(root, manifest)
+        problems += check_files(root, manifest, allow_incomplete)
         expect = expectations_from(manifest, root)
         for name in manifest["shards"]:
             if (root / name).is_file():

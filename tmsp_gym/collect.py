@@ -17,7 +17,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
+from tmsp.storage import SampleRecord, SceneRecord, check_shard, shard_labels, write_json_atomic, write_shard
 from tmsp_gym.provenance import provenance
 from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
@@ -213,7 +213,10 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         stale.unlink()  # left by a killed run; its shard is redone
     mine = plan_shards(cfg)[cfg.shard_index :: cfg.num_shards]
     todo = [j for j in mine if not shard_is_done(j.path)]
-    results = _run_jobs(todo, cfg)
+    # The manifest is kept current after every shard: a killed run leaves a dataset that validates
+    # (with its missing shards listed) and that training can already read.
+    write_manifest(cfg)
+    results = _run_jobs(todo, cfg, on_shard=lambda: write_manifest(cfg))
     manifest = write_manifest(cfg)
     timing: dict[str, float] = {}
     for r in results:
@@ -229,7 +232,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     )
 
 
-def _run_jobs(todo: list[ShardJob], cfg: CollectConfig) -> list[dict[str, Any]]:
+def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, on_shard=lambda: None) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
     total = sum(j.count for j in todo) * len(cfg.candidates)
@@ -243,6 +246,7 @@ def _run_jobs(todo: list[ShardJob], cfg: CollectConfig) -> list[dict[str, Any]]:
         successes += r["successes"]
         bar.update(r["samples"])
         bar.set_postfix(success=f"{successes / max(1, sum(x['samples'] for x in results)):.2f}")
+        on_shard()
 
     if cfg.workers == 1 or len(todo) <= 1:
         for job in todo:
@@ -268,13 +272,14 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
             missing.append(Path(job.path).name)
             continue
         present.append(Path(job.path).name)
-        for scene in read_shard(job.path):
-            counts[job.split]["scenes"] += 1
-            for s in scene.samples:
-                counts[job.split]["samples"] += 1
-                counts[job.split]["success" if s.label else "failure"] += 1
-                per_family.setdefault(scene.family, Counter())["success" if s.label else "failure"] += 1
-                per_mode.setdefault(s.mode, Counter())["success" if s.label else "failure"] += 1
+        shard = shard_labels(job.path)
+        counts[job.split]["scenes"] += shard["scenes"]
+        for family, label, mode in zip(shard["family"], shard["label"], shard["mode"]):
+            outcome = "success" if label else "failure"
+            counts[job.split]["samples"] += 1
+            counts[job.split][outcome] += 1
+            per_family.setdefault(family, Counter())[outcome] += 1
+            per_mode.setdefault(mode, Counter())[outcome] += 1
     manifest = dict(
         format="tmsp-shards",
         format_version=1,
