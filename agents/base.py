@@ -45,4 +45,6 @@ class ChunkPolicy(Protocol):
 
     control_mode: str
 
-    def propose(self, obs: Any, feedback: dict[str, Any] | None = None) -> Chunk: ...
+    def propose(self, obs: Any, feedback: dict[str, Any] | None = None) -> Chunk:
+        """The next chunk to try from the current state; ``feedback`` carries what earlier proposals got."""
+        ...

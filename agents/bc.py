@@ -32,6 +32,7 @@ WEIGHTS, META = "bc.safetensors", "bc.json"
 
 @dataclass
 class BCConfig:
+    """Training hyperparameters of ``BCNet`` (``hidden`` is its channel width)."""
     hidden: int = 64
     epochs: int = 60
     lr: float = 2e-3
@@ -75,6 +76,7 @@ class BCNet(nn.Module):
 
 # ----- geometry --------------------------------------------------------------------------------
 def project(xyz: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """Pixel (u, v) of world point ``xyz`` (3,): intrinsics (3, 3), world -> camera extrinsics (3, 4)."""
     cam = extrinsics[:, :3] @ np.asarray(xyz, dtype=np.float64) + extrinsics[:, 3]
     uv = intrinsics @ cam
     return uv[:2] / uv[2]
@@ -103,6 +105,7 @@ def local_soft_argmax(logits: np.ndarray, cell: int) -> np.ndarray:
 
 # ----- the policy ------------------------------------------------------------------------------
 def sentence_features(text_encoder, instructions: list[str]) -> torch.Tensor:
+    """(B, 384) sentence features: the text encoder's token features averaged over real tokens."""
     tokens, mask = text_encoder.encode(instructions)
     m = mask[..., None].float()
     return (tokens * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, 384) mean over real tokens
@@ -126,16 +129,23 @@ class BCPolicy:
 
     @classmethod
     def from_pretrained(cls, env, path: str | Path | None = None, **kwargs) -> BCPolicy:
+        """Load the BC network from ``path`` (the default checkpoint if None) and bind it to ``env``."""
         return cls(env, load_bc(path), **kwargs)
 
     @torch.no_grad()
     def infer(self, frame: np.ndarray, instruction: str):
+        """Run the network on one (H, W, 3) frame.
+
+        Returns heatmap logits (2, G, G) for target and destination, the yaw vector (2,) (cos, sin of
+        4 x yaw) and the destination height in metres.
+        """
         feats = self.image_encoder(frame[None])
         text = sentence_features(self.text_encoder, [instruction])
         logits, yaw, dest_z = self.net(feats["fine"], feats["mid"], feats["rgb"], text)
         return logits[0].numpy(), yaw[0].numpy(), float(dest_z[0])
 
     def choose_cell(self, logits: np.ndarray, sample: bool) -> int:
+        """Flat heatmap cell: the argmax, or with ``sample`` a draw from the softmax at ``temperature``."""
         flat = logits.reshape(-1)
         if not sample:
             return int(np.argmax(flat))
@@ -143,6 +153,7 @@ class BCPolicy:
         return int(self.rng.choice(len(p), p=p / p.sum()))
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
+        """Render the current frame and propose from it; the heatmap mode first, a sample once re-asked."""
         from tmsp_gym.make import get_instruction
         from tmsp_gym.sim import render_frame
 
@@ -213,6 +224,7 @@ def _targets(data: dict) -> dict[str, torch.Tensor]:
 
 
 def bc_loss(net: BCNet, inputs: dict, targets: dict) -> torch.Tensor:
+    """Cell cross-entropy + weighted L1 on the heatmaps' expected uv + MSE on yaw vector and dest z."""
     logits, yaw, dest_z = net(inputs["fine"], inputs["mid"], inputs["rgb"], inputs["text"])
     flat = logits.flatten(2)  # (B, 2, G*G)
     ce = nn.functional.cross_entropy(flat.flatten(0, 1), targets["cells"].flatten())
@@ -224,6 +236,7 @@ def bc_loss(net: BCNet, inputs: dict, targets: dict) -> torch.Tensor:
 
 
 def encode_bc_inputs(data: dict, image_encoder, text_encoder, batch: int = 32) -> dict[str, torch.Tensor]:
+    """Frozen image features (fine, mid, rgb) of every frame, in batches, and (N, 384) sentence features."""
     parts: dict[str, list] = {"fine": [], "mid": [], "rgb": []}
     with torch.no_grad():
         for i in range(0, len(data["frame"]), batch):
@@ -269,6 +282,7 @@ DEFAULT_BC = Path(__file__).resolve().parent.parent / "checkpoints" / "bc-defaul
 
 
 def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
+    """Write the weights (safetensors) and a JSON of the config plus ``metadata`` atomically to ``folder``."""
     import os
 
     from safetensors.torch import save_file
@@ -283,6 +297,7 @@ def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
 
 
 def load_bc(folder: str | Path | None = None) -> BCNet:
+    """The BC network of ``folder`` (default: the shipped checkpoint) in eval mode; raise if files are missing."""
     import json
 
     from safetensors.torch import load_file

@@ -48,6 +48,7 @@ def grasp_yaw(actor, shape: str) -> float:
 
 
 def pick_keyframes(xyz: np.ndarray, yaw: float, lift_to: float) -> list[Keyframe]:
+    """Approach above, descend, close the gripper and lift to height ``lift_to`` (world, metres)."""
     x, y, z = (float(v) for v in xyz)
     grasp_z = z + GRASP_DEPTH
     return [
@@ -59,6 +60,7 @@ def pick_keyframes(xyz: np.ndarray, yaw: float, lift_to: float) -> list[Keyframe
 
 
 def place_keyframes(dest: np.ndarray, yaw: float, carry_height: float) -> list[Keyframe]:
+    """Carry at ``carry_height``, lower onto ``dest``, open the gripper and retreat upwards."""
     x, y, z = (float(v) for v in dest)
     return [
         Keyframe((x, y, carry_height), yaw, GRIPPER_CLOSED, phase="carry"),
@@ -118,6 +120,7 @@ def interpolate_keyframes(start: Keyframe, keyframes: list[Keyframe], max_step: 
 
 
 def keyframes_to_chunk(start: Keyframe, keyframes: list[Keyframe], mode: str, info: dict[str, Any]) -> Chunk:
+    """Interpolate keyframes from ``start`` into a ``pd_ee_pose`` chunk with its (T, 8) TCP trajectory."""
     positions, yaws, grippers = interpolate_keyframes(start, keyframes)
     actions = pd_ee_pose_actions(positions, yaws, grippers, ROBOT_BASE_XYZ)
     return Chunk(
@@ -162,8 +165,10 @@ class ScriptedExpert:
         return plan_keyframes(task.family, xyz, grasp_yaw(actor, shape), task.destination)
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
+        """The expert chunk for the current state; ``obs`` and ``feedback`` are ignored."""
         return keyframes_to_chunk(self.start_keyframe(), self.plan(), "expert", {})
 
 
 def shift(kf: Keyframe, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> Keyframe:
+    """Copy of ``kf`` moved by (dx, dy, dz) metres."""
     return replace(kf, pos=(kf.pos[0] + dx, kf.pos[1] + dy, kf.pos[2] + dz))

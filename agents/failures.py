@@ -40,18 +40,21 @@ def _random_direction(rng: np.random.Generator) -> np.ndarray:
 
 
 def missed_grasp_offset(plan: list[Keyframe], family: str, rng: np.random.Generator) -> list[Keyframe]:
+    """Shift the grasp (or push contact) phases 3-5 cm sideways, in a random direction."""
     phases = GRASP_PHASES if family in GRASP_FAMILIES else ("approach", "descend", "push")
     d = _random_direction(rng) * rng.uniform(0.03, 0.05)
     return [shift(k, d[0], d[1]) if k.phase in phases else k for k in plan]
 
 
 def missed_grasp_high(plan: list[Keyframe], family: str, rng: np.random.Generator) -> list[Keyframe]:
+    """Raise the descend and close (or push) keyframes 4-6 cm, so the fingers miss above the object."""
     phases = ("descend", "close") if family in GRASP_FAMILIES else ("descend", "push")
     dz = rng.uniform(0.04, 0.06)
     return [shift(k, dz=dz) if k.phase in phases else k for k in plan]
 
 
 def early_close(plan: list[Keyframe], family: str, rng: np.random.Generator) -> list[Keyframe]:
+    """Close the gripper 3-8 cm above the object before descending, and keep it closed."""
     out: list[Keyframe] = []
     height = rng.uniform(0.03, 0.08)
     for k in plan:
@@ -86,6 +89,7 @@ def midair_release(plan: list[Keyframe], family: str, rng: np.random.Generator) 
 
 
 def misplacement(plan: list[Keyframe], family: str, rng: np.random.Generator) -> list[Keyframe]:
+    """Pick: lift 10-12 cm too low; place / push: shift the delivery 8-12 cm sideways."""
     if family == "pick":  # lifted, but not clear of the table
         return [shift(k, dz=-rng.uniform(0.10, 0.12)) if k.phase == "lift" else k for k in plan]
     phases = ("carry", "lower", "release", "retreat") if family == "place" else ("push", "retreat")
@@ -94,6 +98,7 @@ def misplacement(plan: list[Keyframe], family: str, rng: np.random.Generator) ->
 
 
 def noisy(plan: list[Keyframe], family: str, rng: np.random.Generator) -> list[Keyframe]:
+    """Jitter every keyframe by Gaussian noise of a random sigma in 0.5-2 cm."""
     sigma = rng.uniform(0.005, 0.02)
     return [shift(k, *rng.normal(0.0, sigma, size=3)) for k in plan]
 
@@ -128,6 +133,7 @@ class FailureInjector:
         self.mode_weights = dict(weights)
 
     def draw_mode(self) -> str:
+        """Draw a mode by ``mode_weights`` among those that apply to the current task's family."""
         family = self.env.unwrapped.task_spec().family
         allowed = {m: w for m, w in self.mode_weights.items() if m == "expert" or m in MODES_BY_FAMILY[family]}
         names = sorted(allowed)
@@ -135,6 +141,7 @@ class FailureInjector:
         return names[int(self.rng.choice(len(names), p=p / p.sum()))]
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None, mode: str | None = None) -> Chunk:
+        """The expert chunk corrupted by ``mode`` (drawn if None); raise if the mode does not fit the family."""
         mode = mode if mode is not None else self.draw_mode()
         task = self.env.unwrapped.task_spec()
         if mode != "expert" and mode not in MODES_BY_FAMILY[task.family]:

@@ -60,6 +60,10 @@ class MotionPlanningExpert:
         self.kinematics = TCPKinematics(env)
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
+        """Run the motion planner from a snapshot, record its actions, restore the state and return them.
+
+        Raises RuntimeError if the planner finds no plan.
+        """
         snapshot = Snapshot(self.env)
         recorder = _Recorder(self.env, snapshot)
         try:

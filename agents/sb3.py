@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 @dataclass
 class PPOConfig:
+    """Settings of the PPO-through-the-filter demo: env, controller, chunk length, rollout sizes, rewards."""
     env_id: str = "TMSPPick-v1"
     control_mode: str = "pd_ee_delta_pose"  # bounded [-1, 1] actions suit a Gaussian policy
     chunk_len: int = 8
@@ -78,6 +79,7 @@ class TqdmCallback(BaseCallback):
 
 
 def make_filtered_env(cfg: PPOConfig, predictor=None):
+    """The env wrapped for SB3: safety filter, flattened chunk actions, then a ``Monitor``."""
     from stable_baselines3.common.monitor import Monitor
 
     from tmsp_gym import make_env

@@ -66,4 +66,5 @@ def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
 
 
 def state_dicts_equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    """Whether two state dicts have the same keys and exactly equal tensors."""
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -64,6 +64,7 @@ class ModelConfig:
 
     @property
     def traj_channels(self) -> int:
+        """Trajectory input channels: the 8 TCP channels, plus 3 projected camera channels with ``camera_traj``."""
         return 8 + (3 if self.camera_traj else 0)
 
     @classmethod
@@ -123,10 +124,12 @@ class TrainConfig:
 
 
 def config_to_dict(cfg) -> dict[str, Any]:
+    """A plain dict of a config dataclass (for JSON metadata)."""
     return asdict(cfg)
 
 
 def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
+    """Rebuild a ``ModelConfig``; unknown keys raise rather than being dropped."""
     known = {f.name for f in fields(ModelConfig)}
     unknown = set(d) - known
     if unknown:

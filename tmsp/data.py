@@ -16,6 +16,7 @@ SPLITS = ("train", "val", "test")
 
 
 def load_manifest(root: str | Path) -> dict[str, Any]:
+    """The dataset folder's parsed manifest.json; raise if it is missing."""
     path = Path(root) / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {root} a dataset folder written by collect_dataset.py?")
@@ -71,6 +72,7 @@ class TMSPDataset(Dataset):
         )
 
     def labels(self) -> np.ndarray:
+        """(N,) bool success labels of the split, in dataset order."""
         return np.array([self.scenes[a].samples[b].label for a, b in self.index], dtype=bool)
 
 

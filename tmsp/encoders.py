@@ -69,6 +69,7 @@ class TextEncoder(nn.Module):
         return feats, mask
 
     def token_count(self, text: str) -> int:
+        """Number of tokenizer ids of ``text``, special tokens included."""
         return len(self.tokenizer(text)["input_ids"])
 
     def _warn_if_truncated(self, texts: list[str]) -> None:

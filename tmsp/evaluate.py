@@ -32,6 +32,11 @@ def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, pr
 
 def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None,
                         progress: bool = False) -> dict[str, Any]:
+    """Score a checkpoint on a dataset split at its calibrated threshold.
+
+    Returns overall metrics (also at 0.5), per-family and per-mode metrics, the reliability curve
+    and the raw predictions.
+    """
     ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)
     p = predict_split(predictor, ds, progress=progress)

@@ -60,6 +60,7 @@ def trajectory_features(traj: np.ndarray, length: int, camera: tuple | None = No
 
 
 def cache_key(root: str | Path, resample: int) -> str:
+    """16-hex cache key of a dataset's features: its shards, splits, resample length and feature version."""
     manifest = load_manifest(root)
     blob = json.dumps(dict(shards=manifest["shards"], splits=manifest["splits"], r=resample, v=FEATURE_VERSION))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -41,6 +41,7 @@ def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 15) -> 
 
 
 def reliability_curve(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict[str, list[float]]:
+    """Per-bin mean confidence, accuracy and count over ``bins`` equal-width probability bins."""
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y, dtype=np.float64)
     edges = np.linspace(0.0, 1.0, bins + 1)
     which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
@@ -54,6 +55,7 @@ def reliability_curve(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict[str,
 
 
 def binary_metrics(p: np.ndarray, y: np.ndarray, threshold: float = 0.5) -> dict[str, Any]:
+    """Accuracy, AUROC, F1, precision, recall, ECE and the confusion counts of 1-D ``p`` at ``threshold``."""
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y).astype(bool)
     if p.shape != y.shape or p.ndim != 1:
         raise ValueError(f"p and y must be 1-D of one length, got {p.shape} and {y.shape}")
@@ -94,5 +96,6 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
 
 
 def grouped_metrics(p: np.ndarray, y: np.ndarray, groups: Sequence[str] | np.ndarray, threshold: float) -> dict[str, dict]:
+    """``binary_metrics`` for each distinct value of ``groups``, keyed by it."""
     groups = np.asarray(groups)
     return {g: binary_metrics(p[groups == g], y[groups == g], threshold) for g in sorted(set(groups.tolist()))}

@@ -26,6 +26,7 @@ class AttentionPool(nn.Module):
         self.attn = nn.MultiheadAttention(d, n_heads, batch_first=True)
 
     def forward(self, x: torch.Tensor, pad_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, L, d) tokens, ``pad_mask`` (B, L) True at padding -> (B, d)."""
         out, _ = self.attn(self.query.expand(len(x), -1, -1), x, x, key_padding_mask=pad_mask)
         return out[:, 0]
 
@@ -56,6 +57,7 @@ class TrajectoryEncoder(nn.Module):
         self.duration = nn.Linear(1, d)
 
     def forward(self, traj: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+        """traj (B, C, R), lengths (B,) original sample counts -> (B, C + 1, d) tokens."""
         if self.kind == "conv":
             h = self.proj(self.pool(traj + self.conv(traj)))  # (B, C, d)
         else:
@@ -135,6 +137,7 @@ class TextTokens(nn.Module):
         self.norm = nn.LayerNorm(cfg.d_model)
 
     def forward(self, text: torch.Tensor) -> torch.Tensor:
+        """(B, L, 384) -> (B, L, d), L <= max_tokens."""
         return self.norm(self.proj(text) + self.pos[:, : text.shape[1]])
 
 
@@ -205,4 +208,5 @@ def _sentence(batch: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 def build_model(cfg: ModelConfig) -> TMSPModel:
+    """A freshly initialised ``TMSPModel`` for ``cfg``."""
     return TMSPModel(cfg)

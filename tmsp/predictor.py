@@ -52,6 +52,7 @@ class TMSPPredictor:
 
     @property
     def needs_camera(self) -> bool:
+        """Whether the model needs camera parameters (camera-projected trajectory channels)."""
         return self.model.cfg.camera_traj
 
     def _training_cameras(self, batch: int) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -141,6 +141,7 @@ def shard_labels(path: str | Path) -> dict[str, Any]:
 
 
 def shard_meta(path: str | Path) -> dict[str, Any]:
+    """The JSON metadata stored in a shard's ``meta`` attribute ({} if absent)."""
     with h5py.File(path, "r") as f:
         return json.loads(f.attrs.get("meta", "{}"))
 
@@ -162,6 +163,7 @@ def check_shard(path: str | Path) -> int:
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
+    """Write ``data`` as sorted, indented JSON via a temporary file and rename; return ``path``."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))

@@ -39,6 +39,7 @@ LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "
 
 
 def manifest_hash(root: str | Path) -> str:
+    """SHA-256 of the dataset's manifest.json bytes, to tie a checkpoint to its data."""
     return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
 
 

@@ -83,10 +83,12 @@ def save_train_state(folder: str | Path, state: TrainState, model: torch.nn.Modu
 
 
 def has_train_state(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a resumable training state file."""
     return (Path(folder) / STATE_FILE).is_file()
 
 
 def remove_train_state(folder: str | Path) -> None:
+    """Delete the training state file of ``folder``, if there is one."""
     (Path(folder) / STATE_FILE).unlink(missing_ok=True)
 
 

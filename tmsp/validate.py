@@ -77,6 +77,7 @@ class ShardCounts:
 
     @property
     def failure(self) -> int:
+        """Failed samples: samples minus successes."""
         return self.samples - self.success
 
 
@@ -426,6 +427,7 @@ def check_seeds(counts: dict[str, ShardCounts]) -> list[Problem]:
 
 
 def split_totals(counts: dict[str, ShardCounts]) -> dict[str, dict[str, int]]:
+    """Scenes, samples, successes and failures summed per split over all shards."""
     totals: dict[str, Counter] = {}
     for c in counts.values():
         totals.setdefault(c.split, Counter()).update({k: getattr(c, k) for k in COUNT_KEYS})

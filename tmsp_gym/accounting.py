@@ -33,6 +33,7 @@ class EpisodeStats:
     attempts_to_first_success: int | None = None  # executed chunks up to and including the first success
 
     def record_execution(self, steps: int, seconds: float, success: bool) -> None:
+        """Count one executed chunk of ``steps`` steps taking ``seconds``; a failure counts as wasted."""
         self.executed += 1
         self.executed_steps += steps
         self.execution_time_s += seconds
@@ -46,6 +47,7 @@ class EpisodeStats:
         self.success = self.success or success
 
     def record_audit(self, would_succeed: bool) -> None:
+        """Count one audited rejection: false if the chunk would have succeeded, true otherwise."""
         self.audited += 1
         if would_succeed:
             self.false_rejections += 1
@@ -53,6 +55,7 @@ class EpisodeStats:
             self.true_rejections += 1
 
     def to_dict(self, with_times: bool = True) -> dict:
+        """The counts as a dict; without ``with_times`` the ``*_time_s`` fields are None (reproducible output)."""
         out = asdict(self)
         if not with_times:
             out.update({k: None for k in out if k.endswith("_time_s")})

@@ -58,15 +58,25 @@ class EnvAdapter(Protocol):
 
     can_audit: bool
 
-    def frame(self) -> np.ndarray: ...
+    def frame(self) -> np.ndarray:
+        """The current camera frame, uint8 (H, W, 3)."""
+        ...
 
-    def camera(self) -> tuple[np.ndarray, np.ndarray] | None: ...
+    def camera(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(intrinsics (3, 3), extrinsics (3, 4)) of the camera, or None if unknown."""
+        ...
 
-    def instruction(self) -> str: ...
+    def instruction(self) -> str:
+        """The instruction of the current episode."""
+        ...
 
-    def trajectory(self, actions: np.ndarray) -> np.ndarray: ...
+    def trajectory(self, actions: np.ndarray) -> np.ndarray:
+        """Planned (T, 8) TCP trajectory of a (T, A) action chunk."""
+        ...
 
-    def audit(self, actions: np.ndarray) -> bool: ...
+    def audit(self, actions: np.ndarray) -> bool:
+        """Whether the chunk would accomplish the task, run from a snapshot that is then restored."""
+        ...
 
     # Optional: ``steps_left() -> int | None`` (steps before the episode's time limit; without it the
     # filter reads a TimeLimit wrapper, see ``episode_steps_left``) and ``frame_size`` ((H, W), checked
@@ -105,6 +115,7 @@ class ManiSkillAdapter:
 
     @property
     def control_mode(self) -> str:
+        """The env's controller name."""
         return self._convert.control_mode
 
     @property
@@ -114,16 +125,20 @@ class ManiSkillAdapter:
         return int(config.height), int(config.width)
 
     def steps_left(self) -> int | None:
+        """Steps before the time limit truncates the episode (None: no known limit)."""
         return episode_steps_left(self.env)
 
     def frame(self) -> np.ndarray:
+        """The sensor's current uint8 (H, W, 3) frame."""
         return sensor_frames(self.env, self.sensor)[0]
 
     def camera(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sensor's (intrinsics (3, 3), extrinsics (3, 4))."""
         k, e = sensor_cameras(self.env, self.sensor)
         return k[0], e[0]
 
     def instruction(self) -> str:
+        """The given instruction string, the callable's result for the env, or the task env's own."""
         if isinstance(self._instruction, str):
             return self._instruction
         if callable(self._instruction):
@@ -133,9 +148,11 @@ class ManiSkillAdapter:
         return get_instruction(self.env)
 
     def trajectory(self, actions: np.ndarray) -> np.ndarray:
+        """Planned (T, 8) TCP trajectory (world frame) of (T, A) actions of the env's controller."""
         return self._convert(self.env, actions)
 
     def audit(self, actions: np.ndarray) -> bool:
+        """Run the chunk (plus settle steps) from a restored snapshot, restore again, return its success."""
         from tmsp_gym.sim import Snapshot, run_chunk
 
         snapshot = Snapshot(self.env)

@@ -46,13 +46,16 @@ class ManiSkillBatchedAdapter:
         self.converter = ChunkConverter(env)
 
     def frames(self) -> np.ndarray:
+        """(N, H, W, 3) uint8 frames, one per sub-env."""
         return sensor_frames(self.env, self.sensor)
 
     def cameras(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per sub-env (intrinsics (3, 3), extrinsics (3, 4))."""
         k, e = sensor_cameras(self.env, self.sensor)
         return [(k[i], e[i]) for i in range(self.num_envs)]
 
     def instructions(self) -> list[str]:
+        """One instruction per sub-env: the given string or list, else the task env's (one per batch)."""
         if isinstance(self._instruction, str):
             return [self._instruction] * self.num_envs
         if isinstance(self._instruction, list):
@@ -62,9 +65,11 @@ class ManiSkillBatchedAdapter:
         return [get_instruction(self.env)] * self.num_envs  # stock tasks: one paraphrase per batch
 
     def trajectory(self, actions: np.ndarray, env_index: int) -> np.ndarray:
+        """Planned (T, 8) TCP trajectory of sub-env ``env_index``'s (T, A) chunk."""
         return self.converter(self.env, actions, env_index)
 
     def hold_actions(self) -> np.ndarray:
+        """(N, A) actions that hold each robot still, for sub-envs whose chunk is rejected."""
         return self.converter.hold_actions(self.env)
 
 
@@ -110,11 +115,17 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
 
     def reset(self, *, seed=None, options=None):
+        """Reset the wrapped env and remember its observation for rejected steps."""
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_obs = obs
         return obs, info
 
     def step(self, chunks):
+        """Score the (N, T, A) chunks, run the accepted ones while the rest hold still.
+
+        Returns the last observation, (N,) summed rewards (``reject_reward`` where rejected), (N,)
+        terminated / truncated flags and the info with ``info[info_key]``.
+        """
         t0 = time.perf_counter()
         chunks = _as_numpy(chunks)
         p, reasons, failed = self._score(chunks)

@@ -29,6 +29,7 @@ NOISY_EXPERT_WEIGHTS = {"expert": 1.0, "noise": 2.0, "missed_grasp_offset": 0.3,
 
 @dataclass
 class BenchConfig:
+    """What the filter benchmark runs: envs, policies, filter modes, episodes, budgets and threshold sweep."""
     env_ids: tuple[str, ...] = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
     policies: tuple[str, ...] = ("noisy_expert", "bc")
     modes: tuple[str, ...] = MODES
@@ -64,6 +65,7 @@ class ProposalLog:
     success: list[bool] = field(default_factory=list)
 
     def add(self, record: dict) -> None:
+        """Log the scored candidates of one decision whose outcome is known (executed or audited)."""
         audits = record["audit"].get("would_succeed", []) if record["audit"] else []
         for i, p in enumerate(record["p_candidates"]):
             outcome = audits[i] if i < len(audits) else None
@@ -75,6 +77,7 @@ class ProposalLog:
 
 
 def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=None):
+    """A chunk policy by name: ``expert``, ``noisy_expert`` (failure injector) or ``bc``."""
     from agents.expert import ScriptedExpert
     from agents.failures import FailureInjector
 
@@ -155,6 +158,11 @@ def threshold_sweep(log_off: ProposalLog, thresholds) -> list[dict[str, float]]:
 
 
 def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
+    """Run every env x policy x mode cell for ``cfg.episodes`` seeded episodes.
+
+    Returns the config, threshold, seeds, per-cell results, pooled results, wall seconds and the
+    AUROC over all logged proposals.
+    """
     from tqdm import tqdm
 
     from tmsp import TMSPPredictor

@@ -39,6 +39,7 @@ ARM_DOF = 7
 
 
 def control_mode_of(env) -> str:
+    """The env's controller name; raise if the safety filter cannot convert its chunks."""
     mode = getattr(env.unwrapped, "control_mode", None)
     if mode not in SUPPORTED_CONTROL_MODES:
         raise ValueError(
@@ -106,6 +107,7 @@ class JointChunkConverter:
         self.kinematics = TCPKinematics(env)
 
     def __call__(self, env, actions: np.ndarray, delta: bool, i: int = 0) -> np.ndarray:
+        """(T, 8) TCP trajectory of (T, A) joint actions; ``delta`` integrates from sub-env ``i``'s qpos."""
         actions = np.asarray(actions, dtype=np.float64)
         if delta:
             qpos = env.unwrapped.agent.robot.get_qpos()[i, :ARM_DOF].cpu().numpy().astype(np.float64)
@@ -131,6 +133,7 @@ class ChunkConverter:
         self._joint = JointChunkConverter(env) if "joint" in self.control_mode else None
 
     def __call__(self, env, actions: np.ndarray, env_index: int = 0) -> np.ndarray:
+        """(T, 8) planned TCP trajectory of a (T, A) chunk; raise on a malformed chunk."""
         actions = np.asarray(actions)
         if actions.ndim != 2 or actions.shape[1] != self.action_dim or len(actions) == 0:
             raise ValueError(f"chunk must be (T >= 1, {self.action_dim}) {self.control_mode} actions, got {actions.shape}")

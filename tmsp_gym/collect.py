@@ -78,6 +78,7 @@ class CollectConfig:
 
     @property
     def num_scenes(self) -> int:
+        """Total scenes over all splits."""
         return sum(self.split_scenes)
 
 
@@ -90,6 +91,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 @dataclass
 class ShardJob:
+    """One shard to write: ``count`` scenes of ``split`` from scene index ``first``, to ``path``."""
     split: str
     first: int  # first scene index
     count: int
@@ -108,6 +110,7 @@ def plan_shards(cfg: CollectConfig) -> list[ShardJob]:
 
 
 def shard_is_done(path: str) -> bool:
+    """Whether ``path`` is a complete shard that passes ``check_shard`` (so it can be skipped)."""
     try:
         check_shard(path)
         return True
@@ -117,6 +120,10 @@ def shard_is_done(path: str) -> bool:
 
 # ----- one scene -------------------------------------------------------------------------------
 def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, float], bc_policy=None) -> SceneRecord:
+    """Reset to ``scene_seed``, render once, and execute each candidate slot from a snapshot.
+
+    Returns the scene with one labelled sample per candidate; adds stage times to ``timing``.
+    """
     from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
     from tmsp_gym.make import get_instruction
 

@@ -22,10 +22,12 @@ class Decision:
 
     @property
     def accepted(self) -> bool:
+        """Whether a candidate is to be executed."""
         return self.index is not None
 
 
 def check_threshold(threshold: float) -> float:
+    """``threshold`` as a float; raise unless it is in [0, 1]."""
     threshold = float(threshold)
     if not 0.0 <= threshold <= 1.0:
         raise ValueError(f"threshold must be in [0, 1], got {threshold}")

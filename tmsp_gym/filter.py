@@ -216,6 +216,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # ----- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset the env and the episode stats; ``info[info_key]`` holds the threshold and mode."""
         obs, info = self.env.reset(seed=seed, options=options)
         self._refuse_key_collision(info)
         self.stats = EpisodeStats()
@@ -224,6 +225,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, info
 
     def step(self, action):
+        """Score the (T, A) chunk (and, in replan mode, replanned ones); execute the chosen one or return the last obs."""
         t0 = time.perf_counter()
         self._proposal_time, self._scene = 0.0, None
         hook = getattr(self.adapter, "steps_left", None)

@@ -20,6 +20,7 @@ class FlattenChunkActions(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self.action_space = gym.spaces.Box(space.low.reshape(-1), space.high.reshape(-1), dtype=space.dtype)
 
     def action(self, action):
+        """Reshape the flat (chunk_len * A,) vector into the (chunk_len, A) chunk."""
         flat = np.asarray(action)
         if flat.shape != self.action_space.shape:
             raise ValueError(f"expected a flat action of shape {self.action_space.shape}, got {flat.shape}")

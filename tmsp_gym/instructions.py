@@ -100,6 +100,7 @@ def _region_phrase(color: str, words: Sequence[str], rng: np.random.Generator) -
 
 
 def pick_instruction(target: ObjectSpec, distractors: Sequence[ObjectSpec], rng: np.random.Generator) -> str:
+    """A pick instruction naming ``target`` so that no distractor fits the description."""
     return _choice(rng, PICK_TEMPLATES).format(obj=refer_to(target, distractors, rng))
 
 
@@ -126,6 +127,7 @@ def place_instruction(
 def push_instruction(
     target: ObjectSpec, region_color: str, distractors: Sequence[ObjectSpec], rng: np.random.Generator
 ) -> str:
+    """A push instruction: ``target`` (told apart from distractors) into the ``region_color`` region."""
     obj = refer_to(target, distractors, rng)
     return _choice(rng, PUSH_TEMPLATES).format(obj=obj, ref=_region_phrase(region_color, REGION_WORDS, rng))
 

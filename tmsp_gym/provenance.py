@@ -11,6 +11,7 @@ PACKAGES = ("torch", "numpy", "gymnasium", "mani-skill", "sapien", "stable-basel
 
 
 def git_commit() -> str | None:
+    """HEAD commit of the repository holding this package, or None outside git."""
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
@@ -21,6 +22,7 @@ def git_commit() -> str | None:
 
 
 def package_versions() -> dict[str, str | None]:
+    """Installed version of each tracked package (None if not installed)."""
     versions: dict[str, str | None] = {}
     for name in PACKAGES:
         try:
@@ -31,4 +33,5 @@ def package_versions() -> dict[str, str | None]:
 
 
 def provenance() -> dict:
+    """Git commit, package versions and Python version, for result JSONs."""
     return dict(git_commit=git_commit(), packages=package_versions(), python=platform.python_version())

@@ -48,5 +48,6 @@ class Snapshot:
         self.elapsed = self.env._elapsed_steps.clone()
 
     def restore(self) -> None:
+        """Put back the sim state and the step counter."""
         self.env.set_state_dict(self.state)
         self.env._elapsed_steps = self.elapsed.clone()

@@ -246,4 +246,5 @@ class InstructedTabletopEnv(BaseEnv):
         return info["success"].float()
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        """Same as the dense reward, which is already in [0, 1]."""
         return self.compute_dense_reward(obs, action, info)

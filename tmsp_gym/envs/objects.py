@@ -41,8 +41,10 @@ class ObjectSpec:
 
     @property
     def rgba(self) -> tuple[float, float, float, float]:
+        """RGBA colour of the object."""
         return COLORS[self.color][0]
 
     @property
     def canonical_name(self) -> str:
+        """"<color> <shape>", e.g. "red cube"."""
         return f"{self.color} {self.shape}"

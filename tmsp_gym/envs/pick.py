@@ -40,6 +40,7 @@ class TMSPPickEnv(InstructedTabletopEnv):
         )
 
     def evaluate(self):
+        """Success: the target is grasped and lifted ``lift_height`` above its resting height."""
         task = self.task_spec()
         grasped = self.agent.is_grasping(task.target_actor)
         lifted = self._target_xyz()[:, 2] > OBJECT_HALF_SIZE + self.lift_height

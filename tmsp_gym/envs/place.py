@@ -82,6 +82,7 @@ class TMSPPlaceEnv(InstructedTabletopEnv):
         )
 
     def evaluate(self):
+        """Success: the target rests on the pad, or next to the reference object (moved at most 3 cm)."""
         task = self.task_spec()
         xy = self._target_xyz()[:, :2]
         if task.relation == "on":

@@ -63,6 +63,7 @@ class TMSPPushEnv(InstructedTabletopEnv):
         )
 
     def evaluate(self):
+        """Success: the target rests inside the goal region."""
         task = self.task_spec()
         xy = self._target_xyz()[:, :2]
         offset = torch.abs(xy - torch.as_tensor(task.extras["region_xy"], dtype=xy.dtype))
