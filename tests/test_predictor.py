@@ -117,3 +117,16 @@ def test_the_shipped_checkpoint_loads_and_scores():
     assert predictor.metadata["data_splits"]["test"]["samples"] == 1000
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
+
+
+def test_the_instruction_cache_is_bounded_and_changes_no_value(monkeypatch):
+    from tmsp import encoders
+
+    monkeypatch.setattr(encoders, "TEXT_CACHE_SIZE", 3)
+    enc = encoders.TextEncoder()
+    texts = [f"pick up the cube number {i}" for i in range(5)]
+    first, mask = enc.encode(texts)  # 5 new strings in one call: all returned, then the oldest 2 evicted
+    assert list(enc._cache) == texts[2:]
+    again, mask_again = enc.encode([texts[0]])  # evicted: encoded again, alone, to the same value
+    torch.testing.assert_close(again[0], first[0], rtol=0, atol=1e-6)
+    assert torch.equal(mask_again[0], mask[0]) and list(enc._cache) == texts[3:] + texts[:1]

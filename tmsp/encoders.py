@@ -12,12 +12,14 @@ from __future__ import annotations
 import contextlib
 import io
 import warnings
+from collections import OrderedDict
 
 import numpy as np
 import torch
 from torch import nn
 
 MAX_TEXT_TOKENS = 32
+TEXT_CACHE_SIZE = 256  # distinct instructions kept encoded (~49 KB each: 32 tokens x 384 floats)
 MID_BLOCK = 10  # EfficientNet-Lite0 block whose output is the stride-16, 112-channel map
 FINE_BLOCK = 4  # ... the stride-8, 40-channel map
 RGB_GRID = 32  # side of the colour map (4x4-pixel averages of a 128x128 frame)
@@ -25,11 +27,12 @@ IMAGE_FEATURES = ("global", "high", "mid", "fine", "rgb")
 
 
 class TextEncoder(nn.Module):
-    """Token features of instructions; frozen. ``encode`` caches per distinct string.
+    """Token features of instructions; frozen. ``encode`` caches the last ``TEXT_CACHE_SIZE``
+    distinct strings (bounded: a long run meets a new instruction every episode, ~49 KB each).
 
     An instruction longer than ``max_tokens`` tokens (special tokens included) is truncated to its
-    first ``max_tokens``, with a ``UserWarning`` (once per string and encoder, since ``encode``
-    caches); words the vocabulary lacks are split into word pieces (or ``[UNK]``) and still encoded.
+    first ``max_tokens``, with a ``UserWarning`` (once per string while it is cached); words the
+    vocabulary lacks are split into word pieces (or ``[UNK]``) and still encoded.
     """
 
     def __init__(self, max_tokens: int = MAX_TEXT_TOKENS):
@@ -44,7 +47,7 @@ class TextEncoder(nn.Module):
         self.model = AutoModel.from_pretrained(path, local_files_only=True).eval()
         self.model.requires_grad_(False)
         self.max_tokens = max_tokens
-        self._cache: dict[str, tuple[torch.Tensor, int]] = {}
+        self._cache: OrderedDict[str, tuple[torch.Tensor, int]] = OrderedDict()
 
     @torch.no_grad()
     def forward(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,14 +60,20 @@ class TextEncoder(nn.Module):
         return out, batch["attention_mask"].bool()
 
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Like ``forward``, but each distinct string is encoded once per encoder instance."""
+        """Like ``forward``, but a string encoded recently (one of the last ``TEXT_CACHE_SIZE``) is
+        not encoded again. Every string is padded to ``max_tokens``, so the cache changes no value."""
         new = [t for t in dict.fromkeys(texts) if t not in self._cache]
         if new:
             feats, mask = self(new)
             for t, f, m in zip(new, feats, mask):
-                self._cache[t] = (f, int(m.sum()))
-        feats = torch.stack([self._cache[t][0] for t in texts])
-        lengths = torch.tensor([self._cache[t][1] for t in texts])
+                self._cache[t] = (f.clone(), int(m.sum()))  # a copy: a view would keep the whole batch alive
+        entries = [self._cache[t] for t in texts]
+        for t in dict.fromkeys(texts):
+            self._cache.move_to_end(t)
+        while len(self._cache) > TEXT_CACHE_SIZE:
+            self._cache.popitem(last=False)
+        feats = torch.stack([f for f, _ in entries])
+        lengths = torch.tensor([n for _, n in entries])
         mask = torch.arange(self.max_tokens)[None, :] < lengths[:, None]
         return feats, mask
 
