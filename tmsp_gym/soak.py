@@ -123,7 +123,7 @@ def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         policy = FailureInjector(env, np.random.default_rng(cfg.seed), NOISY_EXPERT_WEIGHTS)
-        propose = lambda obs: policy.propose(obs)  # noqa: E731
+        propose = policy.propose
         with tqdm(total=cfg.decisions, unit="decision", disable=not cfg.progress, desc="soak decisions") as bar:
             scoring_only = TMSPSafetyFilter(env, predictor, threshold=1.0, mode="reject")
             decisions = soak_decisions(scoring_only, propose, cfg, bar)
