@@ -141,10 +141,12 @@ class FakeBatchedEnv(gym.Env):
 
 
 class FakeBatchedAdapter:
-    """``frames=`` (N, H, W, 3) / ``instructions=`` (N strings) replace the defaults."""
+    """``frames=`` (N, H, W, 3) / ``instructions=`` (N strings) / ``steps_left=`` (N,) replace the
+    defaults (no time limit)."""
 
-    def __init__(self, num_envs: int, frames=None, instructions=None):
+    def __init__(self, num_envs: int, frames=None, instructions=None, steps_left=None):
         self.num_envs = num_envs
+        self._steps_left = steps_left
         self._frames = np.stack([fake_frame()] * num_envs) if frames is None else frames
         self._instructions = ["do the thing"] * num_envs if instructions is None else instructions
 
@@ -162,3 +164,6 @@ class FakeBatchedAdapter:
 
     def hold_actions(self):
         return np.full((self.num_envs, 2), -0.5, np.float32)
+
+    def steps_left(self):
+        return None if self._steps_left is None else np.asarray(self._steps_left)

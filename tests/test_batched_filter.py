@@ -138,3 +138,42 @@ def test_predictor_failure_fails_closed_or_open_and_is_counted(fail, policy):
 def test_bad_predictor_error_policy_is_refused():
     with pytest.raises(ValueError, match=r"on_predictor_error must be one of \('reject', 'execute'\), got 'shrug'"):
         make(on_predictor_error="shrug")
+
+
+def test_chunks_are_cut_to_each_sub_envs_remaining_steps():
+    late_high = np.concatenate([chunk(0.3, 2), chunk(0.9, 3)])  # scores 0.9 whole, 0.3 cut to 2 steps
+    f, env = make(adapter=FakeBatchedAdapter(3, steps_left=[2, 10, 0]))
+    _, reward, _, _, info = f.step(np.stack([late_high, chunk(0.8, 5), chunk(0.8, 5)]))
+    rec = info["tmsp"]
+    np.testing.assert_allclose(rec["p_success"][:2], [0.3, 0.8])  # scored on the part that would run
+    assert np.isnan(rec["p_success"][2]) and rec["reason"][2].startswith("unscorable: episode_over")
+    assert rec["accepted"].tolist() == [False, True, False] and rec["steps"].tolist() == [0, 5, 0]
+    f, env = make(adapter=FakeBatchedAdapter(3, steps_left=[2, 10, 3]))
+    _, reward, _, _, info = f.step(np.stack([chunk(0.8, 5)] * 3))
+    rec = info["tmsp"]
+    assert rec["steps"].tolist() == [2, 5, 3] and rec["dropped_steps"].tolist() == [3, 0, 2]
+    assert len(env.received) == 5 and reward.tolist() == [2.0, 5.0, 3.0]
+    np.testing.assert_allclose(env.received[3][[0, 2]], [[-0.5, -0.5], [-0.5, -0.5]])  # past their limits: hold
+
+
+def test_steps_left_per_env_reads_a_batched_time_limit():
+    import gymnasium as gym
+    import torch
+
+    from tmsp_gym.adapter import episode_steps_left, episode_steps_left_per_env
+
+    class LimitWrapper(gym.Wrapper):  # like ManiSkill's: a limit here, the clock on the base env
+        def __init__(self, env):
+            super().__init__(env)
+            self._max_episode_steps = 50
+
+    base = FakeBatchedEnv(3)
+    base.elapsed_steps = torch.tensor([0, 10, 50])
+    env = LimitWrapper(base)
+    assert episode_steps_left_per_env(env).tolist() == [50, 40, 0] and episode_steps_left(env) == 50
+    assert episode_steps_left_per_env(base) is None
+    single = gym.wrappers.TimeLimit(FakeBatchedEnv(1), max_episode_steps=7)
+    assert episode_steps_left_per_env(single) is None  # not reset yet: no clock
+    single.reset()
+    single.step(np.zeros((1, 2), np.float32))
+    assert episode_steps_left_per_env(single).tolist() == [6]

@@ -37,3 +37,23 @@ def test_batched_filter_scores_and_runs_on_the_real_env(sim_env_factory):
     assert rec["accepted"].tolist() == [True] and 0.0 <= rec["p_success"][0] <= 1.0
     assert rec["steps"][0] == len(proposal) or terminated[0]
     assert bool(env.unwrapped.evaluate()["success"][0])
+
+
+def test_batched_filter_cuts_a_chunk_at_the_real_time_limit(sim_env_factory):
+    from agents.expert import ScriptedExpert
+    from tests.fakes import FakePredictor
+    from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
+    from tmsp_gym.chunks import ChunkConverter
+
+    env = sim_env_factory("TMSPPick-v1")
+    f = TMSPBatchedSafetyFilter(env, FakePredictor(), threshold=0.0)
+    f.reset(seed=5)
+    proposal = ScriptedExpert(env).propose()
+    hold = ChunkConverter(env).hold_actions(env)
+    for _ in range(int(f.adapter.steps_left()[0]) - 5):  # leave 5 steps before the 200-step limit
+        env.step(hold)
+    assert f.adapter.steps_left().tolist() == [5]
+    _, _, _, truncated, info = f.step(proposal.actions[None])
+    rec = info["tmsp"]
+    assert rec["steps"].tolist() == [5] and rec["dropped_steps"].tolist() == [len(proposal) - 5]
+    assert truncated.tolist() == [True] and f.adapter.steps_left().tolist() == [0]

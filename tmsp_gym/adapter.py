@@ -35,7 +35,18 @@ def episode_steps_left(env: gym.Env) -> int | None:
     Reads the outermost wrapper with a ``_max_episode_steps`` (Gymnasium's ``TimeLimit`` counts its
     own steps; ManiSkill's ``TimeLimitWrapper`` reads the base env's ``elapsed_steps``).
     """
+    left = episode_steps_left_per_env(env)
+    return None if left is None else int(left[0])
+
+
+def episode_steps_left_per_env(env: gym.Env) -> np.ndarray | None:
+    """(N,) steps each sub-env has before its time limit (N = 1 for a single env), or None.
+
+    A batched ManiSkill env counts ``elapsed_steps`` per sub-env (sub-envs can be reset apart);
+    Gymnasium's ``TimeLimit`` has one clock, broadcast to every sub-env.
+    """
     e = env
+    num_envs = int(getattr(env.unwrapped, "num_envs", 1))
     while isinstance(e, gym.Wrapper):
         limit = vars(e).get("_max_episode_steps")
         if limit is not None:
@@ -45,7 +56,10 @@ def episode_steps_left(env: gym.Env) -> int | None:
                 elapsed = getattr(e.unwrapped, "elapsed_steps", None)
             if elapsed is None:
                 return None
-            return int(limit) - int(np.asarray(elapsed).reshape(-1)[0])
+            counts = np.asarray(elapsed.cpu() if hasattr(elapsed, "cpu") else elapsed, dtype=np.int64).reshape(-1)
+            if counts.size not in (1, num_envs):
+                return None
+            return int(limit) - np.broadcast_to(counts, (num_envs,))
         e = e.env
     return None
 

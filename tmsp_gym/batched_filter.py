@@ -11,6 +11,9 @@ checks of ``tmsp_gym.checks`` refuse, or a chunk the adapter cannot convert, is 
 executed (its reason is ``"unscorable: <kind>: ..."``); a predictor that raises or returns anything
 but finite probabilities in [0, 1] fails closed (default) or open, per ``on_predictor_error``. A
 batch whose shape is not (num_envs, 1..chunk_len, A) is a ValueError: there is no sub-env to blame.
+A chunk longer than its sub-env has left before the time limit is cut to what can run (that part is
+scored and executed; ``dropped_steps`` counts the rest), as in ``TMSPSafetyFilter``; a sub-env with
+no steps left is not scored (``"unscorable: episode_over: ..."``).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from tmsp_gym.adapter import check_camera
+from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
 from tmsp_gym.decision import check_threshold, decide_batch
 from tmsp_gym.filter import PREDICTOR_ERROR_POLICIES
@@ -72,6 +75,10 @@ class ManiSkillBatchedAdapter:
         """(N, A) actions that hold each robot still, for sub-envs whose chunk is rejected."""
         return self.converter.hold_actions(self.env)
 
+    def steps_left(self) -> np.ndarray | None:
+        """(N,) steps each sub-env has before its time limit, or None when the env has none."""
+        return episode_steps_left_per_env(self.env)
+
 
 def _as_numpy(x) -> np.ndarray:
     return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
@@ -79,8 +86,8 @@ def _as_numpy(x) -> np.ndarray:
 
 class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Reject-mode safety filter over N sub-envs. ``info[info_key]`` holds per-env arrays:
-    p_success (N,), accepted (N,), reason (N strings), predictor_failed (N,), steps (N,), and the
-    decision time. ``on_predictor_error``: "reject" (fail closed, default) or "execute" (fail
+    p_success (N,), accepted (N,), reason (N strings), predictor_failed (N,), steps (N,),
+    dropped_steps (N,) and the decision time. ``on_predictor_error``: "reject" (fail closed, default) or "execute" (fail
     open: the chunks the failed call was to score run); ``predictor_errors`` counts failed calls."""
 
     def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *, chunk_len: int = 256,
@@ -128,10 +135,12 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """
         t0 = time.perf_counter()
         chunks = _as_numpy(chunks)
-        p, reasons, failed = self._score(chunks)
+        lengths = self._run_lengths(chunks)
+        p, reasons, failed = self._score(chunks, lengths)
         accept = decide_batch(p, self.threshold) | (failed & (self.on_predictor_error == "execute"))
         decision_time = time.perf_counter() - t0
-        obs, reward, terminated, truncated, info, steps = self._execute(chunks, accept)
+        lengths = np.where(accept, lengths, 0)
+        obs, reward, terminated, truncated, info, steps = self._execute(chunks, lengths)
         info = dict(info)
         if self.info_key in info:
             raise KeyError(f"info already has a {self.info_key!r} entry from the wrapped env; pass another info_key=")
@@ -140,22 +149,37 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info[self.info_key] = dict(
             p_success=p, accepted=accept, threshold=self.threshold, steps=steps, reason=np.array(verdicts),
             predictor_failed=failed, decision_time_s=decision_time,
+            dropped_steps=np.where(accept, chunks.shape[1] - lengths, 0),
         )
         return obs, reward, terminated, truncated, info
 
-    def _score(self, chunks: np.ndarray) -> tuple[np.ndarray, list[str], np.ndarray]:
-        """p (N,) with NaN for a chunk that cannot be scored, a reason per sub-env, and (N,) True
-        where the predictor failed on the sub-env's chunk."""
+    def _run_lengths(self, chunks: np.ndarray) -> np.ndarray:
+        """(N,) steps of each chunk that can run: all T, or fewer where the sub-env's time limit comes
+        first (0 where the episode is over). Refuses a batch that is not (N, 1..chunk_len, A)."""
         n = self.num_envs
-        p, reasons, failed = np.full(n, np.nan), ["below_threshold"] * n, np.zeros(n, dtype=bool)
         if chunks.ndim != 3 or chunks.shape[0] != n or chunks.shape[2] != len(self.single_low) or chunks.shape[1] < 1:
             raise ValueError(f"chunks must be (num_envs={n}, T >= 1, {len(self.single_low)}), got {chunks.shape}")
         space = cast(gym.spaces.Box, self.action_space)  # set in __init__
         if chunks.shape[1] > space.shape[1]:
             raise ValueError(f"chunks are longer ({chunks.shape[1]}) than chunk_len={space.shape[1]}")
+        hook = getattr(self.adapter, "steps_left", None)
+        left = hook() if callable(hook) else None
+        if left is None:
+            return np.full(n, chunks.shape[1], dtype=np.int64)
+        return np.clip(np.asarray(left, dtype=np.int64).reshape(n), 0, chunks.shape[1])
+
+    def _score(self, chunks: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """p (N,) with NaN for a chunk that cannot be scored, a reason per sub-env, and (N,) True
+        where the predictor failed on the sub-env's chunk. Sub-env i's chunk is scored on its first
+        ``lengths[i]`` steps, the part that would run."""
+        n = self.num_envs
+        p, reasons, failed = np.full(n, np.nan), ["below_threshold"] * n, np.zeros(n, dtype=bool)
+        space = cast(gym.spaces.Box, self.action_space)  # set in __init__
         pending = []  # sub-envs whose chunk passes the checks
         for i in range(n):
             problem = chunk_problem(chunks[i], space.low[i], space.high[i])
+            if not problem and lengths[i] < 1:
+                problem = "episode_over: the sub-env has no steps left (truncated); reset it"
             if problem:
                 reasons[i] = f"unscorable: {problem}"
             else:
@@ -165,7 +189,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         frames, cameras, instructions = self.adapter.frames(), self.adapter.cameras(), self.adapter.instructions()
         trajectories, valid = [], []
         for i in pending:
-            problem, traj = self._check(chunks[i], i, frames[i], instructions[i])
+            problem, traj = self._check(chunks[i, : lengths[i]], i, frames[i], instructions[i])
             if problem:
                 reasons[i] = f"unscorable: {problem}"
                 continue
@@ -200,8 +224,11 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         except ValueError as error:
             return f"no_trajectory: {error}", None
 
-    def _execute(self, chunks: np.ndarray, accept: np.ndarray):
+    def _execute(self, chunks: np.ndarray, lengths: np.ndarray):
+        """Step every sub-env together: sub-env i runs its first ``lengths[i]`` actions (0: rejected)
+        and holds still after them or once it terminates."""
         n, length = chunks.shape[:2]
+        accept = lengths > 0
         running = accept.copy()
         hold = self.adapter.hold_actions()
         total = np.zeros(n)
@@ -220,7 +247,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             steps += running
             terminated_any |= _as_numpy(terminated).reshape(n).astype(bool)
             truncated_any |= _as_numpy(truncated).reshape(n).astype(bool)
-            running &= ~(terminated_any | truncated_any)
+            running &= ~(terminated_any | truncated_any) & (t + 1 < lengths)
             if not running.any():
                 break
         total[~accept] = self.reject_reward
