@@ -4,6 +4,9 @@
 
 Frozen features are extracted once into DATA/features/; later runs reuse them. Each epoch saves
 OUT/last; run the same command again after a kill and training continues where it stopped.
+Data-parallel on N processes (gloo on CPU, nccl on N GPUs); --batch-size is the global batch:
+
+    torchrun --nproc_per_node 2 scripts/train_tmsp.py --data data/paper --out runs/full-s0
 """
 
 from __future__ import annotations
@@ -39,9 +42,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--epochs", type=int, default=40, help="maximum epochs")
     p.add_argument("--patience", type=int, default=6, help="early-stopping patience in epochs")
-    p.add_argument("--batch-size", type=int, default=64, help="batch size")
+    p.add_argument("--batch-size", type=int, default=64, help="batch size (global under torchrun)")
     p.add_argument("--lr", type=float, default=3e-4, help="learning rate")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (per process under torchrun)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -55,10 +58,13 @@ def main(argv=None) -> int:
         patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
         resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )
-    from tmsp.train import train  # heavy (torch): after the arguments, so --help is quick
+    from tmsp.distributed import context_from_env  # heavy (torch): after the arguments, so --help is quick
+    from tmsp.train import train
     from tmsp_gym.provenance import provenance
 
     results = train(cfg)
+    if not context_from_env().is_main:  # under torchrun, rank 0 alone writes and reports
+        return 0
     results.update(provenance())
     write_json_atomic(f"{a.out}/results.json", results)
     t = results["test"]["overall"]

@@ -1,11 +1,20 @@
-"""Collection planning and configuration (no simulator)."""
+"""Collection planning, configuration and the manifest (no simulator)."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
 import pytest
 
+import tmsp_gym.collect as collect
 from scripts.collect_dataset import parse_args
-from tmsp_gym.collect import PRESETS, CollectConfig, plan_shards
+from tests.test_storage import make_scenes
+from tmsp.storage import write_shard
+from tmsp.validate import validate_dataset
+from tmsp_gym.collect import PRESETS, CollectConfig, plan_shards, write_manifest
 
 
 def test_paper_preset_has_the_papers_sizes(tmp_path):
@@ -71,3 +80,55 @@ def test_cli_refuses_no_scenes_and_names_bc_slots(tmp_path, capsys):
     assert cfg.candidates == ("bc", "bc_sample") and cfg.bc_checkpoint == "x"
     with pytest.raises(ValueError, match="bc_sample"):
         parse_args(["--out", str(tmp_path), "--candidates", "bc_greedy"])
+
+
+def write_fake_shard(job: collect.ShardJob, rng: np.random.Generator) -> None:
+    scenes = make_scenes(rng, n_scenes=job.count, k=4, frame_size=16)
+    for i, scene in enumerate(scenes):
+        scene.seed = job.first + i  # unique, as the collector's
+    write_shard(job.path, scenes, dict(split=job.split, first=job.first, count=job.count))
+
+
+def test_manifest_records_each_shards_sha256_hashing_each_once(tmp_path, monkeypatch):
+    real_sha256, hashed = collect.file_sha256, []
+    monkeypatch.setattr(collect, "file_sha256", lambda path: hashed.append(Path(path).name) or real_sha256(path))
+    cfg = CollectConfig(out=str(tmp_path), split_scenes=(2, 1, 1), scenes_per_shard=1, camera_size=16,
+                        candidates=("expert", "noise", "failure", "failure"))
+    jobs, rng = plan_shards(cfg), np.random.default_rng(0)
+    for job in jobs[:-1]:  # a collection killed before its last shard
+        write_fake_shard(job, rng)
+    first = write_manifest(cfg)
+    assert not first["complete"] and len(first["shard_sha256"]) == 3
+    write_fake_shard(jobs[-1], rng)  # the resumed run's shard, then a manifest after it and at the end
+    write_manifest(cfg)
+    resumed = write_manifest(cfg)
+    names = [Path(j.path).name for j in jobs]
+    assert resumed["shard_sha256"] == {n: hashlib.sha256((tmp_path / n).read_bytes()).hexdigest() for n in names}
+    assert sorted(hashed) == sorted(names)  # each shard hashed once, when first seen complete
+    (tmp_path / "manifest.json").unlink()
+    assert write_manifest(cfg) == resumed  # the same as one written in one go
+    assert validate_dataset(tmp_path)["ok"]
+
+
+def test_a_shard_changed_on_disk_keeps_its_written_checksum(tmp_path):
+    cfg = CollectConfig(out=str(tmp_path), split_scenes=(1, 1, 0), scenes_per_shard=1, camera_size=16,
+                        candidates=("expert", "noise", "failure", "failure"))
+    rng = np.random.default_rng(1)
+    for job in plan_shards(cfg):
+        write_fake_shard(job, rng)
+    written = write_manifest(cfg)["shard_sha256"]
+    val = Path(plan_shards(cfg)[1].path)
+    write_fake_shard(plan_shards(cfg)[1], rng)  # replaced by other (valid) contents
+    assert write_manifest(cfg)["shard_sha256"] == written  # a resume does not hide the change
+    assert [p["message"].split(" (")[0] for p in validate_dataset(tmp_path)["problems"]] == [
+        f"{val.name}: SHA-256 differs from the manifest's: the file changed after it was written"]
+
+
+def test_a_manifest_with_unusable_checksums_is_rehashed(tmp_path):
+    cfg = CollectConfig(out=str(tmp_path), split_scenes=(1, 0, 0), camera_size=16)
+    write_fake_shard(plan_shards(cfg)[0], np.random.default_rng(2))
+    name = Path(plan_shards(cfg)[0].path).name
+    want = hashlib.sha256((tmp_path / name).read_bytes()).hexdigest()
+    for old in ("{not json", json.dumps([1]), json.dumps(dict(shard_sha256="x")), json.dumps(dict(shard_sha256={name: "x"}))):
+        (tmp_path / "manifest.json").write_text(old)
+        assert write_manifest(cfg)["shard_sha256"] == {name: want}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -55,6 +56,8 @@ def test_small_collection_is_real_and_labelled(small_collection):
     assert manifest["complete"] and manifest["splits"]["train"]["samples"] == 16
     assert set(manifest["per_family"]) == {"pick", "place", "push"}
     assert manifest["packages"]["mani-skill"] == "3.0.1"
+    assert len(manifest["shard_sha256"]) == 6
+    assert_checksums_are_the_files(out)
     items = [it for split in ("train", "val", "test") for it in TMSPDataset(out, split)]
     assert len(items) == 24
     for it in items:
@@ -68,6 +71,14 @@ def test_small_collection_is_real_and_labelled(small_collection):
     for it in items:
         by_scene.setdefault(it["seed"], set()).add(it["label"])
     assert any(len(labels) == 2 for labels in by_scene.values())
+
+
+def assert_checksums_are_the_files(root: Path) -> None:
+    """The manifest records each listed shard's SHA-256, that of the file on disk."""
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["shard_sha256"] == {
+        n: hashlib.sha256((root / n).read_bytes()).hexdigest() for n in manifest["shards"]
+    }
 
 
 def kill_at(cmd, delay_s: float) -> None:
@@ -96,11 +107,14 @@ def test_sigkill_at_random_moments_then_resume_gives_the_same_dataset(tmp_path):
         if (killed / "manifest.json").exists():
             report = validate_dataset(killed, allow_incomplete=True)
             assert report["ok"], report["problems"]  # what a kill leaves validates
+            assert_checksums_are_the_files(killed)
     resumed = subprocess.run(collect_cmd(killed, 4), cwd=REPO, stdin=subprocess.DEVNULL,
                              capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert not list(killed.glob("*.tmp"))
-    assert validate_dataset(killed)["ok"]
+    report = validate_dataset(killed)
+    assert report["ok"] and report["checksums"] == dict(recorded=4, verified=4, shards=4)
+    assert_checksums_are_the_files(killed)
     assert shard_contents(killed) == shard_contents(reference)
 
 

@@ -10,18 +10,18 @@ from tmsp.data import TMSPDataset, collate_padded
 from tmsp.storage import write_shard
 
 
-def make_dataset(root, frame_size=16, seed=0):
+def make_dataset(root, frame_size=16, seed=0, k=4):
     rng = np.random.default_rng(seed)
     counts = {}
     shards = []
     for split, n in (("train", 3), ("val", 1), ("test", 1)):
-        scenes = make_scenes(rng, n_scenes=n, k=4, frame_size=frame_size)
+        scenes = make_scenes(rng, n_scenes=n, k=k, frame_size=frame_size)
         for scene in scenes:  # every scene its own seed, as in a real collection
             scene.seed = 100 + sum(c["scenes"] for c in counts.values()) + scenes.index(scene)
         name = f"{split}-0000000-000000{n - 1}.h5"
         write_shard(root / name, scenes)
         shards.append(name)
-        counts[split] = {"samples": 4 * n, "scenes": n}
+        counts[split] = {"samples": k * n, "scenes": n}
     (root / "manifest.json").write_text(json.dumps({"shards": shards, "splits": counts}))
 
 

@@ -1,10 +1,21 @@
 from __future__ import annotations
 
+import hashlib
+
 import h5py
 import numpy as np
 import pytest
 
-from tmsp.storage import SampleRecord, SceneRecord, check_shard, read_shard, write_json_atomic, write_shard
+from tmsp import storage
+from tmsp.storage import (
+    SampleRecord,
+    SceneRecord,
+    check_shard,
+    file_sha256,
+    read_shard,
+    write_json_atomic,
+    write_shard,
+)
 
 
 def make_scenes(rng: np.random.Generator, n_scenes=3, k=4, frame_size=16) -> list[SceneRecord]:
@@ -86,3 +97,11 @@ def test_empty_shard_is_refused(tmp_path):
 def test_json_is_written_atomically(tmp_path):
     path = write_json_atomic(tmp_path / "m.json", {"a": 1})
     assert path.read_text().strip().startswith("{") and not (tmp_path / "m.json.tmp").exists()
+
+
+@pytest.mark.parametrize("size", [0, 1, 7, 1000])
+def test_file_sha256_streams_blocks_to_the_whole_files_hash(tmp_path, monkeypatch, size):
+    monkeypatch.setattr(storage, "HASH_BLOCK", 7)  # many blocks, and a partial last one
+    data = np.random.default_rng(size).integers(0, 256, size=size, dtype=np.uint8).tobytes()
+    (tmp_path / "f").write_bytes(data)
+    assert file_sha256(tmp_path / "f") == hashlib.sha256(data).hexdigest()

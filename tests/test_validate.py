@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -15,7 +16,7 @@ import pytest
 from tests.test_data import make_dataset
 from tests.test_storage import make_scenes
 from tmsp.storage import read_shard, write_shard
-from tmsp.validate import validate_dataset
+from tmsp.validate import record_checksums, validate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = "train-0000000-0000002.h5"
@@ -55,6 +56,29 @@ def edit_manifest(root: Path, change) -> None:
     (root / "manifest.json").write_text(json.dumps(manifest))
 
 
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def add_checksums(root: Path) -> dict[str, str]:
+    """Record every listed shard's SHA-256 in the manifest, as the collector does; returns them."""
+    checksums = {n: sha256(root / n) for n in json.loads((root / "manifest.json").read_text())["shards"]}
+    edit_manifest(root, lambda m: m.update(shard_sha256=checksums))
+    return checksums
+
+
+def flip_pixel_byte(path: Path, index: int = 100) -> None:
+    """Invert one byte of the raw pixel data of ``frames``: the file stays a readable, valid shard."""
+    with h5py.File(path, "r") as f:
+        assert f["frames"].chunks is None  # contiguous: its bytes lie in one run from get_offset()
+        offset = f["frames"].id.get_offset() + index
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)[0]
+        f.seek(offset)
+        f.write(bytes([byte ^ 0xFF]))
+
+
 def rewrite_shard(path: Path, change) -> None:
     """Rewrite ``path`` with write_shard after ``change(scenes)`` edits its records."""
     scenes = read_shard(path)
@@ -90,6 +114,60 @@ def test_full_manifest_fields_are_checked(copy):
     found = problems(copy)
     assert "manifest.json: train holds fewer scenes than config.split_scenes asks (expected 4, got 3)" in found
     assert f"{TRAIN}: frames has the wrong shape or dtype (expected (3, 32, 32, 3) uint8, got (3, 16, 16, 3) uint8)" in found
+
+
+def test_flipped_pixel_byte_is_found_by_its_checksum(copy):
+    frames = read_shard(copy / TRAIN)
+    checksums = add_checksums(copy)
+    report = validate_dataset(copy)
+    assert report["ok"] and report["checksums"] == dict(recorded=3, verified=3, shards=3)
+    assert "checksums: 3 of 3 shards verified" in report["summary"]
+    assert report["shards"][TRAIN]["sha256"] == checksums[TRAIN]
+    flip_pixel_byte(copy / TRAIN)
+    changed = [s.frame for s in read_shard(copy / TRAIN)]  # still a readable shard: only a pixel differs
+    assert sum(int(np.count_nonzero(a.frame != b)) for a, b in zip(frames, changed)) == 1
+    message = only(copy, TRAIN, "SHA-256 differs from the manifest's: the file changed after it was written")
+    assert message.endswith(f"(expected {checksums[TRAIN][:12]}..., got {sha256(copy / TRAIN)[:12]}...)")
+    report = validate_dataset(copy)
+    assert report["shards"][TRAIN]["ok"] is False and report["shards"][VAL]["ok"] is True
+
+
+def test_dataset_without_checksums_is_valid_but_unverified(copy):
+    report = validate_dataset(copy)
+    assert report["ok"] and report["checksums"] == dict(recorded=0, verified=0, shards=3)
+    assert "checksums: 0 of 3 shards recorded, 3 not verified" in report["summary"]
+    flip_pixel_byte(copy / TRAIN)
+    assert problems(copy) == []  # the limit checksums remove: a pixel byte is no invalid value
+
+
+def test_partly_recorded_checksums_verify_those_recorded(copy):
+    checksums = add_checksums(copy)
+    edit_manifest(copy, lambda m: m.update(shard_sha256={VAL: checksums[VAL]}))
+    flip_pixel_byte(copy / TRAIN)  # not recorded: unseen
+    report = validate_dataset(copy)
+    assert report["ok"] and report["checksums"] == dict(recorded=1, verified=1, shards=3)
+    assert "checksums: 1 of 3 shards recorded, 2 not verified" in report["summary"]
+
+
+@pytest.mark.parametrize(("change", "what"), [
+    (lambda c: c.update({"test-0000009-0000009.h5": c[VAL]}),
+     "'shard_sha256' has checksums of shards not in 'shards' (expected listed shards only, "
+     "got ['test-0000009-0000009.h5'])"),
+    (lambda c: c.update({VAL: c[VAL][:40]}), "'shard_sha256' holds values that are not SHA-256 hex digests"),
+    (lambda c: c.update({VAL: c[VAL].upper()}), "(expected 64 lowercase hex digits, got 1, e.g. val-"),
+    (lambda c: c.update({VAL: None}), "got 1, e.g. val-0000000-0000000.h5: None)"),
+])
+def test_malformed_checksum_entries(copy, change, what):
+    checksums = add_checksums(copy)
+    change(checksums)
+    edit_manifest(copy, lambda m: m.update(shard_sha256=checksums))
+    only(copy, "manifest.json", what)
+
+
+def test_checksums_that_are_not_an_object(copy):
+    edit_manifest(copy, lambda m: m.update(shard_sha256=["abc"]))
+    only(copy, "manifest.json", "'shard_sha256' is not an object (expected {shard name: sha256 hex}, got list)")
+    assert validate_dataset(copy)["checksums"]["recorded"] == 0
 
 
 def test_truncated_shard(copy):
@@ -277,4 +355,33 @@ def test_script_exit_codes_and_json(copy, tmp_path):
     assert "INVALID, 1 problem in 1 file;" in lines[-1]
     usage = script("--help")
     assert usage.returncode == 0 and "--allow-incomplete" in usage.stdout
+    assert "--record-checksums" in usage.stdout and "trusts the files as they are now" in " ".join(usage.stdout.split())
     assert script("--data", str(tmp_path / "nope")).returncode == 2
+
+
+def test_record_checksums_then_a_flipped_byte_is_found(copy):
+    before = json.loads((copy / "manifest.json").read_text())
+    done = script("--data", str(copy), "--record-checksums")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"recorded 3 shard checksums in {copy}/manifest.json" in done.stdout
+    after = json.loads((copy / "manifest.json").read_text())
+    assert after.pop("shard_sha256") == {n: sha256(copy / n) for n in before["shards"]} and after == before
+    assert not list(copy.glob("*.tmp"))
+    assert "checksums: 3 of 3 shards verified" in validate_dataset(copy)["summary"]
+    flip_pixel_byte(copy / VAL, index=7)
+    found = script("--data", str(copy))
+    assert found.returncode == 1
+    assert found.stdout.startswith(f"{VAL}: SHA-256 differs from the manifest's: the file changed after it was written")
+    assert record_checksums(copy)["checksums_recorded"] == 0  # nor can recording again hide it
+
+
+def test_record_checksums_refuses_a_dataset_with_problems(copy):
+    (copy / VAL).unlink()
+    manifest = (copy / "manifest.json").read_bytes()
+    refused = script("--data", str(copy), "--record-checksums")
+    assert refused.returncode == 1
+    lines = refused.stdout.strip().splitlines()
+    assert lines[0] == f"{VAL}: listed in manifest.json but missing on disk"
+    assert lines[-2] == "checksums not recorded: the dataset has problems; manifest.json is unchanged"
+    assert (copy / "manifest.json").read_bytes() == manifest
+    assert script("--data", str(copy), "--record-checksums", "--allow-incomplete").returncode == 2

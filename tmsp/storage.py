@@ -3,13 +3,16 @@
 A shard holds whole scenes (one pre-manipulation frame, its camera, the instruction) and, per scene,
 K candidate trajectories with success labels. Variable-length trajectories are concatenated with
 offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
-with the final name is always complete.
+with the final name is always complete. ``file_sha256`` gives the checksum a manifest records per
+shard, so a file changed after it was written is found (``tmsp.validate``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +23,8 @@ import numpy as np
 FORMAT_VERSION = 1
 TRAJ_DIM = 8
 _STR = h5py.string_dtype(encoding="utf-8")
+SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")  # what hashlib's hexdigest() writes
+HASH_BLOCK = 1 << 20  # bytes read at a time: memory stays flat for a shard of any size
 
 
 @dataclass
@@ -169,3 +174,12 @@ def write_json_atomic(path: str | Path, data: Any) -> Path:
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
     os.replace(tmp, path)
     return path
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of the bytes of ``path``, as 64 lowercase hex digits; read in blocks of ``HASH_BLOCK``."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(HASH_BLOCK), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -3,10 +3,18 @@
 ``train(cfg)`` returns a plain dict (best epoch, validation and test metrics, paths) and writes a
 checkpoint (safetensors + JSON) with the decision threshold calibrated on validation, and, every
 epoch, a resumable state ``out/last`` from which a killed run continues (``tmsp.train_state``).
+
+Launched by ``torchrun --nproc_per_node N``, it trains data-parallel (``tmsp.distributed``): every
+rank draws the same permutation, takes its part of each global batch of ``batch_size`` samples, and
+the ranks' gradients are summed into the global batch's, so an epoch makes the same steps as one
+process. With dropout 0 the weights then equal a single-process run's to float summation order;
+with dropout each rank draws its own masks, so a run matches only runs of the same world size.
+Rank 0 alone writes files and shows progress; every rank returns the same results.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import logging
@@ -22,6 +30,18 @@ from torch import nn
 from tmsp.checkpoint import load_checkpoint, save_checkpoint
 from tmsp.config import ModelConfig, TrainConfig, config_to_dict
 from tmsp.data import load_manifest
+from tmsp.distributed import (
+    DistContext,
+    barrier,
+    broadcast_float,
+    broadcast_module,
+    context_from_env,
+    main_process_first,
+    process_group,
+    rank_part,
+    seed_rank,
+    sum_gradients,
+)
 from tmsp.features import batch_from_features, concat_features, load_or_extract
 from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
 from tmsp.model import TMSPModel
@@ -35,6 +55,7 @@ from tmsp.train_state import (
 
 log = logging.getLogger(__name__)
 LAST = "last"  # the resumable state's folder in out/
+LOG = "log.csv"
 LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"]
 
 
@@ -75,15 +96,20 @@ def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
     model.traj_std.copy_(flat.std(0).clamp_min(1e-3))
 
 
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}  # no copy when already there
+
+
 @torch.no_grad()
 def predict_logits(model: TMSPModel, feats: dict, batch_size: int = 256) -> np.ndarray:
-    """Logits for every sample of a split's cached features."""
+    """Logits for every sample of a split's cached features (computed on the model's device)."""
     model.eval()
+    device = next(model.parameters()).device
     n = len(feats["tensors"]["label"])
     out = []
     for i in range(0, n, batch_size):
         idx = torch.arange(i, min(n, i + batch_size))
-        out.append(model(batch_from_features(feats, idx, model.cfg.camera_traj)))
+        out.append(model(_to_device(batch_from_features(feats, idx, model.cfg.camera_traj), device)).cpu())
     return torch.cat(out).double().numpy() if out else np.zeros(0)
 
 
@@ -103,20 +129,26 @@ def evaluate_features(model: TMSPModel, feats: dict, threshold: float, temperatu
     )
 
 
-def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator) -> float:
+def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, ctx: DistContext) -> float:
     model.train()
     n = len(feats["tensors"]["label"])
-    perm = torch.randperm(n, generator=gen)
+    perm = torch.randperm(n, generator=gen)  # the same on every rank: same seed, same draws
+    params = list(model.parameters())
     total = 0.0
     for i in range(0, n, cfg.batch_size):
         idx = perm[i : i + cfg.batch_size]
-        batch = batch_from_features(feats, idx, cfg.model.camera_traj)
-        loss = loss_fn(model(batch), batch["label"])
+        part = rank_part(ctx, idx)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        loss = torch.zeros((), device=ctx.device)
+        if len(part):  # a small last batch may leave a rank nothing
+            batch = _to_device(batch_from_features(feats, part, cfg.model.camera_traj), ctx.device)
+            # Weighted by the part's share: the ranks' sum is the global batch's mean loss (x 1.0 alone).
+            loss = loss_fn(model(batch), batch["label"]) * (len(part) / len(idx))
+            loss.backward()
+        batch_loss = sum_gradients(ctx, params, loss)
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # on the summed gradient, as in one process
         opt.step()
-        total += loss.detach().item() * len(idx)
+        total += batch_loss * len(idx)
     return total / n
 
 
@@ -128,62 +160,108 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     epochs, so a killed-then-resumed run ends as an uninterrupted one would. The saved config must
     equal ``cfg`` except ``out``, ``progress``, ``num_threads`` and ``resume`` (ValueError naming
     the fields otherwise), and the datasets' manifests must be unchanged.
+
+    Under torchrun (``WORLD_SIZE`` > 1) it trains data-parallel, as the module docstring says;
+    ``cfg.batch_size`` is the global batch and must be divisible by the world size (ValueError), and
+    ``cfg.num_threads`` is per process.
     """
+    ctx = context_from_env()
+    if cfg.batch_size % ctx.world_size:
+        raise ValueError(f"batch_size ({cfg.batch_size}) must be divisible by the number of processes "
+                         f"(WORLD_SIZE={ctx.world_size}): each takes an equal part of every full batch")
+    with process_group(ctx):
+        return _train(cfg, ctx)
+
+
+def _train(cfg: TrainConfig, ctx: DistContext) -> dict[str, Any]:
     torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    feats = {s: _split_features(cfg, s) for s in ("train", "val")}
-    feats["test"] = load_or_extract(cfg.data, "test", cfg.model.traj_resample)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    with main_process_first(ctx):  # rank 0 extracts and caches what is missing; the others read its cache
+        feats, test_extra = _load_features(cfg)
     # Seed after feature extraction: building the encoders draws from torch's global RNG.
     torch.manual_seed(cfg.seed)
     model = TMSPModel(cfg.model)
     set_normalisation(model, feats["train"], cfg.model)
+    model.to(ctx.device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
-    loss_fn = nn.BCEWithLogitsLoss()
     gen = torch.Generator().manual_seed(cfg.seed)
-    state = _start_or_resume(cfg, model, opt, sched, gen)
-    log_path = out / "log.csv"
-    bar = _progress(cfg, done=state.epoch + 1)
-    with _open_log(log_path, completed=state.epoch + 1) as f:
-        writer = csv.writer(f)
+    state = _start_or_resume(cfg, ctx, model, opt, sched, gen)
+    broadcast_module(ctx, model)  # the ranks agree by construction; as DDP does, make sure they start as rank 0
+    _fit(cfg, ctx, model, feats, opt, sched, gen, state)
+    barrier(ctx)  # rank 0 has written out/best ...
+    model, _ = load_checkpoint(out / "best")
+    barrier(ctx)  # ... and every rank has read it before rank 0 rewrites it with its metadata
+    results = dict(best_epoch=state.best_epoch, **_calibrate_and_test(model, feats, test_extra))
+    if ctx.is_main:
+        save_checkpoint(out / "best", model, _metadata(cfg, state, results))
+    return dict(checkpoint=str(out / "best"), log=str(out / LOG), variant=cfg.variant, seed=cfg.seed, **results)
+
+
+def _load_features(cfg: TrainConfig) -> tuple[dict[str, dict], dict[str, dict]]:
+    """The train, val and test features, and each extra dataset's test features."""
+    feats = {s: _split_features(cfg, s) for s in ("train", "val")}
+    feats["test"] = load_or_extract(cfg.data, "test", cfg.model.traj_resample)
+    return feats, {d: load_or_extract(d, "test", cfg.model.traj_resample) for d in cfg.extra_data}
+
+
+def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt, sched, gen: torch.Generator,
+         state: TrainState) -> None:
+    """The epochs left of ``state``: train, validate, keep the best (out/best), save out/last, log."""
+    out = Path(cfg.out)
+    loss_fn = nn.BCEWithLogitsLoss()
+    bar = _progress(cfg, done=state.epoch + 1, enabled=ctx.is_main)
+    with _open_log(out / LOG, completed=state.epoch + 1) if ctx.is_main else contextlib.nullcontext() as f:
         while (epoch := state.next_epoch(cfg.epochs)) is not None:
             t0 = time.perf_counter()
-            train_loss = _epoch(model, feats["train"], opt, loss_fn, cfg, gen)
+            seed_rank(ctx, cfg.seed, epoch)
+            train_loss = _epoch(model, feats["train"], opt, loss_fn, cfg, gen, ctx)
             sched.step()
             logits_val = predict_logits(model, feats["val"])
             y_val = feats["val"]["tensors"]["label"].numpy()
             val_loss = float(loss_fn(torch.from_numpy(logits_val).float(), torch.from_numpy(y_val)))
-            m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
-            writer.writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}", f"{m['auroc']:.4f}",
-                             f"{time.perf_counter() - t0:.1f}"])
-            f.flush()
-            bar.update(1)
-            bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
+            val_loss = broadcast_float(ctx, val_loss)  # rank 0's decides: all keep one best epoch, stop together
+            if f is not None:
+                m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
+                csv.writer(f).writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}",
+                                        f"{m['auroc']:.4f}", f"{time.perf_counter() - t0:.1f}"])
+                f.flush()
+                bar.update(1)
+                bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
             if val_loss < state.best_loss:
                 state.best_loss, state.best_epoch = val_loss, epoch
                 state.best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                save_checkpoint(out / "best", model, dict(epoch=epoch))
+                if ctx.is_main:
+                    save_checkpoint(out / "best", model, dict(epoch=epoch))
             state.epoch, state.stopped = epoch, epoch - state.best_epoch >= cfg.patience
-            save_train_state(out / LAST, state, model, opt, sched, gen)
+            if ctx.is_main:
+                save_train_state(out / LAST, state, model, opt, sched, gen)
     bar.close()
-    model, _ = load_checkpoint(out / "best")
+
+
+def _calibrate_and_test(model: TMSPModel, feats: dict, test_extra: dict[str, dict]) -> dict[str, Any]:
+    """Temperature and threshold fitted on validation; metrics on validation, test and extra tests."""
     y_val = feats["val"]["tensors"]["label"].numpy() > 0.5
     temperature = fit_temperature(predict_logits(model, feats["val"]), y_val)
     threshold = best_accuracy_threshold(predict_features(model, feats["val"], temperature), y_val)
     results: dict[str, Any] = dict(
-        best_epoch=state.best_epoch,
         threshold=threshold,
         temperature=temperature,
         val=evaluate_features(model, feats["val"], threshold, temperature),
         test=evaluate_features(model, feats["test"], threshold, temperature),
     )
-    if cfg.extra_data:
-        results["test_extra"] = {d: evaluate_features(model, load_or_extract(d, "test", cfg.model.traj_resample),
-                                                      threshold, temperature) for d in cfg.extra_data}
-    meta = dict(
-        threshold=threshold,
-        temperature=temperature,
+    if test_extra:
+        results["test_extra"] = {d: evaluate_features(model, f, threshold, temperature) for d, f in test_extra.items()}
+    return results
+
+
+def _metadata(cfg: TrainConfig, state: TrainState, results: dict[str, Any]) -> dict[str, Any]:
+    """What the final checkpoint's config.json records beside the model config."""
+    return dict(
+        threshold=results["threshold"],
+        temperature=results["temperature"],
         epoch=state.best_epoch,
         variant=cfg.variant,
         train_config=config_to_dict(cfg),
@@ -193,20 +271,22 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         camera=_shared_camera((cfg.data,) + cfg.extra_data) if cfg.model.camera_traj else None,
         metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
     )
-    save_checkpoint(out / "best", model, meta)
-    return dict(checkpoint=str(out / "best"), log=str(log_path), variant=cfg.variant, seed=cfg.seed, **results)
 
 
-def _start_or_resume(cfg: TrainConfig, model: TMSPModel, opt, sched, gen: torch.Generator) -> TrainState:
+def _start_or_resume(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, opt, sched,
+                     gen: torch.Generator) -> TrainState:
     """A fresh state, or (with ``cfg.resume`` and ``out/last`` present) the saved one, restored into
-    model, optimizer, scheduler and RNGs once checked to be this config's and these datasets'."""
+    model, optimizer, scheduler and RNGs once checked to be this config's and these datasets'.
+    Every rank restores the same state; rank 0 alone deletes or rewrites files."""
     folder = Path(cfg.out) / LAST
     fresh = TrainState(config=config_to_dict(cfg), data_sha256=[manifest_hash(d) for d in (cfg.data,) + cfg.extra_data])
-    if not cfg.resume:
+    if not cfg.resume and ctx.is_main:
         remove_train_state(folder)  # a stale state must not be resumed by a later run of this out folder
     if not cfg.resume or not has_train_state(folder):
         return fresh
     saved = load_train_state(folder, fresh, model, opt, sched, gen)
+    if not ctx.is_main:
+        return saved
     if saved.best_weights:  # out/best is written apart from out/last: make it the state's best again
         with torch.random.fork_rng(devices=[]):  # building a model draws: keep the restored RNG state
             best = TMSPModel(cfg.model)
@@ -230,8 +310,8 @@ def _open_log(path: Path, completed: int):
     return open(path, "a", newline="")
 
 
-def _progress(cfg: TrainConfig, done: int = 0):
+def _progress(cfg: TrainConfig, done: int = 0, enabled: bool = True):
     from tqdm import tqdm
 
-    return tqdm(total=cfg.epochs, initial=done, unit="epoch", disable=not cfg.progress,
+    return tqdm(total=cfg.epochs, initial=done, unit="epoch", disable=not (cfg.progress and enabled),
                 desc=f"train {cfg.variant} s{cfg.seed}")

@@ -2,7 +2,9 @@
 
 ``validate_dataset(root)`` reads one shard at a time (memory stays at one shard's size), writes
 nothing, and returns a plain dict: ``ok``, ``problems`` (each where / what / expected / got, printed
-as ``where: what (expected X, got Y)``), per-shard counts and problems, and the counts per split.
+as ``where: what (expected X, got Y)``), per-shard counts, problems and SHA-256, the counts per
+split, and how many shards had a checksum to verify. ``record_checksums(root)`` writes the checksums
+into the manifest of a dataset collected before the collector recorded them, if it validates.
 
 Found: a manifest that is missing, not JSON or of the wrong shape; shards it lists that are not on
 disk; ``.h5`` files on disk it does not list, and leftover ``.tmp`` files of interrupted writes;
@@ -11,12 +13,15 @@ shards that are truncated, corrupt or incomplete; arrays of the wrong shape or d
 bool or 0/1, offsets that do not cut the flat arrays into samples); a frame size or action width
 that differs between shards; scenes with another number of candidates than ``config.candidates``;
 shard names and ``meta`` attributes that disagree with the contents; scene seeds used twice (a
-copied shard, or a scene in two splits); and counts per split (scenes, samples, successes,
-failures), per task family and per failure mode that differ from the manifest's.
+copied shard, or a scene in two splits); counts per split (scenes, samples, successes,
+failures), per task family and per failure mode that differ from the manifest's; and shards whose
+SHA-256 differs from the one the manifest records (``shard_sha256``): a file changed after it was
+written, such as a flipped pixel byte, which no other check can see.
 
-Limit: shards carry no checksums, so a flipped byte inside raw array data is found only where it
-makes a value invalid (a NaN trajectory, a label that is not 0/1, offsets out of order), not in a
-frame's pixels.
+Limit: a manifest without checksums (a dataset collected before they were recorded) is still
+valid; then a flipped byte inside raw array data is found only where it makes a value invalid (a
+NaN trajectory, a label that is not 0/1, offsets out of order), and the summary says how many
+shards went unverified.
 """
 
 from __future__ import annotations
@@ -32,10 +37,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from tmsp.storage import FORMAT_VERSION, TRAJ_DIM
+from tmsp.storage import FORMAT_VERSION, SHA256_HEX, TRAJ_DIM, file_sha256, write_json_atomic
 
 SPLITS = ("train", "val", "test")
 MANIFEST = "manifest.json"
+CHECKSUMS = "shard_sha256"  # manifest key: {shard name: SHA-256 hex of the file as written}
 SHARD_NAME = re.compile(r"^(?P<split>[a-z]+)-(?P<rest>[^/]+)\.h5$")  # what TMSPDataset reads: SPLIT-*.h5
 SCENE_RANGE = re.compile(r"^(?P<first>\d+)-(?P<last>\d+)$")  # the collector's SPLIT-FIRST-LAST.h5
 COUNT_KEYS = ("scenes", "samples", "success", "failure")
@@ -158,7 +164,36 @@ def _check_manifest_fields(manifest: dict[str, Any]) -> list[Problem]:
         if {"samples", "success", "failure"} <= set(counts) and counts["success"] + counts["failure"] != counts["samples"]:
             problems.append(Problem(MANIFEST, f"splits.{split}: success + failure != samples", counts["samples"],
                                     counts["success"] + counts["failure"]))
+    return problems + _check_checksum_field(manifest)
+
+
+def _check_checksum_field(manifest: dict[str, Any]) -> list[Problem]:
+    """``shard_sha256``, where present: an object of SHA-256 hex digests, for listed shards only."""
+    if CHECKSUMS not in manifest:
+        return []
+    recorded = manifest[CHECKSUMS]
+    if not isinstance(recorded, dict):
+        return [Problem(MANIFEST, f"'{CHECKSUMS}' is not an object", "{shard name: sha256 hex}", _type_of(recorded))]
+    problems = []
+    unlisted = sorted(set(recorded) - set(manifest["shards"]))
+    if unlisted:
+        problems.append(Problem(MANIFEST, f"'{CHECKSUMS}' has checksums of shards not in 'shards'",
+                                "listed shards only", unlisted[:5]))
+    malformed = [n for n, h in recorded.items() if not (isinstance(h, str) and SHA256_HEX.match(h))]
+    if malformed:
+        problems.append(Problem(MANIFEST, f"'{CHECKSUMS}' holds values that are not SHA-256 hex digests",
+                                "64 lowercase hex digits", f"{len(malformed)}, e.g. {malformed[0]}: {recorded[malformed[0]]!r:.80}"))
     return problems
+
+
+def recorded_checksums(manifest: dict[str, Any]) -> dict[str, str]:
+    """The well-formed checksums the manifest records for its listed shards (the rest are reported by
+    ``load_manifest_checked`` and not verified)."""
+    recorded = manifest.get(CHECKSUMS)
+    if not isinstance(recorded, dict):
+        return {}
+    return {n: recorded[n] for n in manifest["shards"]
+            if isinstance(recorded.get(n), str) and SHA256_HEX.match(recorded[n])}
 
 
 def expectations_from(manifest: dict[str, Any], root: Path) -> Expectations:
@@ -223,6 +258,15 @@ def check_shard_contents(path: Path, expect: Expectations) -> tuple[ShardCounts 
             return counts, _check_marks(f, name) + problems + _check_name(f, name, counts.scenes)
     except (OSError, RuntimeError, ValueError, KeyError, TypeError) as error:
         return None, [Problem(name, "not a readable HDF5 shard (truncated or corrupt?)", "a complete shard", _short(error))]
+
+
+def check_checksum(path: Path, expected: str) -> tuple[str, list[Problem]]:
+    """The SHA-256 of ``path``, and a problem if it is not the ``expected`` one the manifest recorded."""
+    got = file_sha256(path)
+    if got == expected:
+        return got, []
+    return got, [Problem(path.name, "SHA-256 differs from the manifest's: the file changed after it was written",
+                         f"{expected[:12]}...", f"{got[:12]}...")]
 
 
 def _lacking(f: h5py.File, name: str) -> list[Problem]:
@@ -447,32 +491,58 @@ def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[s
     manifest, problems = load_manifest_checked(root)
     counts: dict[str, ShardCounts] = {}
     shard_problems: dict[str, list[Problem]] = {}
+    hashes: dict[str, str] = {}  # shard -> SHA-256 now, for shards with a checksum to verify
     if manifest is not None:
         if manifest.get("missing_shards") and not allow_incomplete:
             problems.append(Problem(MANIFEST, "collection is incomplete: shards are missing", "missing_shards = []",
                                     f"{len(manifest['missing_shards'])} missing"))
         problems += check_files(root, manifest, allow_incomplete)
         expect = expectations_from(manifest, root)
+        recorded = recorded_checksums(manifest)
         for name in manifest["shards"]:
             if (root / name).is_file():
                 shard_counts, shard_problems[name] = check_shard_contents(root / name, expect)
+                if name in recorded:
+                    hashes[name], changed = check_checksum(root / name, recorded[name])
+                    shard_problems[name] += changed
                 problems += shard_problems[name]
                 if shard_counts is not None:
                     counts[name] = shard_counts
         unreadable = {n for n in manifest["shards"] if n not in counts}
         problems += check_counts(manifest, counts, unreadable) + check_seeds(counts)
-    return _report(root, problems, counts, manifest, time.perf_counter() - t0)
+    return _report(root, problems, counts, manifest, hashes, time.perf_counter() - t0)
+
+
+def record_checksums(root: str | Path) -> dict[str, Any]:
+    """Write every shard's SHA-256 into the manifest (``shard_sha256``, atomically), only if the dataset
+    validates with no problems; for datasets collected before the collector recorded them.
+
+    This trusts the shards as they are now: it can only find changes made after it ran. Returns the
+    validation report with ``checksums_recorded``, the number of checksums written (0: refused, the
+    manifest is unchanged). The manifest's bytes change, so ``tmsp.train.manifest_hash`` does too.
+    """
+    root = Path(root)
+    report = validate_dataset(root)
+    report["checksums_recorded"] = 0
+    if not report["ok"]:
+        return report
+    manifest = json.loads((root / MANIFEST).read_text())
+    manifest[CHECKSUMS] = {n: report["shards"][n].get("sha256") or file_sha256(root / n) for n in manifest["shards"]}
+    write_json_atomic(root / MANIFEST, manifest)
+    report["checksums_recorded"] = len(manifest[CHECKSUMS])
+    return report
 
 
 def _report(root: Path, problems: list[Problem], counts: dict[str, ShardCounts], manifest: dict[str, Any] | None,
-            seconds: float) -> dict[str, Any]:
+            hashes: dict[str, str], seconds: float) -> dict[str, Any]:
     by_shard: dict[str, list[str]] = {}
     for p in problems:
         by_shard.setdefault(p.where, []).append(str(p))
     names = manifest["shards"] if manifest else []
     shards = {
         n: dict(ok=n in counts and n not in by_shard, problems=by_shard.get(n, []),
-                **({k: getattr(counts[n], k) for k in ("split",) + COUNT_KEYS} if n in counts else {}))
+                **({k: getattr(counts[n], k) for k in ("split",) + COUNT_KEYS} if n in counts else {}),
+                **({"sha256": hashes[n]} if n in hashes else {}))
         for n in names
     }
     totals = split_totals(counts)
@@ -480,9 +550,17 @@ def _report(root: Path, problems: list[Problem], counts: dict[str, ShardCounts],
     per_split = ", ".join(f"{s} {t['samples']}" for s, t in totals.items())
     verdict = "OK" if not problems else f"INVALID, {_plural(len(problems), 'problem')} in {_plural(len(by_shard), 'file')}"
     per_split = f" ({per_split})" if per_split else ""
-    summary = f"{root}: {verdict}; {len(counts)}/{len(names)} shards read, {samples} samples{per_split}, {seconds:.1f} s"
+    checksums = dict(recorded=len(recorded_checksums(manifest)) if manifest else 0, verified=len(hashes), shards=len(names))
+    summary = (f"{root}: {verdict}; {len(counts)}/{len(names)} shards read, {samples} samples{per_split}, "
+               f"{_checksum_note(**checksums)}, {seconds:.1f} s")
     return dict(root=str(root), ok=not problems, summary=summary, problems=[dict(asdict(p), message=str(p)) for p in problems],
-                shards=shards, splits=totals, seconds=seconds)
+                shards=shards, splits=totals, checksums=checksums, seconds=seconds)
+
+
+def _checksum_note(recorded: int, verified: int, shards: int) -> str:
+    if recorded == shards:
+        return f"checksums: {verified} of {shards} shards verified"
+    return f"checksums: {recorded} of {shards} shards recorded, {shards - recorded} not verified"
 
 
 # ----- small helpers ---------------------------------------------------------------------------

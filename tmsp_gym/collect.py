@@ -4,10 +4,12 @@ Per scene: reset(seed), render the pre-manipulation frame once, snapshot the sta
 candidate restore the snapshot, execute the chunk and a settle period, and label it by the task's
 own ``evaluate()["success"]``. Work is cut into shards of consecutive scenes that never cross a
 split; a shard file on disk is complete (atomic rename), so a killed run resumes by skipping them.
+The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import time
 from collections import Counter
@@ -17,7 +19,16 @@ from typing import Any, cast
 
 import numpy as np
 
-from tmsp.storage import SampleRecord, SceneRecord, check_shard, shard_labels, write_json_atomic, write_shard
+from tmsp.storage import (
+    SHA256_HEX,
+    SampleRecord,
+    SceneRecord,
+    check_shard,
+    file_sha256,
+    shard_labels,
+    write_json_atomic,
+    write_shard,
+)
 from tmsp_gym.provenance import provenance
 from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
@@ -268,8 +279,15 @@ def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, on_shard=lambda: None) -
 
 
 def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
-    """Summarise every complete shard of the collection into ``manifest.json``."""
+    """Summarise every complete shard of the collection into ``manifest.json``, with its SHA-256.
+
+    A shard's checksum is carried over from the manifest already there, so each shard is hashed once,
+    when it is first seen complete (this runs after every shard), and a shard changed on disk since
+    keeps the checksum of what was written: the validator reports it, a resume does not hide it.
+    """
     jobs = plan_shards(cfg)
+    recorded = _previous_checksums(Path(cfg.out) / "manifest.json")
+    checksums: dict[str, str] = {}
     counts: dict[str, Any] = {s: Counter() for s in SPLITS}
     per_family: dict[str, Counter] = {}
     per_mode: dict[str, Counter] = {}
@@ -278,7 +296,9 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         if not shard_is_done(job.path):
             missing.append(Path(job.path).name)
             continue
-        present.append(Path(job.path).name)
+        name = Path(job.path).name
+        present.append(name)
+        checksums[name] = recorded.get(name) or file_sha256(job.path)
         shard = shard_labels(job.path)
         counts[job.split]["scenes"] += shard["scenes"]
         for family, label, mode in zip(shard["family"], shard["label"], shard["mode"]):
@@ -296,6 +316,7 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         per_mode={k: dict(v) for k, v in sorted(per_mode.items())},
         shards=present,
         missing_shards=missing,
+        shard_sha256=checksums,
         env_ids=list(cfg.env_ids),
         env_kwargs=dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"),
         config=asdict(cfg),
@@ -303,3 +324,15 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
     )
     write_json_atomic(Path(cfg.out) / "manifest.json", manifest)
     return manifest
+
+
+def _previous_checksums(manifest_path: Path) -> dict[str, str]:
+    """The well-formed ``shard_sha256`` entries of an existing manifest; {} where there is none, or it
+    cannot be read (then every shard is hashed afresh)."""
+    try:
+        recorded = json.loads(manifest_path.read_text()).get("shard_sha256")
+    except (OSError, ValueError, AttributeError):  # missing, not JSON (ValueError), not an object
+        return {}
+    if not isinstance(recorded, dict):
+        return {}
+    return {n: h for n, h in recorded.items() if isinstance(h, str) and SHA256_HEX.match(h)}
