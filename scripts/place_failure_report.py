@@ -13,6 +13,7 @@ alone separates successes from failures (AUROC).
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 import numpy as np
 
@@ -61,13 +62,14 @@ def scan(data: str, progress: bool) -> list[tuple[bool, bool, str, float]]:
 
     manifest = load_manifest(data)
     env = make_env("TMSPPlace-v1", obs_mode="state", **{k: v for k, v in manifest["env_kwargs"].items() if k != "obs_mode"})
+    base: Any = env.unwrapped  # a TMSP task env: it has task_spec()
     rows = []
     for name in tqdm(manifest["shards"], unit="shard", disable=not progress):
         for scene in read_shard(f"{data}/{name}"):
             if scene.family != "place":
                 continue
             env.reset(seed=scene.seed)
-            spec = env.unwrapped.task_spec()
+            spec = base.task_spec()
             for s in scene.samples:
                 release = s.planned[release_step(s.planned), :2]
                 rows.append((bool(s.label), holds_object(s.executed), spec.relation,

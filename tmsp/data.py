@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,11 @@ from torch.utils.data import Dataset
 from tmsp.storage import SceneRecord, read_shard
 
 SPLITS = ("train", "val", "test")
+
+
+def manifest_hash(root: str | Path) -> str:
+    """SHA-256 of the dataset's manifest.json bytes, to tie a checkpoint or a label file to its data."""
+    return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
 
 
 def load_manifest(root: str | Path) -> dict[str, Any]:

@@ -145,6 +145,13 @@ def shard_labels(path: str | Path) -> dict[str, Any]:
         )
 
 
+def shard_scene_seeds(path: str | Path) -> np.ndarray:
+    """(S,) int64 seeds of a shard's scenes, in ``read_shard``'s order, without reading frames."""
+    check_shard(path)
+    with h5py.File(path, "r") as f:
+        return f["scene_seed"][()].astype(np.int64)
+
+
 def shard_meta(path: str | Path) -> dict[str, Any]:
     """The JSON metadata stored in a shard's ``meta`` attribute ({} if absent)."""
     with h5py.File(path, "r") as f:

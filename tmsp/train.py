@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import hashlib
 import logging
 import os
 import time
@@ -29,7 +28,7 @@ from torch import nn
 
 from tmsp.checkpoint import load_checkpoint, save_checkpoint
 from tmsp.config import ModelConfig, TrainConfig, config_to_dict
-from tmsp.data import load_manifest
+from tmsp.data import load_manifest, manifest_hash
 from tmsp.distributed import (
     DistContext,
     barrier,
@@ -42,9 +41,9 @@ from tmsp.distributed import (
     seed_rank,
     sum_gradients,
 )
-from tmsp.features import batch_from_features, concat_features, load_or_extract
+from tmsp.features import batch_from_features, concat_features, load_or_extract, with_grounding
 from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
-from tmsp.model import TMSPModel
+from tmsp.model import TMSPModel, grounding_label_count, grounding_loss
 from tmsp.train_state import (
     TrainState,
     has_train_state,
@@ -57,11 +56,6 @@ log = logging.getLogger(__name__)
 LAST = "last"  # the resumable state's folder in out/
 LOG = "log.csv"
 LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"]
-
-
-def manifest_hash(root: str | Path) -> str:
-    """SHA-256 of the dataset's manifest.json bytes, to tie a checkpoint to its data."""
-    return hashlib.sha256((Path(root) / "manifest.json").read_bytes()).hexdigest()
 
 
 def training_camera(root: str | Path, split: str = "train") -> dict[str, list] | None:
@@ -83,8 +77,15 @@ def _shared_camera(roots) -> dict[str, list] | None:
 
 def _split_features(cfg: TrainConfig, split: str) -> dict:
     repeat = cfg.extra_repeat if split == "train" else 1  # validation stays as collected
-    extra = [load_or_extract(d, split, cfg.model.traj_resample) for d in cfg.extra_data]
-    return concat_features([load_or_extract(cfg.data, split, cfg.model.traj_resample)] + extra * repeat)
+    extra = [_dataset_features(cfg, d, split) for d in cfg.extra_data]
+    return concat_features([_dataset_features(cfg, cfg.data, split)] + extra * repeat)
+
+
+def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
+    """One dataset's cached features; the training split's with its grounding labels when the model
+    has grounding maps (the only split whose maps are supervised)."""
+    feats = load_or_extract(root, split, cfg.model.traj_resample)
+    return with_grounding(feats, root, split) if cfg.model.grounding_maps and split == "train" else feats
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -142,14 +143,26 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, c
         loss = torch.zeros((), device=ctx.device)
         if len(part):  # a small last batch may leave a rank nothing
             batch = _to_device(batch_from_features(feats, part, cfg.model.camera_traj), ctx.device)
-            # Weighted by the part's share: the ranks' sum is the global batch's mean loss (x 1.0 alone).
-            loss = loss_fn(model(batch), batch["label"]) * (len(part) / len(idx))
+            loss = _batch_loss(model, batch, loss_fn, cfg.model, len(idx), feats, idx)
             loss.backward()
         batch_loss = sum_gradients(ctx, params, loss)
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # on the summed gradient, as in one process
         opt.step()
         total += batch_loss * len(idx)
     return total / n
+
+
+def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, cfg: ModelConfig, n_global: int, feats: dict,
+                idx: torch.Tensor) -> torch.Tensor:
+    """This rank's part of the global batch's loss: the ranks' sum is the global mean BCE (x 1.0 alone)
+    plus, with grounding maps, ``grounding_loss_weight`` x the mean grounding cross-entropy over the
+    global batch's labels (counted from ``feats`` for all of ``idx``, so no rank has to ask)."""
+    if not cfg.grounding_maps:
+        return loss_fn(model(batch), batch["label"]) * (len(batch["label"]) / n_global)
+    logits, ground = model.forward_with_grounding(batch)
+    loss = loss_fn(logits, batch["label"]) * (len(batch["label"]) / n_global)
+    labels = grounding_label_count(feats["tensors"]["ground_uv"][feats["tensors"]["scene"][idx]])
+    return loss + cfg.grounding_loss_weight * grounding_loss(ground, batch["ground_uv"], "sum") / max(1, labels)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:

@@ -519,7 +519,7 @@ def record_checksums(root: str | Path) -> dict[str, Any]:
 
     This trusts the shards as they are now: it can only find changes made after it ran. Returns the
     validation report with ``checksums_recorded``, the number of checksums written (0: refused, the
-    manifest is unchanged). The manifest's bytes change, so ``tmsp.train.manifest_hash`` does too.
+    manifest is unchanged). The manifest's bytes change, so ``tmsp.data.manifest_hash`` does too.
     """
     root = Path(root)
     report = validate_dataset(root)

@@ -1,0 +1,132 @@
+"""Grounding labels: where, in each scene's frame, the instruction's target object and destination
+are, read from the simulator by resetting the scene's env to its seed (collection did the same, so
+it rebuilds the same scene). ``tmsp.features.save_grounding`` writes them beside the feature cache,
+where a model with grounding maps (``ModelConfig.grounding_maps``) reads them as supervision.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tmsp.data import load_manifest
+from tmsp.features import project_to_camera, save_grounding
+from tmsp.storage import SceneRecord, read_shard
+
+log = logging.getLogger(__name__)
+
+
+def project_uv(xyz: np.ndarray | None, intrinsics: np.ndarray, extrinsics: np.ndarray, image_size: int) -> np.ndarray:
+    """(2,) pixel (u, v) of a world point divided by the image size, as the trajectory channels
+    are; NaN for no point (None) or one behind the camera."""
+    if xyz is None:
+        return np.full(2, np.nan, np.float32)
+    p = np.asarray(xyz, dtype=np.float64).reshape(1, 3)
+    e = np.asarray(extrinsics, dtype=np.float64)
+    if (p @ e[:, :3].T + e[:, 3])[0, 2] <= 0:
+        return np.full(2, np.nan, np.float32)
+    return project_to_camera(p, intrinsics, extrinsics, image_size)[0, :2]
+
+
+def task_positions(env) -> tuple[np.ndarray, np.ndarray | None]:
+    """The current episode's target object (world xyz) and destination (xyz, or None).
+
+    A pick's ``destination`` is the lift point above the object, which no word names: None.
+    """
+    spec = env.unwrapped.task_spec()
+    target = np.asarray(spec.target_actor.pose.p[0], dtype=np.float64)
+    dest = None if spec.family == "pick" or spec.destination is None else np.asarray(spec.destination, np.float64)
+    return target, dest
+
+
+def scene_labels(env, scene: SceneRecord) -> tuple[np.ndarray, np.ndarray]:
+    """Reset ``env`` to the scene's seed; the target's and the destination's (u, v) in its frame."""
+    env.reset(seed=scene.seed)
+    target, dest = task_positions(env)
+    size = scene.frame.shape[0]
+    return (project_uv(target, scene.intrinsics, scene.extrinsics, size),
+            project_uv(dest, scene.intrinsics, scene.extrinsics, size))
+
+
+def grounding_labels(root: str | Path, check_expert: bool = True) -> dict[str, Any]:
+    """Labels of every scene of the dataset at ``root``: ``seeds`` (S,), ``target_uv`` and ``dest_uv``
+    (S, 2), plus checks that the reset rebuilt the collected scene: ``instruction_mismatch``, the
+    seeds whose reset drew another instruction; in the table plane ``expert_grasp_cm``, the target's distance to each expert candidate's grasp point, and
+    ``expert_release_cm``, the destination's to its release point (see ``expert_grasps``).
+    One env per env id, made with the manifest's env kwargs and state observations."""
+    from tmsp_gym.make import get_instruction, make_env
+
+    root = Path(root)
+    manifest = load_manifest(root)
+    kwargs = {k: v for k, v in manifest.get("env_kwargs", {}).items() if k != "obs_mode"}
+    envs: dict[str, Any] = {}
+    seeds, target_uv, dest_uv, grasp_cm, release_cm = [], [], [], [], []
+    mismatched: list[int] = []  # seeds whose reset drew another instruction than the collected one
+    try:
+        for name in manifest["shards"]:
+            for scene in read_shard(root / name):
+                if scene.env_id not in envs:
+                    envs[scene.env_id] = make_env(scene.env_id, obs_mode="state", **kwargs)
+                t_uv, d_uv = scene_labels(envs[scene.env_id], scene)
+                seeds.append(scene.seed)
+                target_uv.append(t_uv)
+                dest_uv.append(d_uv)
+                if get_instruction(envs[scene.env_id]) != scene.instruction:
+                    mismatched.append(scene.seed)
+                if check_expert:
+                    target, dest = task_positions(envs[scene.env_id])
+                    for grasp, release in expert_grasps(scene):
+                        grasp_cm.append(100 * float(np.linalg.norm(grasp[:2] - target[:2])))
+                        if release is not None and dest is not None:
+                            release_cm.append(100 * float(np.linalg.norm(release[:2] - dest[:2])))
+    finally:
+        for env in envs.values():
+            env.close()
+    return dict(seeds=np.array(seeds, np.int64), target_uv=np.array(target_uv, np.float32).reshape(-1, 2),
+                dest_uv=np.array(dest_uv, np.float32).reshape(-1, 2), expert_grasp_cm=np.array(grasp_cm),
+                expert_release_cm=np.array(release_cm), instruction_mismatch=mismatched)
+
+
+def expert_grasps(scene: SceneRecord, closed_below: float = 0.5) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """Per expert candidate that closes its gripper (not push's): the planned TCP xyz where it first
+    closes (channel 7 below ``closed_below`` of its first value) and where it opens again after
+    that (None if it keeps holding, as a pick does)."""
+    out: list[tuple[np.ndarray, np.ndarray | None]] = []
+    for s in scene.samples:
+        grip = s.planned[:, 7]
+        if s.mode != "expert" or grip[0] <= 0:
+            continue
+        closed = np.flatnonzero(grip < closed_below * grip[0])
+        if not len(closed):
+            continue
+        opened = np.flatnonzero(grip[closed[0]:] >= closed_below * grip[0])
+        release = s.planned[closed[0] + opened[0], :3].astype(np.float64) if len(opened) else None
+        out.append((s.planned[closed[0], :3].astype(np.float64), release))
+    return out
+
+
+def write_grounding_labels(root: str | Path) -> dict[str, Any]:
+    """Compute and save the dataset's grounding labels (``DIR/features/grounding.npz``); returns a
+    summary: scenes, labels in the frame, and the expert checks' median, 95th percentile, max (cm)."""
+    labels = grounding_labels(root)
+    path = save_grounding(root, labels["seeds"], labels["target_uv"], labels["dest_uv"])
+    summary: dict[str, Any] = dict(
+        path=str(path),
+        scenes=len(labels["seeds"]),
+        target_in_frame=_in_frame(labels["target_uv"]),
+        dest_labelled=int(np.isfinite(labels["dest_uv"]).all(1).sum()),
+        dest_in_frame=_in_frame(labels["dest_uv"]),
+        instruction_mismatch=labels["instruction_mismatch"],
+    )
+    for key in ("expert_grasp_cm", "expert_release_cm"):
+        d = labels[key]
+        summary[key] = dict(n=len(d), median=float(np.median(d)), p95=float(np.percentile(d, 95)),
+                            max=float(d.max())) if len(d) else dict(n=0)
+    return summary
+
+
+def _in_frame(uv: np.ndarray) -> int:
+    return int((np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv < 1).all(1)).sum())
