@@ -130,6 +130,14 @@ def test_config_differences_compare_as_json():
         "extra_data (saved ['x'], now [])", "model.d_model (saved 64, now 32)"]
 
 
+def test_a_field_added_since_the_state_was_saved_counts_at_its_default():
+    old_run = dict(model=dict(d_model=64), out="a")  # saved before "dropout" existed
+    defaults = dict(model=dict(d_model=32, dropout=0.1))
+    assert config_differences(old_run, dict(model=dict(d_model=64, dropout=0.1), out="a"), defaults) == []
+    assert config_differences(old_run, dict(model=dict(d_model=64, dropout=0.2), out="a"), defaults) == [
+        "model.dropout (saved 0.1, now 0.2)"]
+
+
 def test_next_epoch(cfg):
     assert state_for(cfg).next_epoch(3) == 0
     assert state_for(cfg, epoch=1).next_epoch(3) == 2

@@ -49,13 +49,23 @@ class TrainState:
         return None if self.stopped or self.epoch + 1 >= epochs else self.epoch + 1
 
 
-def config_differences(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+def config_differences(saved: dict[str, Any], current: dict[str, Any], defaults: dict[str, Any] | None = None) -> list[str]:
     """``field (saved X, now Y)`` for every config field, nested ``model.*`` too, that differs
-    (fields in ``MAY_DIFFER`` aside); both sides compared as JSON, so tuples equal lists."""
+    (fields in ``MAY_DIFFER`` aside); both sides compared as JSON, so tuples equal lists. A field
+    the saved config lacks reads as its value in ``defaults`` (a field added to the config since the
+    state was saved, left at its default, is no difference)."""
     saved, current = _flatten(json.loads(json.dumps(saved))), _flatten(json.loads(json.dumps(current)))
+    saved = {**_flatten(json.loads(json.dumps(defaults or {}))), **saved}
     keys = sorted((set(saved) | set(current)) - set(MAY_DIFFER))
     return [f"{k} (saved {saved.get(k, '<absent>')!r}, now {current.get(k, '<absent>')!r})"
             for k in keys if saved.get(k, "<absent>") != current.get(k, "<absent>")]
+
+
+def _default_config() -> dict[str, Any]:
+    """Every TrainConfig field (model fields nested) at its default value."""
+    from tmsp.config import TrainConfig, config_to_dict
+
+    return config_to_dict(TrainConfig(data="", out=""))
 
 
 def save_train_state(folder: str | Path, state: TrainState, model: torch.nn.Module, opt: torch.optim.Optimizer,
@@ -104,7 +114,7 @@ def load_train_state(folder: str | Path, current: TrainState, model: torch.nn.Mo
     version = meta.get("format_version")
     if version != STATE_VERSION:
         raise ValueError(f"{path}: train state format {version!r} is not supported (expected {STATE_VERSION})")
-    differences = config_differences(meta["config"], current.config)
+    differences = config_differences(meta["config"], current.config, _default_config())
     if differences:
         raise ValueError(f"{path} was saved by a run with another train config; differing fields: "
                          f"{'; '.join(differences)}. Resume with the same config, or start over with "
