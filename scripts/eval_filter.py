@@ -13,34 +13,8 @@ import sys
 
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 from tmsp.storage import write_json_atomic
-from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, run_benchmark
+from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, markdown_table, percent, run_benchmark
 from tmsp_gym.provenance import provenance
-
-
-def table(result: dict) -> str:
-    head = ("| task / policy | mode | executed | wasted | wasted robot s | rejected (true / false) | success | "
-            "attempts to 1st success | wasted cut | false rej. rate | decision / sim execution | decision / robot time |")
-    lines = [head, "|" + "---|" * 12]
-    rows = [(k, v) for k, v in result["cells"].items()] + [("all", result["pooled"])]
-    for name, cell in rows:
-        for mode in result["config"]["modes"]:
-            s, vs = cell[mode]["summary"], cell[mode].get("vs_off", {})
-            cut = vs.get("wasted_execution_reduction")
-            lines.append(
-                f"| {name} | {mode} | {s['executed']} | {s['wasted_executions']} | {s['wasted_robot_s']:.1f} | "
-                f"{s['true_rejections']} / {s['false_rejections']} | {s['success_rate']:.2f} | "
-                f"{_fmt(s['attempts_to_first_success'])} | {_pct(cut)} | {_pct(vs.get('false_rejection_rate'))} | "
-                f"{_pct(s['decision_over_execution'])} | {_pct(s['decision_over_robot_time'])} |"
-            )
-    return "\n".join(lines)
-
-
-def _fmt(x):
-    return "-" if x is None else f"{x:.2f}"
-
-
-def _pct(x):
-    return "-" if x is None else f"{100 * x:.0f}%"
 
 
 def plot_curve(result: dict, path: str) -> None:
@@ -95,14 +69,14 @@ def main(argv=None) -> int:
                       budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold, seed=a.seed,
                       checkpoint=a.checkpoint, bc_checkpoint=a.bc_checkpoint, progress=not a.no_progress)
     result = run_benchmark(cfg)
-    print(table(result))
+    print(markdown_table(result))
     if a.json:
         write_json_atomic(a.json, dict(**result, **provenance()))
     if a.curve:
         plot_curve(result, a.curve)
     pooled = result["pooled"]
-    parts = [f"{m}: wasted cut {_pct(pooled[m]['vs_off']['wasted_execution_reduction'])}, false rejections "
-             f"{_pct(pooled[m]['vs_off']['false_rejection_rate'])}, success {pooled[m]['summary']['success_rate']:.2f}"
+    parts = [f"{m}: wasted cut {percent(pooled[m]['vs_off']['wasted_execution_reduction'])}, false rejections "
+             f"{percent(pooled[m]['vs_off']['false_rejection_rate'])}, success {pooled[m]['summary']['success_rate']:.2f}"
              for m in cfg.modes if m != "off"]
     print(f"eval_filter: {result['seconds']:.0f} s; off: success {pooled['off']['summary']['success_rate']:.2f}; " + "; ".join(parts))
     return 0

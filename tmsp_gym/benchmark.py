@@ -196,6 +196,38 @@ def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
                 seconds=time.perf_counter() - t0, auroc_all=_auroc(results, binary_metrics))
 
 
+def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several ``run_benchmark`` results over disjoint episode blocks (``--seed``) as one: each
+    task/policy cell's episodes and proposals joined, then pooled as one run's would be. The runs
+    must share the predictor's threshold, modes and everything but the seed block and episodes."""
+    from tmsp.metrics import binary_metrics
+
+    if not runs:
+        raise ValueError("pool_runs needs at least one benchmark result")
+    first = runs[0]
+    same = ("modes", "env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint")
+    for run in runs[1:]:
+        differing = [k for k in same if run["config"].get(k) != first["config"].get(k)]
+        if differing or run["threshold"] != first["threshold"]:
+            raise ValueError(f"runs to pool must differ only in their episodes; these differ in {differing or ['threshold']}")
+    seeds = [s for run in runs for s in run["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("runs to pool repeat episode seeds: give each run its own --seed block")
+    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds)})
+    cells: dict[str, Any] = {}
+    for run in runs:
+        for name, cell in run["cells"].items():
+            joined = cells.setdefault(name, {m: dict(episodes=[]) for m in cfg.modes} | dict(proposals={}))
+            for mode in cfg.modes:
+                joined[mode]["episodes"] += cell[mode]["episodes"]
+                log = joined["proposals"].setdefault(mode, dict(p=[], success=[]))
+                log["p"] += cell["proposals"][mode]["p"]
+                log["success"] += cell["proposals"][mode]["success"]
+    cells = {name: _summarise_cell(cell, cfg) for name, cell in cells.items()}
+    return dict(config=_config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
+                pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics))
+
+
 def _warm_up(env, predictor) -> None:
     """A process's first render compiles shaders (~10 s): pay it before anything is timed."""
     from tmsp_gym.sim import render_frame
@@ -222,15 +254,22 @@ def _run_cell(env, policy_name, seeds, cfg, predictor, threshold, bc_net, encode
             )
             episodes.append(run_episode(filtered, policy, seed, cfg, logs[mode]))
             bar.update(1)
-        cell[mode] = dict(summary=summarise(episodes), episodes=episodes)
+        cell[mode] = dict(episodes=episodes)
+    cell["proposals"] = {m: asdict(v) for m, v in logs.items()}
+    return _summarise_cell(cell, cfg)
+
+
+def _summarise_cell(cell: dict[str, Any], cfg: BenchConfig) -> dict[str, Any]:
+    """A cell's per-mode summaries, filter-on figures against off, and its threshold sweep, from its
+    episodes and logged proposals."""
+    for mode in cfg.modes:
+        cell[mode]["summary"] = summarise(cell[mode]["episodes"])
     off = cell["off"]["summary"]
     for mode in cfg.modes:
         if mode != "off":
             on = cell[mode]["summary"]
-            executed_successes = on["executed"] - on["wasted_executions"]
-            cell[mode]["vs_off"] = compare(off, on, executed_successes)
-    cell["proposals"] = {m: asdict(v) for m, v in logs.items()}
-    cell["sweep"] = threshold_sweep(logs["off"], cfg.sweep)
+            cell[mode]["vs_off"] = compare(off, on, on["executed"] - on["wasted_executions"])
+    cell["sweep"] = threshold_sweep(ProposalLog(**cell["proposals"]["off"]), cfg.sweep)
     return cell
 
 
@@ -264,3 +303,31 @@ def _config_dict(cfg: BenchConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["sweep"] = [float(x) for x in cfg.sweep]
     return d
+
+
+def markdown_table(result: dict) -> str:
+    """The per task/policy and pooled rows of a benchmark result, one per mode, as a markdown table."""
+    head = ("| task / policy | mode | executed | wasted | wasted robot s | rejected (true / false) | success | "
+            "attempts to 1st success | wasted cut | false rej. rate | decision / sim execution | decision / robot time |")
+    lines = [head, "|" + "---|" * 12]
+    rows = [(k, v) for k, v in result["cells"].items()] + [("all", result["pooled"])]
+    for name, cell in rows:
+        for mode in result["config"]["modes"]:
+            s, vs = cell[mode]["summary"], cell[mode].get("vs_off", {})
+            cut = vs.get("wasted_execution_reduction")
+            lines.append(
+                f"| {name} | {mode} | {s['executed']} | {s['wasted_executions']} | {s['wasted_robot_s']:.1f} | "
+                f"{s['true_rejections']} / {s['false_rejections']} | {s['success_rate']:.2f} | "
+                f"{_fmt(s['attempts_to_first_success'])} | {percent(cut)} | {percent(vs.get('false_rejection_rate'))} | "
+                f"{percent(s['decision_over_execution'])} | {percent(s['decision_over_robot_time'])} |"
+            )
+    return "\n".join(lines)
+
+
+def _fmt(x):
+    return "-" if x is None else f"{x:.2f}"
+
+
+def percent(x) -> str:
+    """x as a whole percentage, "-" for None."""
+    return "-" if x is None else f"{100 * x:.0f}%"

@@ -1,0 +1,58 @@
+"""pool_runs: eval_filter results over disjoint episode blocks joined into one (no simulator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tmsp_gym.benchmark import BenchConfig, _config_dict, _pool, _summarise_cell, markdown_table, pool_runs
+
+MODES = ("off", "reject")
+
+
+def episode(seed: int, mode: str) -> dict:
+    """A made-up episode whose counts depend on its seed and mode."""
+    rng = np.random.default_rng(seed + (0 if mode == "off" else 1))
+    executed = int(rng.integers(1, 4))
+    wasted = int(rng.integers(0, executed + 1))
+    rejected = 0 if mode == "off" else int(rng.integers(0, 3))
+    false = int(rng.integers(0, rejected + 1))
+    return dict(seed=seed, proposals=executed + rejected, decisions=executed + rejected, executed=executed,
+                rejected=rejected, wasted_executions=wasted, executed_steps=40 * executed, wasted_steps=40 * wasted,
+                execution_time_s=0.3 * executed, wasted_time_s=0.3 * wasted, decision_time_s=0.05,
+                true_rejections=rejected - false, false_rejections=false, replans=0,
+                attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
+
+
+def run(seeds: list[int], block: int, threshold: float = 0.7) -> dict:
+    """A benchmark result shaped as run_benchmark's, for one task/policy cell."""
+    cfg = BenchConfig(modes=MODES, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",))
+    cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in MODES}
+    cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds]) for m in MODES}
+    cells = {"TMSPPick-v1/noisy_expert": _summarise_cell(cell, cfg)}
+    return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=_pool(cells, cfg))
+
+
+def test_pooling_blocks_equals_one_run_over_all_their_episodes():
+    pooled = pool_runs([run([10, 11, 12], 0), run([20, 21], 1)])
+    whole = run([10, 11, 12, 20, 21], 0)
+    assert pooled["seeds"] == whole["seeds"] and pooled["runs"] == 2
+    assert pooled["pooled"] == whole["pooled"]
+    assert pooled["cells"] == whole["cells"]
+    assert "| all | reject |" in markdown_table(pooled)
+
+
+def test_one_run_pools_to_itself():
+    one = run([1, 2, 3, 4], 0)
+    assert pool_runs([one])["pooled"] == one["pooled"]
+
+
+@pytest.mark.parametrize("second, message", [
+    (run([1, 5], 1), "repeat episode seeds"),
+    (run([7, 8], 1, threshold=0.5), "threshold"),
+])
+def test_runs_that_cannot_be_pooled_are_refused(second, message):
+    with pytest.raises(ValueError, match=message):
+        pool_runs([run([1, 2], 0), second])
+    with pytest.raises(ValueError, match="at least one"):
+        pool_runs([])
