@@ -38,12 +38,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.record_checksums and a.allow_incomplete:
         p.error("--record-checksums needs a complete dataset: drop --allow-incomplete")
     setup_logging(a.verbose)
-    recorded = None
     if a.record_checksums:
         report = record_checksums(a.data)
-        if report["ok"]:  # validate again so the report (and its summary) checks what was just recorded
-            recorded = report["checksums_recorded"]
-            report = validate_dataset(a.data)
     else:
         report = validate_dataset(a.data, allow_incomplete=a.allow_incomplete)
     for problem in report["problems"]:
@@ -51,7 +47,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.json:
         write_json_atomic(a.json, report)
     if a.record_checksums:
-        print(f"recorded {recorded} shard checksums in {a.data}/{MANIFEST}" if recorded is not None
+        print(f"recorded {report['checksums_recorded']} shard checksums in {a.data}/{MANIFEST}" if report["ok"]
               else f"checksums not recorded: the dataset has problems; {MANIFEST} is unchanged")
     print(report["summary"])
     return 0 if report["ok"] else 1

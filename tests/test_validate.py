@@ -364,6 +364,7 @@ def test_record_checksums_then_a_flipped_byte_is_found(copy):
     done = script("--data", str(copy), "--record-checksums")
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"recorded 3 shard checksums in {copy}/manifest.json" in done.stdout
+    assert "checksums: 3 of 3 shards verified" in done.stdout  # the summary tells what was recorded
     after = json.loads((copy / "manifest.json").read_text())
     assert after.pop("shard_sha256") == {n: sha256(copy / n) for n in before["shards"]} and after == before
     assert not list(copy.glob("*.tmp"))
