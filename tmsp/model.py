@@ -185,7 +185,7 @@ def grounding_loss(logits: torch.Tensor, uv: torch.Tensor, reduction: str = "mea
     """
     b, k, h, w = logits.shape
     u, v = uv[..., 0], uv[..., 1]  # (B, K)
-    valid = torch.isfinite(uv).all(-1) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
+    valid = _usable_labels(uv)
     col = (u.nan_to_num(0.0) * w).long().clamp(0, w - 1)
     row = (v.nan_to_num(0.0) * h).long().clamp(0, h - 1)
     ce = nn.functional.cross_entropy(logits.flatten(2).transpose(1, 2), row * w + col, reduction="none")  # (B, K)
@@ -197,8 +197,13 @@ def grounding_loss(logits: torch.Tensor, uv: torch.Tensor, reduction: str = "mea
 
 def grounding_label_count(uv: torch.Tensor) -> int:
     """How many labels of ``uv`` (B, K, 2) ``grounding_loss`` uses."""
+    return int(_usable_labels(uv).sum())
+
+
+def _usable_labels(uv: torch.Tensor) -> torch.Tensor:
+    """(B, K) True where a label (u, v) is finite and inside the frame."""
     u, v = uv[..., 0], uv[..., 1]
-    return int((torch.isfinite(uv).all(-1) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)).sum())
+    return torch.isfinite(uv).all(-1) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
 
 
 class TextTokens(nn.Module):
