@@ -3,7 +3,7 @@
 For every place sample of a dataset, the scene is reset from its seed (state only, no render) to
 read where the task wants the object; the sample counts as holding the object when the executed
 gripper stays open on it through the middle third of the chunk, and its release point is where the
-planned gripper first opens again after that. Prints, per relation ("on" a pad / "next_to" an
+planned gripper opens again after closing (``tmsp_gym.grounding.grasp_release_steps``). Prints, per relation ("on" a pad / "next_to" an
 object), success rates and release distances from the destination, and how well that distance
 alone separates successes from failures (AUROC).
 
@@ -30,11 +30,11 @@ def holds_object(executed: np.ndarray) -> bool:
 
 
 def release_step(planned: np.ndarray) -> int:
-    """The first step after the first third at which the planned gripper opens (the last step if none)."""
-    g = planned[:, 7]
-    opening = np.flatnonzero(np.diff(g) > 1e-3) + 1
-    later = opening[opening > len(g) // 3]
-    return int(later[0]) if len(later) else len(g) - 1
+    """The step at which the planned gripper opens after closing (the last step if it never does)."""
+    from tmsp_gym.grounding import grasp_release_steps
+
+    release = grasp_release_steps(planned)[1]
+    return len(planned) - 1 if release is None else release
 
 
 def _quantiles(x: np.ndarray) -> list[float]:

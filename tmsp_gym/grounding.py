@@ -91,21 +91,29 @@ def grounding_labels(root: str | Path, check_expert: bool = True) -> dict[str, A
 
 
 def expert_grasps(scene: SceneRecord, closed_below: float = 0.5) -> list[tuple[np.ndarray, np.ndarray | None]]:
-    """Per expert candidate that closes its gripper (not push's): the planned TCP xyz where it first
-    closes (channel 7 below ``closed_below`` of its first value) and where it opens again after
-    that (None if it keeps holding, as a pick does)."""
+    """Per expert candidate that closes its gripper (not push's): the planned TCP xyz where it closes
+    and where it opens again (None if it keeps holding, as a pick does); see ``grasp_release_steps``."""
     out: list[tuple[np.ndarray, np.ndarray | None]] = []
     for s in scene.samples:
-        grip = s.planned[:, 7]
-        if s.mode != "expert" or grip[0] <= 0:
-            continue
-        closed = np.flatnonzero(grip < closed_below * grip[0])
-        if not len(closed):
-            continue
-        opened = np.flatnonzero(grip[closed[0]:] >= closed_below * grip[0])
-        release = s.planned[closed[0] + opened[0], :3].astype(np.float64) if len(opened) else None
-        out.append((s.planned[closed[0], :3].astype(np.float64), release))
+        grasp, release = grasp_release_steps(s.planned, closed_below)
+        if s.mode == "expert" and grasp is not None:
+            xyz = s.planned[:, :3].astype(np.float64)
+            out.append((xyz[grasp], None if release is None else xyz[release]))
     return out
+
+
+def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple[int | None, int | None]:
+    """The step at which a planned (T, 8) trajectory first closes its gripper (channel 7 below
+    ``closed_below`` of its first value) and the first step after it at which it opens again; None
+    for a grasp that never happens (or a gripper that starts closed), and for a release that does not."""
+    grip = planned[:, 7]
+    if grip[0] <= 0:
+        return None, None
+    closed = np.flatnonzero(grip < closed_below * grip[0])
+    if not len(closed):
+        return None, None
+    opened = np.flatnonzero(grip[closed[0]:] >= closed_below * grip[0])
+    return int(closed[0]), int(closed[0] + opened[0]) if len(opened) else None
 
 
 def write_grounding_labels(root: str | Path) -> dict[str, Any]:
