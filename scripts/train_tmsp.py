@@ -37,6 +37,9 @@ def main(argv=None) -> int:
     p.add_argument("--extra-data", nargs="+", default=[], metavar="DIR",
                    help="more datasets whose train/val splits join --data's (e.g. a policy's rollouts)")
     p.add_argument("--extra-repeat", type=int, default=1, help="count each extra train split this many times per epoch")
+    p.add_argument("--counterfactual", action="store_true",
+                   help="add a counterfactual-instruction negative per training success "
+                        "(needs scripts/counterfactual_instructions.py run on each dataset)")
     p.add_argument("--out", required=True, help="run folder: best/ checkpoint, log.csv, results.json")
     p.add_argument("--variant", choices=VARIANTS, default="full", help="model variant or baseline")
     p.add_argument("--seed", type=int, default=0, help="training seed")
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     cfg = TrainConfig(
-        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
+        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
         patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
         resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )

@@ -106,6 +106,9 @@ class TrainConfig:
     # test metrics stay on the primary's test split, each extra test split is reported beside it.
     extra_data: tuple[str, ...] = ()
     extra_repeat: int = 1  # each extra train split counted this many times per epoch (a small set weighs more)
+    # Add to the training split one negative per success: its frame and trajectory under an
+    # instruction naming another object or destination (tmsp_gym.counterfactual; needs the sidecar).
+    counterfactual: bool = False
     variant: str = "full"
     seed: int = 0
     epochs: int = 40

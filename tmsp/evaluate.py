@@ -9,25 +9,49 @@ from typing import Any
 import numpy as np
 
 from tmsp.data import TMSPDataset
-from tmsp.metrics import binary_metrics, grouped_metrics, reliability_curve
+from tmsp.metrics import binary_metrics, counterfactual_metrics, grouped_metrics, reliability_curve
 from tmsp.predictor import TMSPPredictor
 
 
-def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, progress: bool = False) -> np.ndarray:
-    """p(success) for every sample of ``ds``, scene by scene (a frame's candidates share one encoding)."""
+def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, progress: bool = False,
+                  samples: list[int] | None = None, instructions: list[str] | None = None) -> np.ndarray:
+    """p(success) for every sample of ``ds`` (or those listed in ``samples``), scene by scene (a
+    frame's candidates share one encoding), under their own instructions or the ``instructions`` given."""
     from tqdm import tqdm
 
-    p = np.zeros(len(ds))
-    for start in tqdm(range(0, len(ds), batch), desc="evaluate", unit="batch", disable=not progress):
-        items = [ds[i] for i in range(start, min(len(ds), start + batch))]
+    samples = list(range(len(ds))) if samples is None else samples
+    p = np.zeros(len(samples))
+    for start in tqdm(range(0, len(samples), batch), desc="evaluate", unit="batch", disable=not progress):
+        part = samples[start : start + batch]
+        items = [ds[i] for i in part]
         cameras = [(it["intrinsics"], it["extrinsics"]) for it in items] if predictor.needs_camera else None
         p[start : start + len(items)] = predictor.predict_proba(
             np.stack([it["image"] for it in items]),
-            [it["instruction"] for it in items],
+            instructions[start : start + len(items)] if instructions else [it["instruction"] for it in items],
             [it["trajectory"] for it in items],
             cameras=cameras,
         )
     return p
+
+
+def evaluate_counterfactuals(data: str | Path, split: str, checkpoint: str | Path | None,
+                             progress: bool = False) -> dict[str, Any]:
+    """How often a checkpoint rejects the split's successes under counterfactual instructions (another
+    object or destination: ``tmsp_gym.counterfactual``), overall and per kind and family."""
+    from tmsp.features import counterfactual_pairs, load_counterfactuals
+
+    ds = TMSPDataset(data, split)
+    cf = load_counterfactuals(data)
+    seeds = [ds.scenes[a].seed for a, _ in ds.index]
+    samples, rows = counterfactual_pairs(ds.labels() > 0.5, seeds, cf["rows_of"])
+    predictor = TMSPPredictor.from_pretrained(checkpoint)
+    p = predict_split(predictor, ds, progress=progress, samples=samples, instructions=[cf["texts"][r] for r in rows])
+    t = predictor.threshold
+    groups = dict(kind=[cf["kinds"][r] for r in rows], family=[ds[i]["family"] for i in samples])
+    return dict(split=split, checkpoint=str(checkpoint) if checkpoint else "default",
+                overall=counterfactual_metrics(p, t),
+                **{f"per_{g}": {k: counterfactual_metrics(p[np.array(v) == k], t) for k in sorted(set(v))}
+                   for g, v in groups.items()})
 
 
 def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None,

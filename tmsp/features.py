@@ -8,6 +8,7 @@ import json
 import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,6 +23,11 @@ FEATURE_VERSION = 2  # 2: adds the fine and colour maps
 # Where the words point, per scene (target object and destination in the frame): a sidecar beside the
 # feature cache, written by scripts/grounding_labels.py from the simulator, so the cache stays as it is.
 GROUNDING_FILE = "grounding.npz"
+# Instructions naming another object or destination than each scene's, with their text features:
+# written by scripts/counterfactual_instructions.py, read by training with counterfactual negatives.
+COUNTERFACTUAL_FILE = "counterfactual.npz"
+# Per-sample tensors of a split's features (the rest are per scene or per instruction).
+PER_SAMPLE = ("traj", "traj_cam", "traj_len", "label", "scene", "instruction")
 
 
 def validate_trajectory(traj) -> np.ndarray:
@@ -172,9 +178,7 @@ def load_grounding(root: str | Path, split: str) -> torch.Tensor:
             raise ValueError(f"{path} was made from another manifest.json than {root}'s (stale labels); {hint}")
         row = {int(s): i for i, s in enumerate(z["seeds"])}
         uv = np.stack([z["target_uv"], z["dest_uv"]], axis=1)  # (S_all, 2, 2)
-    manifest = load_manifest(root)
-    seeds = [int(s) for name in manifest["shards"] if name.startswith(split + "-")
-             for s in shard_scene_seeds(Path(root) / name)]
+    seeds = _split_seeds(root, split)
     missing = [s for s in seeds if s not in row]
     if missing:
         raise ValueError(f"{path} has no labels for {len(missing)} {split} scenes (seeds {missing[:5]}); {hint}")
@@ -188,6 +192,116 @@ def with_grounding(feats: dict, root: str | Path, split: str) -> dict:
         raise ValueError(f"{root} {split}: {len(ground)} scenes labelled, the features hold "
                          f"{len(feats['tensors']['img_global'])}")
     return dict(tensors={**feats["tensors"], "ground_uv": ground}, strings=feats["strings"])
+
+
+def save_counterfactuals(root: str | Path, seeds: np.ndarray, kinds: np.ndarray, texts: np.ndarray,
+                         text: np.ndarray, text_mask: np.ndarray) -> Path:
+    """Write ``root/features/counterfactual.npz`` atomically: one row per alternative instruction,
+    its scene seed, kind and text, the (R, L, D) float16 token features and (R, L) mask, and the
+    manifest's SHA-256 (alternatives of a changed dataset are refused)."""
+    rows = len(seeds)
+    if not (len(kinds) == len(texts) == len(text) == len(text_mask) == rows) or text.shape[:2] != text_mask.shape:
+        raise ValueError(f"counterfactuals need one row each: {rows} seeds, {len(kinds)} kinds, {len(texts)} "
+                         f"texts, features {text.shape}, mask {text_mask.shape}")
+    folder = Path(root) / "features"
+    folder.mkdir(exist_ok=True)
+    path, tmp = folder / COUNTERFACTUAL_FILE, folder / (COUNTERFACTUAL_FILE + ".tmp.npz")
+    np.savez(tmp, seeds=np.asarray(seeds, np.int64), kinds=np.asarray(kinds, str), texts=np.asarray(texts, str),
+             text=np.asarray(text, np.float16), text_mask=np.asarray(text_mask, bool),
+             manifest_sha256=np.array(manifest_hash(root)))
+    os.replace(tmp, path)
+    return path
+
+
+def _split_seeds(root: str | Path, split: str) -> list[int]:
+    """Scene seeds of ``split`` in feature order (shard order, then scene order)."""
+    manifest = load_manifest(root)
+    return [int(s) for name in manifest["shards"] if name.startswith(split + "-")
+            for s in shard_scene_seeds(Path(root) / name)]
+
+
+def load_counterfactuals(root: str | Path) -> dict[str, Any]:
+    """The sidecar of ``save_counterfactuals``: ``rows_of`` (scene seed -> its rows), ``texts``,
+    ``kinds``, ``text`` and ``text_mask`` tensors. Raises if it is missing or stale."""
+    path = Path(root) / "features" / COUNTERFACTUAL_FILE
+    hint = f"run: python scripts/counterfactual_instructions.py --data {root}"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: counterfactual negatives need it; {hint}")
+    with np.load(path) as z:
+        if str(z["manifest_sha256"]) != manifest_hash(root):
+            raise ValueError(f"{path} was made from another manifest.json than {root}'s (stale); {hint}")
+        out = dict(texts=[str(x) for x in z["texts"]], kinds=[str(x) for x in z["kinds"]],
+                   text=torch.from_numpy(z["text"]), text_mask=torch.from_numpy(z["text_mask"]))
+        seeds = z["seeds"]
+    rows_of: dict[int, list[int]] = {}
+    for row, s in enumerate(seeds):
+        rows_of.setdefault(int(s), []).append(row)
+    return dict(out, rows_of=rows_of)
+
+
+def counterfactual_pairs(labels, sample_seeds, rows_of: dict[int, list[int]]) -> tuple[list[int], list[int]]:
+    """(sample, sidecar row) per counterfactual negative: every success whose scene has alternatives,
+    a scene's successes taking its alternatives in turn (so each is used before any repeats)."""
+    src, rows, taken = [], [], dict[int, int]()
+    for i, (label, seed) in enumerate(zip(labels, sample_seeds)):
+        alts = rows_of.get(int(seed), [])
+        if label and alts:
+            k = taken.get(int(seed), 0)
+            taken[int(seed)] = k + 1
+            src.append(i)
+            rows.append(alts[k % len(alts)])
+    return src, rows
+
+
+def with_counterfactuals(feats: dict, root: str | Path, split: str) -> dict:
+    """``feats`` plus one negative per successful sample whose scene has an alternative instruction:
+    the same frame and trajectory under an instruction naming another object or destination (label 0,
+    mode "counterfactual"); see ``counterfactual_pairs``. Raises if the sidecar is missing or stale."""
+    cf = load_counterfactuals(root)
+    seeds = _split_seeds(root, split)
+    t = feats["tensors"]
+    src, rows = counterfactual_pairs((t["label"] > 0.5).tolist(), [seeds[i] for i in t["scene"].tolist()],
+                                     cf["rows_of"])
+    idx = torch.tensor(src, dtype=torch.int64)
+    width = max(t["text"].shape[1], cf["text"].shape[1])
+    out = {k: v for k, v in t.items() if k not in PER_SAMPLE}
+    out["text"] = torch.cat([_pad_tokens(t["text"], width), _pad_tokens(cf["text"].to(t["text"].dtype), width)])
+    out["text_mask"] = torch.cat([_pad_tokens(t["text_mask"], width),
+                                  _pad_tokens(cf["text_mask"].to(t["text_mask"].dtype), width)])
+    for key in PER_SAMPLE:
+        out[key] = torch.cat([t[key], t[key][idx]])
+    out["label"][len(t["label"]):] = 0.0
+    out["instruction"][len(t["label"]):] = len(t["text"]) + torch.tensor(rows, dtype=torch.int64)
+    strings = feats["strings"]
+    return dict(tensors=out, strings=dict(
+        mode=list(strings["mode"]) + ["counterfactual"] * len(src),
+        family=list(strings["family"]) + [strings["family"][i] for i in src],
+        instructions=list(strings["instructions"]) + cf["texts"],
+    ))
+
+
+def counterfactual_test(feats: dict, root: str | Path, split: str = "test") -> dict:
+    """Only the counterfactual negatives of a split (see ``with_counterfactuals``): successes under
+    instructions they do not fulfil, which a predictor that reads the words rejects."""
+    n = len(feats["tensors"]["label"])
+    extended = with_counterfactuals(feats, root, split)
+    return select_samples(extended, torch.arange(n, len(extended["tensors"]["label"])))
+
+
+def select_samples(feats: dict, idx: torch.Tensor) -> dict:
+    """The samples ``idx`` of a split's features (scenes and instructions kept whole)."""
+    t = feats["tensors"]
+    tensors = {k: (v[idx] if k in PER_SAMPLE else v) for k, v in t.items()}
+    keep = idx.tolist()
+    strings = dict(feats["strings"], mode=[feats["strings"]["mode"][i] for i in keep],
+                   family=[feats["strings"]["family"][i] for i in keep])
+    return dict(tensors=tensors, strings=strings)
+
+
+def _pad_tokens(x: torch.Tensor, width: int) -> torch.Tensor:
+    """Pad the token axis (dim 1) of (N, L[, D]) to ``width`` with zeros (False for masks)."""
+    pad = (0, 0, 0, width - x.shape[1]) if x.dim() == 3 else (0, width - x.shape[1])
+    return torch.nn.functional.pad(x, pad)
 
 
 def batch_from_features(feats: dict, idx: torch.Tensor, camera_traj: bool) -> dict[str, torch.Tensor]:

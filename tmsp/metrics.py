@@ -95,6 +95,13 @@ def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
     return float(grid[int(np.argmin(losses))])
 
 
+def counterfactual_metrics(p: np.ndarray, threshold: float) -> dict[str, Any]:
+    """On negatives that only the instruction makes negatives: how many are rejected at ``threshold``."""
+    p = np.asarray(p, dtype=np.float64)
+    return dict(n=len(p), rejected=float((p < threshold).mean()) if len(p) else float("nan"),
+                mean_p=float(p.mean()) if len(p) else float("nan"), threshold=float(threshold))
+
+
 def grouped_metrics(p: np.ndarray, y: np.ndarray, groups: Sequence[str] | np.ndarray, threshold: float) -> dict[str, dict]:
     """``binary_metrics`` for each distinct value of ``groups``, keyed by it."""
     groups = np.asarray(groups)

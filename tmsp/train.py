@@ -41,8 +41,21 @@ from tmsp.distributed import (
     seed_rank,
     sum_gradients,
 )
-from tmsp.features import batch_from_features, concat_features, load_or_extract, with_grounding
-from tmsp.metrics import best_accuracy_threshold, binary_metrics, fit_temperature, grouped_metrics
+from tmsp.features import (
+    batch_from_features,
+    concat_features,
+    counterfactual_test,
+    load_or_extract,
+    with_counterfactuals,
+    with_grounding,
+)
+from tmsp.metrics import (
+    best_accuracy_threshold,
+    binary_metrics,
+    counterfactual_metrics,
+    fit_temperature,
+    grouped_metrics,
+)
 from tmsp.model import TMSPModel, grounding_label_count, grounding_loss
 from tmsp.train_state import (
     TrainState,
@@ -83,9 +96,14 @@ def _split_features(cfg: TrainConfig, split: str) -> dict:
 
 def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
     """One dataset's cached features; the training split's with its grounding labels when the model
-    has grounding maps (the only split whose maps are supervised)."""
+    has grounding maps (the only split whose maps are supervised), and with counterfactual negatives
+    when asked (validation stays as collected, so early stopping and calibration are unchanged)."""
     feats = load_or_extract(root, split, cfg.model.traj_resample)
-    return with_grounding(feats, root, split) if cfg.model.grounding_maps and split == "train" else feats
+    if split != "train":
+        return feats
+    if cfg.model.grounding_maps:
+        feats = with_grounding(feats, root, split)
+    return with_counterfactuals(feats, root, split) if cfg.counterfactual else feats
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -217,6 +235,8 @@ def _load_features(cfg: TrainConfig) -> tuple[dict[str, dict], dict[str, dict]]:
     """The train, val and test features, and each extra dataset's test features."""
     feats = {s: _split_features(cfg, s) for s in ("train", "val")}
     feats["test"] = load_or_extract(cfg.data, "test", cfg.model.traj_resample)
+    if cfg.counterfactual:  # reported beside the test metrics: how often the words alone are read
+        feats["test_counterfactual"] = counterfactual_test(feats["test"], cfg.data)
     return feats, {d: load_or_extract(d, "test", cfg.model.traj_resample) for d in cfg.extra_data}
 
 
@@ -265,6 +285,9 @@ def _calibrate_and_test(model: TMSPModel, feats: dict, test_extra: dict[str, dic
         val=evaluate_features(model, feats["val"], threshold, temperature),
         test=evaluate_features(model, feats["test"], threshold, temperature),
     )
+    if "test_counterfactual" in feats:
+        p = predict_features(model, feats["test_counterfactual"], temperature)
+        results["test_counterfactual"] = counterfactual_metrics(p, threshold)
     if test_extra:
         results["test_extra"] = {d: evaluate_features(model, f, threshold, temperature) for d, f in test_extra.items()}
     return results
