@@ -202,3 +202,39 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
     assert result["overall"]["mean_p"] == pytest.approx(float(p_alt.mean()), abs=1e-5)
     assert result["overall"]["rejected"] == pytest.approx(float((p_alt < predictor.threshold).mean()))
     assert not np.allclose(p_alt, p_own)  # the words were swapped, not the samples' own scored
+
+
+@pytest.mark.sim
+def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "ds"
+    collect = [sys.executable, str(repo / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "2",
+               "--seed", "7", "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1",
+               "--candidates", "expert", "expert", "failure"]
+    done = subprocess.run(collect, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    script = [sys.executable, str(repo / "scripts" / "counterfactual_instructions.py"), "--data", str(out)]
+    done = subprocess.run(script, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["scenes"] == 2 and summary["alternatives"] >= 2 and summary["scenes_without"] == 0
+    with np.load(out / "features" / COUNTERFACTUAL_FILE) as z:
+        assert z["text"].shape == (summary["alternatives"], WIDTH, DIM) and z["text_mask"][:, 0].all()
+    report = tmp_path / "verify.json"
+    done = subprocess.run(script + ["--verify", "10", "--json", str(report)], cwd=repo, stdin=subprocess.DEVNULL,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    (got,) = json.loads(report.read_text())
+    successes = sum(s.label for name in load_manifest(out)["shards"] for s in _samples(out / name))
+    assert got["replayed"] == got["label_reproduced"] == successes > 0
+    assert sum(got["alternatives"].values()) >= successes and got["wrong"] == []
+
+
+def _samples(path):
+    from tmsp.storage import read_shard
+
+    return [s for scene in read_shard(path) for s in scene.samples]

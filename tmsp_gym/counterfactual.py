@@ -162,7 +162,8 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
     """Re-execute up to ``max_samples`` collected successes (drawn at random) from their scene's
     reset and test every alternative on the state they end in: ``replayed``, ``label_reproduced``
     (the collected instruction succeeds again), ``alternatives`` tested and ``alternative_success``
-    (those that succeed too: counterfactual labels that would be wrong), per kind."""
+    (those that succeed too: counterfactual labels that would be wrong), per kind, and ``wrong``,
+    each such case's seed, kind and instruction."""
     from tmsp_gym.make import make_env
     from tmsp_gym.sim import Snapshot, run_chunk
 
@@ -174,7 +175,7 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
     rng = np.random.default_rng(seed)
     chosen = rng.choice(len(successes), size=min(max_samples, len(successes)), replace=False)
     envs: dict[str, Any] = {}
-    out: dict[str, Any] = dict(replayed=0, label_reproduced=0, alternatives={}, alternative_success={})
+    out: dict[str, Any] = dict(replayed=0, label_reproduced=0, alternatives={}, alternative_success={}, wrong=[])
     try:
         for i in sorted(chosen):
             scene, sample = successes[i]
@@ -188,8 +189,12 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
             out["replayed"] += 1
             out["label_reproduced"] += success
             for kind, alt in alts:
+                done = is_done_under(env, alt)
                 out["alternatives"][kind] = out["alternatives"].get(kind, 0) + 1
-                out["alternative_success"][kind] = out["alternative_success"].get(kind, 0) + is_done_under(env, alt)
+                out["alternative_success"][kind] = out["alternative_success"].get(kind, 0) + done
+                if done:
+                    out["wrong"].append(dict(seed=scene.seed, mode=sample.mode, kind=kind, instruction=alt.instruction,
+                                             collected=scene.instruction))
     finally:
         for env in envs.values():
             env.close()
