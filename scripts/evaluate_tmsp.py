@@ -41,8 +41,10 @@ def main(argv=None) -> int:
     if a.counterfactual:
         for group in ("per_kind", "per_family"):
             for name, gm in result[group].items():
-                print(f"  {name:<18} n={gm['n']:<5} rejected {gm['rejected']:.3f} mean p {gm['mean_p']:.3f}")
-        print(f"{a.split} counterfactuals: n={m['n']} rejected {m['rejected']:.3f} at threshold {m['threshold']:.2f}")
+                print(f"  {name:<18} n={gm['n']:<5} rejected {gm['rejected']:.3f} (own instruction "
+                      f"{gm['own']['rejected']:.3f}), mean p {gm['mean_p']:.3f} ({gm['own']['mean_p']:.3f})")
+        print(f"{a.split} counterfactuals: n={m['n']} rejected {m['rejected']:.3f} (under their own instructions "
+              f"{m['own']['rejected']:.3f}) at threshold {m['threshold']:.2f}")
         return 0
     for fam, fm in result["per_family"].items():
         print(f"  {fam:<8} n={fm['n']:<5} accuracy {fm['accuracy']:.4f} AUROC {fm['auroc']:.4f}")

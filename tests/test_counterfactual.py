@@ -202,6 +202,7 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
     assert result["overall"]["mean_p"] == pytest.approx(float(p_alt.mean()), abs=1e-5)
     assert result["overall"]["rejected"] == pytest.approx(float((p_alt < predictor.threshold).mean()))
     assert not np.allclose(p_alt, p_own)  # the words were swapped, not the samples' own scored
+    assert result["overall"]["own"]["mean_p"] == pytest.approx(float(p_own.mean()), abs=1e-5)
 
 
 @pytest.mark.sim

@@ -34,26 +34,6 @@ def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, pr
     return p
 
 
-def evaluate_counterfactuals(data: str | Path, split: str, checkpoint: str | Path | None,
-                             progress: bool = False) -> dict[str, Any]:
-    """How often a checkpoint rejects the split's successes under counterfactual instructions (another
-    object or destination: ``tmsp_gym.counterfactual``), overall and per kind and family."""
-    from tmsp.features import counterfactual_pairs, load_counterfactuals
-
-    ds = TMSPDataset(data, split)
-    cf = load_counterfactuals(data)
-    seeds = [ds.scenes[a].seed for a, _ in ds.index]
-    samples, rows = counterfactual_pairs(ds.labels() > 0.5, seeds, cf["rows_of"])
-    predictor = TMSPPredictor.from_pretrained(checkpoint)
-    p = predict_split(predictor, ds, progress=progress, samples=samples, instructions=[cf["texts"][r] for r in rows])
-    t = predictor.threshold
-    groups = dict(kind=[cf["kinds"][r] for r in rows], family=[ds[i]["family"] for i in samples])
-    return dict(split=split, checkpoint=str(checkpoint) if checkpoint else "default",
-                overall=counterfactual_metrics(p, t),
-                **{f"per_{g}": {k: counterfactual_metrics(p[np.array(v) == k], t) for k in sorted(set(v))}
-                   for g, v in groups.items()})
-
-
 def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | None,
                         progress: bool = False) -> dict[str, Any]:
     """Score a checkpoint on a dataset split at its calibrated threshold.
@@ -79,3 +59,29 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
         reliability=reliability_curve(p, y),
         predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist()),
     )
+
+
+def evaluate_counterfactuals(data: str | Path, split: str, checkpoint: str | Path | None,
+                             progress: bool = False) -> dict[str, Any]:
+    """How often a checkpoint rejects the split's successes under counterfactual instructions (another
+    object or destination: ``tmsp_gym.counterfactual``), overall and per kind and family; beside each,
+    ``own``: the same samples under their own instructions (a model that ignores the words rejects
+    both equally often)."""
+    from tmsp.features import counterfactual_pairs, load_counterfactuals
+
+    ds = TMSPDataset(data, split)
+    cf = load_counterfactuals(data)
+    seeds = [ds.scenes[a].seed for a, _ in ds.index]
+    samples, rows = counterfactual_pairs(ds.labels() > 0.5, seeds, cf["rows_of"])
+    predictor = TMSPPredictor.from_pretrained(checkpoint)
+    p = predict_split(predictor, ds, progress=progress, samples=samples, instructions=[cf["texts"][r] for r in rows])
+    p_own = predict_split(predictor, ds, progress=progress, samples=samples)
+    t = predictor.threshold
+
+    def metrics(keep):
+        return dict(counterfactual_metrics(p[keep], t), own=counterfactual_metrics(p_own[keep], t))
+
+    groups = dict(kind=np.array([cf["kinds"][r] for r in rows]), family=np.array([ds[i]["family"] for i in samples]))
+    return dict(split=split, checkpoint=str(checkpoint) if checkpoint else "default",
+                overall=metrics(np.ones(len(p), bool)),
+                **{f"per_{g}": {k: metrics(v == k) for k in sorted(set(v))} for g, v in groups.items()})
