@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="training seed")
     p.add_argument("--epochs", type=int, default=40, help="maximum epochs")
     p.add_argument("--patience", type=int, default=6, help="early-stopping patience in epochs")
+    p.add_argument("--select-by", choices=("loss", "auroc"), default="loss",
+                   help="validation metric that picks the best epoch and stops early")
     p.add_argument("--batch-size", type=int, default=64, help="batch size (global under torchrun)")
     p.add_argument("--lr", type=float, default=3e-4, help="learning rate")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (per process under torchrun)")
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     cfg = TrainConfig(
-        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
+        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual, select_by=a.select_by, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
         patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
         resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )

@@ -273,3 +273,11 @@ def test_extra_repeat_weighs_the_extra_train_split_only(dataset, other_dataset, 
     assert len(_split_features(cfg, "val")["tensors"]["label"]) == n["val"] + m["val"]
     with pytest.raises(ValueError, match="extra_repeat must be >= 1, got 0"):
         TrainConfig(data=str(dataset), out=str(tmp_path), extra_repeat=0)
+
+
+def test_select_by_auroc_keeps_the_epoch_of_the_best_validation_auroc(dataset, tmp_path):
+    result = run(dataset, tmp_path / "auroc", select_by="auroc", epochs=4, patience=4, lr=3e-3)
+    aurocs = [float(r["val_auroc"]) for r in csv.DictReader(open(result["log"]))]
+    assert len(aurocs) == 4 and result["best_epoch"] == int(np.argmax(aurocs))
+    with pytest.raises(ValueError, match="select_by must be"):
+        TrainConfig(data=str(dataset), out=str(tmp_path), select_by="accuracy")

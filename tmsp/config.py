@@ -116,6 +116,9 @@ class TrainConfig:
     lr: float = 3e-4
     weight_decay: float = 0.01
     patience: int = 6  # epochs without validation improvement before stopping
+    # What picks the best epoch (and stops early): validation "loss", or "auroc", which a shifted
+    # class balance (counterfactual negatives move the logits, not the ranking) leaves alone.
+    select_by: str = "loss"
     num_threads: int = 2
     progress: bool = True
     # Continue from out/last (saved every epoch) when it is there. A resumed run may change only
@@ -131,6 +134,8 @@ class TrainConfig:
             raise ValueError(f"extra_repeat must be >= 1, got {self.extra_repeat}")
         if self.data in self.extra_data:
             raise ValueError(f"extra_data repeats the primary dataset {self.data!r}: {self.extra_data}")
+        if self.select_by not in ("loss", "auroc"):
+            raise ValueError(f"select_by must be 'loss' or 'auroc', got {self.select_by!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
             raise ValueError(
                 f"epochs, batch_size, patience must be >= 1 and lr > 0; got {self.epochs}, "

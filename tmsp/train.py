@@ -255,16 +255,17 @@ def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt,
             logits_val = predict_logits(model, feats["val"])
             y_val = feats["val"]["tensors"]["label"].numpy()
             val_loss = float(loss_fn(torch.from_numpy(logits_val).float(), torch.from_numpy(y_val)))
-            val_loss = broadcast_float(ctx, val_loss)  # rank 0's decides: all keep one best epoch, stop together
+            m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
+            # lower is better; rank 0's decides: all keep one best epoch, stop together
+            score = broadcast_float(ctx, val_loss if cfg.select_by == "loss" else -m["auroc"])
             if f is not None:
-                m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
                 csv.writer(f).writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}",
                                         f"{m['auroc']:.4f}", f"{time.perf_counter() - t0:.1f}"])
                 f.flush()
                 bar.update(1)
                 bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
-            if val_loss < state.best_loss:
-                state.best_loss, state.best_epoch = val_loss, epoch
+            if score < state.best_loss:
+                state.best_loss, state.best_epoch = score, epoch
                 state.best_weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 if ctx.is_main:
                     save_checkpoint(out / "best", model, dict(epoch=epoch))

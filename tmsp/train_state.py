@@ -39,7 +39,7 @@ class TrainState:
     config: dict[str, Any]  # config_to_dict(TrainConfig)
     data_sha256: list[str]  # manifest hashes of the primary dataset, then each extra one
     epoch: int = -1
-    best_loss: float = float("inf")
+    best_loss: float = float("inf")  # the best selection score (TrainConfig.select_by), lower is better
     best_epoch: int = -1
     stopped: bool = False  # early stopping fired after ``epoch``
     best_weights: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
