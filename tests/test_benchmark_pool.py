@@ -56,3 +56,46 @@ def test_runs_that_cannot_be_pooled_are_refused(second, message):
         pool_runs([run([1, 2], 0), second])
     with pytest.raises(ValueError, match="at least one"):
         pool_runs([])
+
+
+SWEEP = [dict(threshold=t, wasted_saved=w, false_rejection_rate=f)
+         for t, w, f in ((0.3, 0.5, 0.0), (0.4, 0.6, 0.06), (0.5, 0.7, 0.10), (0.6, 0.8, 0.25))]
+
+
+def test_the_threshold_for_a_budget_is_the_highest_within_it():
+    from tmsp_gym.benchmark import threshold_for_budget
+
+    assert threshold_for_budget(SWEEP, 0.10) == 0.5
+    assert threshold_for_budget(SWEEP, 0.05) == 0.3
+    assert threshold_for_budget(SWEEP, 0.5) == 0.6
+    with pytest.raises(ValueError, match="no swept threshold"):
+        threshold_for_budget([dict(threshold=0.1, wasted_saved=0.1, false_rejection_rate=0.2)], 0.1)
+    with pytest.raises(ValueError, match="fraction"):
+        threshold_for_budget(SWEEP, 10)
+
+
+def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_path):
+    import json
+    import shutil
+
+    from scripts.choose_threshold import main as choose
+    from tmsp.cli import run_main
+    from tmsp.predictor import DEFAULT_CHECKPOINT, TMSPPredictor
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)
+    before = json.loads((ckpt / "config.json").read_text())["threshold"]
+    dev = tmp_path / "dev.json"
+    dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=str(ckpt), seed=1))))
+    assert choose(["--dev", str(dev), "--budget", "0.1"]) == 0  # no --write: nothing changes
+    assert json.loads((ckpt / "config.json").read_text())["threshold"] == before
+    assert choose(["--dev", str(dev), "--budget", "0.1", "--checkpoint", str(ckpt), "--write"]) == 0
+    meta = json.loads((ckpt / "config.json").read_text())
+    assert meta["threshold"] == 0.5 and meta["threshold_validation"] == before
+    assert meta["threshold_source"]["dev_block"] == 1 and meta["threshold_source"]["budget"] == 0.1
+    assert TMSPPredictor.from_pretrained(ckpt).threshold == 0.5
+    assert choose(["--dev", str(dev), "--budget", "0.05", "--checkpoint", str(ckpt), "--write"]) == 0
+    assert json.loads((ckpt / "config.json").read_text())["threshold_validation"] == before  # kept, not overwritten
+    dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=None, seed=1))))
+    assert run_main(choose, ["--dev", str(dev), "--checkpoint", str(ckpt), "--write"]) == 2  # it scored the shipped one
+    assert json.loads((ckpt / "config.json").read_text())["threshold"] == 0.3

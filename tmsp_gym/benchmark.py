@@ -157,6 +157,18 @@ def threshold_sweep(log_off: ProposalLog, thresholds) -> list[dict[str, float]]:
     return rows
 
 
+def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
+    """The highest swept threshold whose false-rejection rate is at most ``budget``: the most wasted
+    executions saved within the budget (both rise with the threshold). Raises if none fits."""
+    if not 0.0 <= budget < 1.0:
+        raise ValueError(f"a false-rejection budget is a fraction in [0, 1), got {budget}")
+    fits = [row["threshold"] for row in sweep if row["false_rejection_rate"] <= budget]
+    if not fits:
+        raise ValueError(f"no swept threshold keeps false rejections within {budget:.0%} "
+                         f"(lowest: {min(r['false_rejection_rate'] for r in sweep):.0%})")
+    return float(max(fits))
+
+
 def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
     """Run every env x policy x mode cell for ``cfg.episodes`` seeded episodes.
 
