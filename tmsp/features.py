@@ -148,6 +148,31 @@ def load_or_extract(root: str | Path, split: str, resample: int = 64) -> dict:
     return feats
 
 
+def _save_sidecar(root: str | Path, name: str, **arrays: np.ndarray) -> Path:
+    """``root/features/name`` holding ``arrays`` and the manifest's SHA-256, written to a temporary
+    name and then renamed (a reader never sees half a file)."""
+    folder = Path(root) / "features"
+    folder.mkdir(exist_ok=True)
+    path, tmp = folder / name, folder / (name + ".tmp.npz")
+    np.savez(tmp, **arrays, manifest_sha256=np.array(manifest_hash(root)))
+    os.replace(tmp, path)
+    return path
+
+
+def _load_sidecar(root: str | Path, name: str, script: str, needed_by: str) -> tuple[dict[str, np.ndarray], Path, str]:
+    """The arrays of ``root/features/name``, its path, and the command that makes it; raises if it
+    is missing or was made from another manifest.json (stale)."""
+    path = Path(root) / "features" / name
+    hint = f"run: python scripts/{script} --data {root}"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: {needed_by} needs it; {hint}")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    if str(arrays["manifest_sha256"]) != manifest_hash(root):
+        raise ValueError(f"{path} was made from another manifest.json than {root}'s (stale); {hint}")
+    return arrays, path, hint
+
+
 def save_grounding(root: str | Path, seeds: np.ndarray, target_uv: np.ndarray, dest_uv: np.ndarray) -> Path:
     """Write ``root/features/grounding.npz`` atomically: per scene seed (S,), the target's and the
     destination's (u, v) in [0, 1] of the frame (S, 2) each (NaN where there is none), and the
@@ -157,27 +182,16 @@ def save_grounding(root: str | Path, seeds: np.ndarray, target_uv: np.ndarray, d
     if len(np.unique(seeds)) != len(seeds) or target_uv.shape != (len(seeds), 2) or dest_uv.shape != target_uv.shape:
         raise ValueError(f"grounding labels need unique seeds and (S, 2) positions, got {len(np.unique(seeds))} "
                          f"unique of {len(seeds)} seeds, {target_uv.shape}, {dest_uv.shape}")
-    folder = Path(root) / "features"
-    folder.mkdir(exist_ok=True)
-    path, tmp = folder / GROUNDING_FILE, folder / (GROUNDING_FILE + ".tmp.npz")
-    np.savez(tmp, seeds=seeds, target_uv=target_uv, dest_uv=dest_uv, manifest_sha256=np.array(manifest_hash(root)))
-    os.replace(tmp, path)
-    return path
+    return _save_sidecar(root, GROUNDING_FILE, seeds=seeds, target_uv=target_uv, dest_uv=dest_uv)
 
 
 def load_grounding(root: str | Path, split: str) -> torch.Tensor:
     """(S, 2, 2) float32 grounding positions of ``split``'s scenes in feature order: [:, 0] the target's
     (u, v), [:, 1] the destination's (NaN where none). Raises if the sidecar is missing, stale or
     lacks a scene."""
-    path = Path(root) / "features" / GROUNDING_FILE
-    hint = f"run: python scripts/grounding_labels.py --data {root}"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: a model with grounding maps needs the grounding labels; {hint}")
-    with np.load(path) as z:
-        if str(z["manifest_sha256"]) != manifest_hash(root):
-            raise ValueError(f"{path} was made from another manifest.json than {root}'s (stale labels); {hint}")
-        row = {int(s): i for i, s in enumerate(z["seeds"])}
-        uv = np.stack([z["target_uv"], z["dest_uv"]], axis=1)  # (S_all, 2, 2)
+    z, path, hint = _load_sidecar(root, GROUNDING_FILE, "grounding_labels.py", "a model with grounding maps")
+    row = {int(s): i for i, s in enumerate(z["seeds"])}
+    uv = np.stack([z["target_uv"], z["dest_uv"]], axis=1)  # (S_all, 2, 2)
     seeds = _split_seeds(root, split)
     missing = [s for s in seeds if s not in row]
     if missing:
@@ -203,14 +217,9 @@ def save_counterfactuals(root: str | Path, seeds: np.ndarray, kinds: np.ndarray,
     if not (len(kinds) == len(texts) == len(text) == len(text_mask) == rows) or text.shape[:2] != text_mask.shape:
         raise ValueError(f"counterfactuals need one row each: {rows} seeds, {len(kinds)} kinds, {len(texts)} "
                          f"texts, features {text.shape}, mask {text_mask.shape}")
-    folder = Path(root) / "features"
-    folder.mkdir(exist_ok=True)
-    path, tmp = folder / COUNTERFACTUAL_FILE, folder / (COUNTERFACTUAL_FILE + ".tmp.npz")
-    np.savez(tmp, seeds=np.asarray(seeds, np.int64), kinds=np.asarray(kinds, str), texts=np.asarray(texts, str),
-             text=np.asarray(text, np.float16), text_mask=np.asarray(text_mask, bool),
-             manifest_sha256=np.array(manifest_hash(root)))
-    os.replace(tmp, path)
-    return path
+    return _save_sidecar(root, COUNTERFACTUAL_FILE, seeds=np.asarray(seeds, np.int64), kinds=np.asarray(kinds, str),
+                         texts=np.asarray(texts, str), text=np.asarray(text, np.float16),
+                         text_mask=np.asarray(text_mask, bool))
 
 
 def _split_seeds(root: str | Path, split: str) -> list[int]:
@@ -223,18 +232,11 @@ def _split_seeds(root: str | Path, split: str) -> list[int]:
 def load_counterfactuals(root: str | Path) -> dict[str, Any]:
     """The sidecar of ``save_counterfactuals``: ``rows_of`` (scene seed -> its rows), ``texts``,
     ``kinds``, ``text`` and ``text_mask`` tensors. Raises if it is missing or stale."""
-    path = Path(root) / "features" / COUNTERFACTUAL_FILE
-    hint = f"run: python scripts/counterfactual_instructions.py --data {root}"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: counterfactual negatives need it; {hint}")
-    with np.load(path) as z:
-        if str(z["manifest_sha256"]) != manifest_hash(root):
-            raise ValueError(f"{path} was made from another manifest.json than {root}'s (stale); {hint}")
-        out = dict(texts=[str(x) for x in z["texts"]], kinds=[str(x) for x in z["kinds"]],
-                   text=torch.from_numpy(z["text"]), text_mask=torch.from_numpy(z["text_mask"]))
-        seeds = z["seeds"]
+    z, _, _ = _load_sidecar(root, COUNTERFACTUAL_FILE, "counterfactual_instructions.py", "counterfactual negatives")
+    out = dict(texts=[str(x) for x in z["texts"]], kinds=[str(x) for x in z["kinds"]],
+               text=torch.from_numpy(z["text"]), text_mask=torch.from_numpy(z["text_mask"]))
     rows_of: dict[int, list[int]] = {}
-    for row, s in enumerate(seeds):
+    for row, s in enumerate(z["seeds"]):
         rows_of.setdefault(int(s), []).append(row)
     return dict(out, rows_of=rows_of)
 
