@@ -59,7 +59,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     cfg = TrainConfig(
-        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual, select_by=a.select_by, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
+        data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual,
+        select_by=a.select_by, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
         patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
         resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
     )

@@ -97,7 +97,7 @@ def _split_features(cfg: TrainConfig, split: str) -> dict:
 def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
     """One dataset's cached features; the training split's with its grounding labels when the model
     has grounding maps (the only split whose maps are supervised), and with counterfactual negatives
-    when asked (validation stays as collected, so early stopping and calibration are unchanged)."""
+    when asked (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
     feats = load_or_extract(root, split, cfg.model.traj_resample)
     if split != "train":
         return feats

@@ -12,7 +12,6 @@ beside the feature cache (``tmsp.features.save_counterfactuals``).
 
 from __future__ import annotations
 
-import logging
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,8 +22,6 @@ from tmsp.data import load_manifest
 from tmsp.storage import read_shard
 from tmsp_gym.envs.base import TaskSpec
 from tmsp_gym.instructions import pick_instruction, place_instruction, push_instruction
-
-log = logging.getLogger(__name__)
 
 
 def other_object_tasks(spec: TaskSpec, rng: np.random.Generator) -> list[tuple[str, TaskSpec]]:
