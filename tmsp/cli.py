@@ -36,7 +36,7 @@ EXIT_INTERRUPTED = 130  # the shell's status for Ctrl-C (128 + SIGINT)
 # Failures a user causes and can fix from the message alone: a path that is not there, a value the
 # library refuses (its messages show the value). Anything else is a bug and keeps its traceback.
 KNOWN_ERRORS: tuple[type[BaseException], ...] = (
-    FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError,
+    FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError, ValueError,
 )
 
 log = logging.getLogger(__name__)

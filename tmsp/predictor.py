@@ -7,6 +7,9 @@
 
 Frames and instructions repeat across candidates (N chunks proposed for one frame): each distinct
 frame and string is encoded once and kept in a small cache.
+
+A folder holding ``ensemble.json`` (``scripts/make_ensemble.py``) loads as one predictor whose
+members score the same encodings; its p_success is the sigmoid of their mean temperature-scaled logit.
 """
 
 from __future__ import annotations
@@ -25,16 +28,22 @@ from tmsp.features import trajectory_features, validate_trajectory
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "tmsp-default"
 IMAGE_CACHE_SIZE = 32
+ENSEMBLE_FILE = "ensemble.json"
+ENSEMBLE_VERSION = 1
 
 
 class TMSPPredictor:
     """p(success) of proposed end-effector trajectories, from the frame before manipulation and the
     instruction. ``threshold`` is the decision threshold calibrated on the validation split."""
 
-    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None):
+    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None):
         from tmsp.encoders import ImageEncoder, TextEncoder
 
         self.model = model.eval()
+        # (model, temperature) pairs whose scaled logits are averaged; one model: itself, unscaled
+        # here (``temperature`` below scales it, as before ensembles existed).
+        self.members = [(self.model, 1.0)] if members is None else [(m.eval(), float(t)) for m, t in members]
+        _check_members_agree([m for m, _ in self.members])
         self.metadata = metadata
         self.threshold = float(metadata.get("threshold", 0.5))
         # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
@@ -46,8 +55,16 @@ class TMSPPredictor:
 
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, **kwargs) -> TMSPPredictor:
-        """Load a checkpoint folder (``model.safetensors`` + ``config.json``); None: the shipped one."""
-        model, meta = load_checkpoint(DEFAULT_CHECKPOINT if path is None else path)
+        """Load a checkpoint folder (``model.safetensors`` + ``config.json``), or an ensemble folder
+        (``ensemble.json`` naming member checkpoint folders inside it); None: the shipped one."""
+        folder = Path(DEFAULT_CHECKPOINT if path is None else path)
+        if (folder / ENSEMBLE_FILE).is_file():
+            meta = read_ensemble(folder)
+            loaded = [load_checkpoint(folder / m) for m in meta["members"]]
+            members = [(model, float(m.get("temperature", 1.0))) for model, m in loaded]
+            camera = loaded[0][1].get("camera")
+            return cls(loaded[0][0], {"camera": camera, **meta}, members=members, **kwargs)
+        model, meta = load_checkpoint(folder)
         return cls(model, meta, **kwargs)
 
     @property
@@ -137,11 +154,41 @@ class TMSPPredictor:
         width = max(1, int(text_mask.sum(1).max()))
         text, text_mask = text[:, :width], text_mask[:, :width]
         traj, lengths = self._trajectory_batch(trajectories, cameras)
-        logits = self.model(
-            dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
-                 img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
-        )
-        p = torch.sigmoid(logits.double() / self.temperature).numpy()
+        inputs = dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
+                      img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
+        logits = torch.stack([model(inputs).double() / t for model, t in self.members]).mean(0)
+        p = torch.sigmoid(logits / self.temperature).numpy()
         if not np.isfinite(p).all():
             raise FloatingPointError("the model returned a non-finite probability")
         return p
+
+
+def _check_members_agree(models) -> None:
+    """Members share one trajectory batch: the same resampling and trajectory channels."""
+    keys = {(m.cfg.traj_resample, m.cfg.camera_traj) for m in models}
+    if len(keys) > 1:
+        raise ValueError(f"ensemble members must share traj_resample and camera_traj, got {sorted(keys)}")
+
+
+def read_ensemble(folder: str | Path) -> dict:
+    """The checked contents of ``folder/ensemble.json``: ``members`` (folders relative to it, each a
+    checkpoint), ``threshold``, and what else its writer recorded."""
+    import json
+
+    path = Path(folder) / ENSEMBLE_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from error
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > ENSEMBLE_VERSION:
+        raise ValueError(f"{path}: ensemble format {version!r} is not supported (this code reads <= {ENSEMBLE_VERSION})")
+    members = meta.get("members")
+    if not isinstance(members, list) or len(members) < 2 or not all(isinstance(m, str) for m in members):
+        raise ValueError(f"{path}: 'members' must list at least 2 checkpoint folders, got {members!r}")
+    outside = [m for m in members if Path(m).is_absolute() or ".." in Path(m).parts]
+    if outside:
+        raise ValueError(f"{path}: members must be folders inside the ensemble folder, got {outside}")
+    if not isinstance(meta.get("threshold"), (int, float)):
+        raise ValueError(f"{path}: 'threshold' must be a number, got {meta.get('threshold')!r}")
+    return meta

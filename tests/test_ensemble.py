@@ -1,0 +1,95 @@
+"""Ensemble predictors: members scored on one encoding, the mean temperature-scaled logit decides."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_predictor import inputs
+from tmsp.checkpoint import save_checkpoint
+from tmsp.config import ModelConfig
+from tmsp.model import TMSPModel
+from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE, TMSPPredictor
+
+CAMERA = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["camera"]
+
+
+def checkpoint(folder, seed, temperature, variant="traj_in_image"):
+    torch.manual_seed(seed)
+    return save_checkpoint(folder, TMSPModel(ModelConfig.for_variant(variant)),
+                           dict(threshold=0.5, temperature=temperature, variant=variant, camera=CAMERA))
+
+
+def ensemble(folder, members, threshold=0.4):
+    for i, m in enumerate(members):
+        shutil.copytree(m, folder / f"members/{i}")
+    meta = dict(format_version=1, members=[f"members/{i}" for i in range(len(members))], threshold=threshold)
+    (folder / ENSEMBLE_FILE).write_text(json.dumps(meta))
+    return folder
+
+
+def logit(p):
+    return np.log(p / (1 - p))
+
+
+def test_the_ensemble_is_the_sigmoid_of_the_members_mean_scaled_logit(tmp_path):
+    a, b = checkpoint(tmp_path / "a", 0, 1.5), checkpoint(tmp_path / "b", 1, 0.8)
+    ens = TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [a, b]))
+    images, texts, trajs = inputs(b=3)
+    p_a, p_b = (TMSPPredictor.from_pretrained(m).predict_proba(images, texts, trajs) for m in (a, b))
+    p = ens.predict_proba(images, texts, trajs)
+    np.testing.assert_allclose(logit(p), (logit(p_a) + logit(p_b)) / 2, atol=1e-6)
+    assert ens.threshold == 0.4 and len(ens.members) == 2 and ens.needs_camera
+
+
+def test_an_ensemble_of_one_checkpoint_twice_scores_as_it_does(tmp_path):
+    ens = TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [DEFAULT_CHECKPOINT, DEFAULT_CHECKPOINT]))
+    images, texts, trajs = inputs(b=2, seed=3)
+    want = TMSPPredictor.from_pretrained().predict_proba(images, texts, trajs)
+    np.testing.assert_allclose(ens.predict_proba(images, texts, trajs), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(members=["members/0"]), "at least 2"),
+    (dict(members=["members/0", "../elsewhere"]), "inside the ensemble"),
+    (dict(threshold="high"), "'threshold' must be a number"),
+    (dict(format_version=99), "not supported"),
+])
+def test_a_malformed_ensemble_file_is_a_clear_error(tmp_path, change, message):
+    a = checkpoint(tmp_path / "a", 0, 1.0)
+    folder = ensemble(tmp_path / "ens", [a, a])
+    meta = json.loads((folder / ENSEMBLE_FILE).read_text())
+    (folder / ENSEMBLE_FILE).write_text(json.dumps({**meta, **change}))
+    with pytest.raises(ValueError, match=message):
+        TMSPPredictor.from_pretrained(folder)
+
+
+def test_members_that_read_the_trajectory_differently_are_refused(tmp_path):
+    a, b = checkpoint(tmp_path / "a", 0, 1.0), checkpoint(tmp_path / "b", 0, 1.0, variant="full")
+    with pytest.raises(ValueError, match="share traj_resample and camera_traj"):
+        TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [a, b]))
+
+
+def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path):
+    from scripts.make_ensemble import main
+    from tests.test_data import make_dataset
+    from tmsp.cli import run_main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    make_dataset(data, frame_size=128)
+    b = checkpoint(tmp_path / "b", 1, 1.0)
+    out = tmp_path / "ens"
+    args = ["--members", str(DEFAULT_CHECKPOINT), str(b), "--data", str(data), "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    meta = json.loads((out / ENSEMBLE_FILE).read_text())
+    assert meta["members"] == ["members/0", "members/1"] and 0.0 <= meta["threshold"] <= 1.0
+    assert meta["metrics"]["val"]["n"] == 4 and meta["metrics"]["test"]["n"] == 4
+    assert not (tmp_path / "ens.tmp").exists()
+    assert TMSPPredictor.from_pretrained(out).threshold == meta["threshold"]
+    assert run_main(main, args) == 2  # the folder exists: refused, untouched
+    assert json.loads((out / ENSEMBLE_FILE).read_text()) == meta
