@@ -32,6 +32,18 @@ def save_checkpoint(folder: str | Path, model: TMSPModel, metadata: dict[str, An
     return folder
 
 
+def read_versioned_json(path: Path, max_version: int, what: str) -> dict[str, Any]:
+    """A JSON file with an integer ``format_version`` this code can read; ValueError otherwise."""
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not valid JSON: {error}") from error
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > max_version:
+        raise ValueError(f"{path}: {what} format {version!r} is not supported (this code reads <= {max_version})")
+    return meta
+
+
 def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
     """(model in eval mode, metadata). Clear errors for missing, truncated, foreign or mismatched files."""
     folder = Path(folder)
@@ -39,13 +51,7 @@ def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
     for p in (weights, meta_path):
         if not p.is_file():
             raise FileNotFoundError(f"checkpoint file {p} is missing (expected {WEIGHTS} and {META} in {folder})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{meta_path} is not valid JSON: {error}") from error
-    version = meta.get("format_version")
-    if not isinstance(version, int) or version > CHECKPOINT_VERSION:
-        raise ValueError(f"{meta_path}: checkpoint format {version!r} is not supported (this code reads <= {CHECKPOINT_VERSION})")
+    meta = read_versioned_json(meta_path, CHECKPOINT_VERSION, "checkpoint")
     cfg: ModelConfig = model_config_from_dict(meta["model"])
     try:
         state = load_file(str(weights))

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tmsp.checkpoint import load_checkpoint
+from tmsp.checkpoint import load_checkpoint, read_versioned_json
 from tmsp.encoders import IMAGE_FEATURES
 from tmsp.features import trajectory_features, validate_trajectory
 
@@ -173,16 +173,8 @@ def _check_members_agree(models) -> None:
 def read_ensemble(folder: str | Path) -> dict:
     """The checked contents of ``folder/ensemble.json``: ``members`` (folders relative to it, each a
     checkpoint), ``threshold``, and what else its writer recorded."""
-    import json
-
     path = Path(folder) / ENSEMBLE_FILE
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not valid JSON: {error}") from error
-    version = meta.get("format_version")
-    if not isinstance(version, int) or version > ENSEMBLE_VERSION:
-        raise ValueError(f"{path}: ensemble format {version!r} is not supported (this code reads <= {ENSEMBLE_VERSION})")
+    meta = read_versioned_json(path, ENSEMBLE_VERSION, "ensemble")
     members = meta.get("members")
     if not isinstance(members, list) or len(members) < 2 or not all(isinstance(m, str) for m in members):
         raise ValueError(f"{path}: 'members' must list at least 2 checkpoint folders, got {members!r}")
