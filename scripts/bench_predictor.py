@@ -2,7 +2,8 @@
 
     python scripts/bench_predictor.py --json docs/bench/predictor.json [--checkpoint C] [--runs 200]
 
-model-only: the model on precomputed features (batch 1 and 64), ms per sample;
+model-only: the model on precomputed features (batch 1 and 64), ms per sample (every member of
+an ensemble);
 end-to-end: ``predict_proba`` for one decision (a new frame, a cached instruction, one trajectory);
 render: ManiSkill rendering one 128x128 base-camera frame (TMSPPick-v1).
 All figures are medians over ``--runs`` repetitions after warm-up.
@@ -58,12 +59,13 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(a.threads)
     predictor = TMSPPredictor.from_pretrained(a.checkpoint)
-    model, cfg = predictor.model, predictor.model.cfg
-    result: dict = dict(threads=a.threads, runs=a.runs)
+    models, cfg = [m for m, _ in predictor.members], predictor.model.cfg
+    result: dict = dict(threads=a.threads, runs=a.runs, members=len(models))
     with torch.no_grad():
         for b in (1, 64):
             batch = feature_batch(cfg, b)
-            result[f"model_only_ms_per_sample_batch{b}"] = median_ms(lambda batch=batch: model(batch), a.runs) / b
+            result[f"model_only_ms_per_sample_batch{b}"] = median_ms(
+                lambda batch=batch: [m(batch) for m in models], a.runs) / b
     rng = np.random.default_rng(0)
     traj = [rng.normal(size=(40, 8)).astype(np.float32)]
     cams = [(np.eye(3), np.eye(3, 4))] if predictor.needs_camera else None
