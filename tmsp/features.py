@@ -347,9 +347,8 @@ def concat_features(parts: list[dict]) -> dict:
         t = p["tensors"]
         for k in per_scene + per_sample:
             out[k].append(t[k])
-        pad = width - t["text"].shape[1]
-        out["text"].append(torch.nn.functional.pad(t["text"], (0, 0, 0, pad)))
-        out["text_mask"].append(torch.nn.functional.pad(t["text_mask"], (0, pad)))
+        out["text"].append(_pad_tokens(t["text"], width))
+        out["text_mask"].append(_pad_tokens(t["text_mask"], width))
         out["scene"].append(t["scene"] + scenes)
         out["instruction"].append(t["instruction"] + texts)
         scenes += len(t["img_global"])

@@ -98,26 +98,17 @@ def alternative_specs(env, seed: int) -> list[tuple[str, TaskSpec]]:
     return [(kind, alt) for kind, alt in alts if not is_done_under(env, alt)]
 
 
-def _dataset_envs(root: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    manifest = load_manifest(root)
-    kwargs = {k: v for k, v in manifest.get("env_kwargs", {}).items() if k != "obs_mode"}
-    return manifest, kwargs
-
-
 def dataset_counterfactuals(root: str | Path) -> dict[str, Any]:
     """Every scene's alternatives: ``seeds`` (R,), ``kinds`` (R,), ``texts`` (R,), one row per
     alternative, plus ``scenes`` and ``scenes_without`` (scenes with none)."""
-    from tmsp_gym.make import make_env
+    from tmsp_gym.sim import DatasetEnvs
 
     root = Path(root)
-    manifest, kwargs = _dataset_envs(root)
-    envs: dict[str, Any] = {}
+    manifest = load_manifest(root)
     seeds, kinds, texts, scenes, without = [], [], [], 0, 0
-    try:
+    with DatasetEnvs(manifest) as envs:
         for name in manifest["shards"]:
             for scene in read_shard(root / name):
-                if scene.env_id not in envs:
-                    envs[scene.env_id] = make_env(scene.env_id, obs_mode="state", **kwargs)
                 alts = alternative_specs(envs[scene.env_id], scene.seed)
                 scenes += 1
                 without += not alts
@@ -125,9 +116,6 @@ def dataset_counterfactuals(root: str | Path) -> dict[str, Any]:
                     seeds.append(scene.seed)
                     kinds.append(kind)
                     texts.append(alt.instruction)
-    finally:
-        for env in envs.values():
-            env.close()
     return dict(seeds=np.array(seeds, np.int64), kinds=np.array(kinds), texts=np.array(texts),
                 scenes=scenes, scenes_without=without)
 
@@ -161,28 +149,25 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
     (the collected instruction succeeds again), ``alternatives`` tested and ``alternative_success``
     (those that succeed too: counterfactual labels that would be wrong), per kind, and ``wrong``,
     each such case's seed, kind and instruction."""
-    from tmsp_gym.make import make_env
-    from tmsp_gym.sim import Snapshot, run_chunk
+    from tmsp_gym.sim import DatasetEnvs, Snapshot, run_chunk
 
     root = Path(root)
-    manifest, kwargs = _dataset_envs(root)
+    manifest = load_manifest(root)
     settle = int(manifest.get("config", {}).get("settle_steps", 10))
-    successes = [(scene, s) for name in manifest["shards"] for scene in read_shard(root / name)
-                 for s in scene.samples if s.label]
+    # what a replay needs of each success, not its scene's frame (the whole dataset would stay in memory)
+    successes = [(scene.seed, scene.env_id, scene.instruction, s.mode, s.actions) for name in manifest["shards"]
+                 for scene in read_shard(root / name) for s in scene.samples if s.label]
     rng = np.random.default_rng(seed)
     chosen = rng.choice(len(successes), size=min(max_samples, len(successes)), replace=False)
-    envs: dict[str, Any] = {}
     out: dict[str, Any] = dict(replayed=0, label_reproduced=0, alternatives={}, alternative_success={}, wrong=[])
-    try:
+    with DatasetEnvs(manifest) as envs:
         for i in sorted(chosen):
-            scene, sample = successes[i]
-            if scene.env_id not in envs:
-                envs[scene.env_id] = make_env(scene.env_id, obs_mode="state", **kwargs)
-            env = envs[scene.env_id]
-            alts = alternative_specs(env, scene.seed)
+            scene_seed, env_id, instruction, mode, actions = successes[i]
+            env = envs[env_id]
+            alts = alternative_specs(env, scene_seed)
             snapshot = Snapshot(env)
             snapshot.restore()  # as the collector did before every branch
-            _, success = run_chunk(env, sample.actions, settle)
+            _, success = run_chunk(env, actions, settle)
             out["replayed"] += 1
             out["label_reproduced"] += success
             for kind, alt in alts:
@@ -190,9 +175,6 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
                 out["alternatives"][kind] = out["alternatives"].get(kind, 0) + 1
                 out["alternative_success"][kind] = out["alternative_success"].get(kind, 0) + done
                 if done:
-                    out["wrong"].append(dict(seed=scene.seed, mode=sample.mode, kind=kind, instruction=alt.instruction,
-                                             collected=scene.instruction))
-    finally:
-        for env in envs.values():
-            env.close()
+                    out["wrong"].append(dict(seed=scene_seed, mode=mode, kind=kind, instruction=alt.instruction,
+                                             collected=instruction))
     return out

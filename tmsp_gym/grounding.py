@@ -57,34 +57,29 @@ def grounding_labels(root: str | Path, check_expert: bool = True) -> dict[str, A
     seeds whose reset drew another instruction; in the table plane ``expert_grasp_cm``, the target's distance to each expert candidate's grasp point, and
     ``expert_release_cm``, the destination's to its release point (see ``expert_grasps``).
     One env per env id, made with the manifest's env kwargs and state observations."""
-    from tmsp_gym.make import get_instruction, make_env
+    from tmsp_gym.make import get_instruction
+    from tmsp_gym.sim import DatasetEnvs
 
     root = Path(root)
     manifest = load_manifest(root)
-    kwargs = {k: v for k, v in manifest.get("env_kwargs", {}).items() if k != "obs_mode"}
-    envs: dict[str, Any] = {}
     seeds, target_uv, dest_uv, grasp_cm, release_cm = [], [], [], [], []
     mismatched: list[int] = []  # seeds whose reset drew another instruction than the collected one
-    try:
+    with DatasetEnvs(manifest) as envs:
         for name in manifest["shards"]:
             for scene in read_shard(root / name):
-                if scene.env_id not in envs:
-                    envs[scene.env_id] = make_env(scene.env_id, obs_mode="state", **kwargs)
-                t_uv, d_uv = scene_labels(envs[scene.env_id], scene)
+                env = envs[scene.env_id]
+                t_uv, d_uv = scene_labels(env, scene)
                 seeds.append(scene.seed)
                 target_uv.append(t_uv)
                 dest_uv.append(d_uv)
-                if get_instruction(envs[scene.env_id]) != scene.instruction:
+                if get_instruction(env) != scene.instruction:
                     mismatched.append(scene.seed)
                 if check_expert:
-                    target, dest = task_positions(envs[scene.env_id])
+                    target, dest = task_positions(env)
                     for grasp, release in expert_grasps(scene):
                         grasp_cm.append(100 * float(np.linalg.norm(grasp[:2] - target[:2])))
                         if release is not None and dest is not None:
                             release_cm.append(100 * float(np.linalg.norm(release[:2] - dest[:2])))
-    finally:
-        for env in envs.values():
-            env.close()
     return dict(seeds=np.array(seeds, np.int64), target_uv=np.array(target_uv, np.float32).reshape(-1, 2),
                 dest_uv=np.array(dest_uv, np.float32).reshape(-1, 2), expert_grasp_cm=np.array(grasp_cm),
                 expert_release_cm=np.array(release_cm), instruction_mismatch=mismatched)

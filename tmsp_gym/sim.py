@@ -3,6 +3,8 @@ the step counter, executing a chunk with a settle period, and the base camera's 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
@@ -51,3 +53,26 @@ class Snapshot:
         """Put back the sim state and the step counter."""
         self.env.set_state_dict(self.state)
         self.env._elapsed_steps = self.elapsed.clone()
+
+
+class DatasetEnvs:
+    """One state-only env per env id of a collected dataset, made on first use with its manifest's
+    env kwargs (so a reset to a scene's seed rebuilds that scene); all closed on exit."""
+
+    def __init__(self, manifest: dict[str, Any]):
+        self.kwargs = {k: v for k, v in manifest.get("env_kwargs", {}).items() if k != "obs_mode"}
+        self.envs: dict[str, Any] = {}
+
+    def __getitem__(self, env_id: str):
+        if env_id not in self.envs:
+            from tmsp_gym.make import make_env  # heavy (ManiSkill): only when an env is needed
+
+            self.envs[env_id] = make_env(env_id, obs_mode="state", **self.kwargs)
+        return self.envs[env_id]
+
+    def __enter__(self) -> DatasetEnvs:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for env in self.envs.values():
+            env.close()
