@@ -56,6 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=int, default=d.budget, help="executed chunks per episode")
     p.add_argument("--max-proposals", type=int, default=d.max_proposals, help="step() calls per episode")
     p.add_argument("--threshold", type=float, default=None, help="decision threshold (default: the checkpoint's)")
+    p.add_argument("--raise-per-failure", type=float, default=None,
+                   help="raise the threshold's logit by this per failed execution in an episode (default: the checkpoint's)")
     p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
     p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: checkpoints/bc-default)")
     p.add_argument("--seed", type=int, default=d.seed, help="episode seed block")
@@ -66,7 +68,8 @@ def main(argv=None) -> int:
     setup_logging(a.verbose)
     prepare_outputs(a.json, a.curve)
     cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(a.policies), modes=tuple(a.modes), episodes=a.episodes,
-                      budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold, seed=a.seed,
+                      budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold,
+                      raise_per_failure=a.raise_per_failure, seed=a.seed,
                       checkpoint=a.checkpoint, bc_checkpoint=a.bc_checkpoint, progress=not a.no_progress)
     result = run_benchmark(cfg)
     print(markdown_table(result))

@@ -124,6 +124,7 @@ class FakeBatchedEnv(gym.Env):
 
     def __init__(self, num_envs: int = 3):
         self.num_envs = num_envs
+        self.success = np.zeros(num_envs, bool)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 2), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, 1), np.float32)
@@ -131,13 +132,15 @@ class FakeBatchedEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         self.received = []
+        self.success = np.zeros(self.num_envs, bool)
         return np.zeros((self.num_envs, 1), np.float32), {}
 
     def step(self, action):
         self.received.append(np.asarray(action).copy())
         obs = np.full((self.num_envs, 1), len(self.received), np.float32)
         done = np.asarray(action)[:, 1] > 0.9  # a sub-env terminates when its action[1] is high
-        return obs, np.ones(self.num_envs), done, np.zeros(self.num_envs, bool), {}
+        self.success |= np.asarray(action)[:, 0] > 0.5  # ... and succeeds once its action[0] is
+        return obs, np.ones(self.num_envs), done, np.zeros(self.num_envs, bool), {"success": self.success.copy()}
 
 
 class FakeBatchedAdapter:

@@ -43,6 +43,24 @@ def test_a_sub_env_that_terminates_holds_for_the_rest_of_the_chunk():
     assert reward[0] == 2.0
 
 
+def test_a_failed_execution_raises_that_sub_envs_threshold_until_its_episode_ends():
+    f, env = make(threshold=0.3, raise_per_failure=1.0)
+    _, _, _, _, info = f.step(np.stack([chunk(0.4, 2), chunk(0.8, 2), chunk(0.1, 2)]))  # 0 fails, 1 succeeds
+    np.testing.assert_allclose(info["tmsp"]["threshold"], [0.3, 0.3, 0.3])
+    assert f.failures.tolist() == [1, 0, 0]
+    raised = 1 / (1 + np.exp(-(np.log(0.3 / 0.7) + 1.0)))
+    _, _, _, _, info = f.step(np.stack([chunk(0.45, 2), chunk(0.45, 2), chunk(0.45, 2)]))
+    np.testing.assert_allclose(info["tmsp"]["threshold"], [raised, 0.3, 0.3])
+    assert info["tmsp"]["accepted"].tolist() == [False, True, True]
+    end = chunk(0.99, 2)
+    end[-1, 1] = 1.0  # sub-env 0's episode ends: its count restarts
+    f.failures[:] = [2, 1, 1]
+    f.step(np.stack([end, chunk(0.1, 2), chunk(0.1, 2)]))
+    assert f.failures[0] == 0
+    f.reset(seed=0, options=dict(env_idx=np.array([1])))  # a partial reset clears only its sub-envs
+    assert f.failures.tolist() == [0, 0, 1]
+
+
 def test_unscorable_and_failing_predictor_reject_without_stepping():
     f, env = make()
     bad = np.stack([np.full((4, 2), np.nan, np.float32), chunk(0.3, 4), chunk(0.1, 4)])

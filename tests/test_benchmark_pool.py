@@ -99,3 +99,55 @@ def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_p
     dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=None, seed=1))))
     assert run_main(choose, ["--dev", str(dev), "--checkpoint", str(ckpt), "--write"]) == 2  # it scored the shipped one
     assert json.loads((ckpt / "config.json").read_text())["threshold"] == 0.3
+
+
+def closed_loop_run(threshold: float, raise_per_failure: float, cut: float, false_rate: float, block: int = 1,
+                    checkpoint: str | None = None) -> dict:
+    """A reject-mode result with the given pooled figures (what closed_loop_points reads)."""
+    return dict(threshold=threshold, config=dict(checkpoint=checkpoint, seed=block, episodes=8,
+                                                 raise_per_failure=raise_per_failure),
+                pooled=dict(reject=dict(vs_off=dict(wasted_execution_reduction=cut, false_rejection_rate=false_rate))))
+
+
+CLOSED = [closed_loop_run(0.5, 0.0, 0.50, 0.08), closed_loop_run(0.4, 1.0, 0.66, 0.09),
+          closed_loop_run(0.5, 1.0, 0.75, 0.14), closed_loop_run(0.3, 1.0, 0.66, 0.04)]
+
+
+def test_the_closed_loop_point_for_a_budget_cuts_most_within_it():
+    from tmsp_gym.benchmark import closed_loop_points, operating_point_for_budget
+
+    points = closed_loop_points(CLOSED)
+    best = operating_point_for_budget(points, 0.10)
+    assert (best["threshold"], best["raise_per_failure"]) == (0.3, 1.0)  # ties on the cut: fewer false rejections
+    assert operating_point_for_budget(points, 0.2)["threshold"] == 0.5
+    with pytest.raises(ValueError, match="no closed-loop run keeps false rejections within 1%"):
+        operating_point_for_budget(points, 0.01)
+    with pytest.raises(ValueError, match="must share checkpoint, episode block"):
+        closed_loop_points([CLOSED[0], closed_loop_run(0.5, 0.0, 0.5, 0.1, block=2)])
+    off_only = dict(CLOSED[0], pooled={})
+    with pytest.raises(ValueError, match=r"runs \[1\] have no reject mode"):
+        closed_loop_points([CLOSED[0], off_only])
+
+
+def test_choose_threshold_closed_loop_writes_threshold_and_raise_together(tmp_path):
+    import json
+    import shutil
+
+    from scripts.choose_threshold import main as choose
+    from tmsp.cli import run_main
+    from tmsp.predictor import DEFAULT_CHECKPOINT, TMSPPredictor
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)
+    devs = []
+    for i, r in enumerate(CLOSED):
+        path = tmp_path / f"dev{i}.json"
+        path.write_text(json.dumps(dict(r, config=dict(r["config"], checkpoint=str(ckpt)))))
+        devs.append(str(path))
+    assert run_main(choose, ["--dev", *devs]) == 2  # several runs need --closed-loop
+    assert choose(["--dev", *devs, "--closed-loop", "--checkpoint", str(ckpt), "--write"]) == 0
+    meta = json.loads((ckpt / "config.json").read_text())
+    assert meta["threshold"] == 0.3 and meta["raise_per_failure"] == 1.0
+    assert meta["threshold_source"]["dev_wasted_cut"] == 0.66 and len(meta["threshold_source"]["candidates"]) == 4
+    loaded = TMSPPredictor.from_pretrained(ckpt)
+    assert loaded.threshold == 0.3 and loaded.raise_per_failure == 1.0

@@ -267,6 +267,31 @@ def test_wasted_executions_are_counted():
     assert f.stats.attempts_to_first_success == 2
 
 
+def test_each_failed_execution_raises_the_threshold_for_the_rest_of_the_episode():
+    f, env = make(threshold=0.3, raise_per_failure=1.0)
+    _, _, _, _, info = f.step(chunk(0.4))  # passes 0.3, runs and fails (the fake succeeds above 0.5)
+    assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"] and info["tmsp"]["threshold"] == 0.3
+    raised = 1 / (1 + np.exp(-(np.log(0.3 / 0.7) + 1.0)))  # ~0.54
+    assert f.episode_threshold == pytest.approx(raised)
+    _, _, _, _, info = f.step(chunk(0.45))  # would have passed before the failure
+    assert not info["tmsp"]["executed"] and info["tmsp"]["threshold"] == pytest.approx(raised)
+    _, _, _, _, info = f.step(chunk(0.6))
+    assert info["tmsp"]["executed"] and info["tmsp"]["chunk_success"]
+    f.reset(seed=1)  # a new episode starts from the threshold as given
+    assert f.episode_threshold == 0.3
+
+
+def test_the_raise_per_failure_defaults_to_the_predictors():
+    predictor = FakePredictor()
+    predictor.raise_per_failure = 2.0
+    f, _ = make(predictor=predictor)
+    assert f.raise_per_failure == 2.0
+    f, _ = make(predictor=predictor, raise_per_failure=0.0)
+    assert f.raise_per_failure == 0.0
+    f, _ = make()  # a predictor without one: no raise
+    assert f.raise_per_failure == 0.0
+
+
 def test_info_key_collision_is_refused():
     env = FakeChunkEnv()
     f = TMSPSafetyFilter(env, FakePredictor(), adapter=FakeAdapter(), info_key="echo", chunk_len=8)
@@ -305,6 +330,7 @@ def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
         (dict(mode="replan"), "needs a proposer"),
         (dict(fallback="coin"), "fallback must be one of"),
         (dict(threshold=2.0), "threshold must be in"),
+        (dict(raise_per_failure=-1.0), "raise_per_failure must be a finite number >= 0"),
         (dict(chunk_len=0), "chunk_len"),
         (dict(on_predictor_error="shrug"), "on_predictor_error"),
     ],

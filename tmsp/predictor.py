@@ -46,6 +46,9 @@ class TMSPPredictor:
         _check_members_agree([m for m, _ in self.members])
         self.metadata = metadata
         self.threshold = float(metadata.get("threshold", 0.5))
+        # The safety filter's default raise of the threshold per failed execution (tmsp_gym.decision);
+        # chosen with the threshold on closed-loop runs, so the two travel together. 0: none.
+        self.raise_per_failure = float(metadata.get("raise_per_failure", 0.0))
         # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
         self.temperature = float(metadata.get("temperature", 1.0))
         self.image_size = int(metadata.get("image_size", 128))

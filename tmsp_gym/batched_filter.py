@@ -29,7 +29,7 @@ import torch
 
 from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
-from tmsp_gym.decision import check_threshold, decide_batch
+from tmsp_gym.decision import check_raise_per_failure, check_threshold, decide_batch, raised_threshold
 from tmsp_gym.filter import PREDICTOR_ERROR_POLICIES
 from tmsp_gym.sim import sensor_cameras, sensor_frames
 
@@ -86,14 +86,18 @@ def _as_numpy(x) -> np.ndarray:
 
 class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Reject-mode safety filter over N sub-envs. ``info[info_key]`` holds per-env arrays:
-    p_success (N,), accepted (N,), reason (N strings), predictor_failed (N,), steps (N,),
-    dropped_steps (N,) and the decision time. ``on_predictor_error``: "reject" (fail closed, default) or "execute" (fail
+    p_success (N,), accepted (N,), threshold (N,: the one each sub-env's decision applied), reason
+    (N strings), predictor_failed (N,), steps (N,), dropped_steps (N,) and the decision time.
+    ``raise_per_failure`` raises a sub-env's threshold per failed execution of its episode, as in
+    ``TMSPSafetyFilter`` (None: the predictor's; the count restarts when the sub-env's episode ends
+    or it is reset). ``on_predictor_error``: "reject" (fail closed, default) or "execute" (fail
     open: the chunks the failed call was to score run); ``predictor_errors`` counts failed calls."""
 
-    def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *, chunk_len: int = 256,
-                 reject_reward: float = 0.0, on_predictor_error: str = "reject", info_key: str = "tmsp",
+    def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *,
+                 raise_per_failure: float | None = None, chunk_len: int = 256, reject_reward: float = 0.0, on_predictor_error: str = "reject", info_key: str = "tmsp",
                  sensor: str = "base_camera", instruction: str | list[str] | None = None, adapter: Any = None):
-        gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, chunk_len=chunk_len,
+        gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, raise_per_failure=raise_per_failure,
+                                                 chunk_len=chunk_len,
                                                  reject_reward=reject_reward, on_predictor_error=on_predictor_error,
                                                  info_key=info_key, sensor=sensor)
         gym.Wrapper.__init__(self, env)
@@ -111,6 +115,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.predictor = predictor
         self.image_size = getattr(predictor, "image_size", None)
         self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
+        self.raise_per_failure = check_raise_per_failure(
+            raise_per_failure if raise_per_failure is not None else getattr(predictor, "raise_per_failure", 0.0))
+        self.failures = np.zeros(self.num_envs, dtype=np.int64)  # failed executions in each sub-env's episode
         self.reject_reward, self.info_key = float(reject_reward), info_key
         single = getattr(env.unwrapped, "single_action_space", env.action_space)
         if not isinstance(single, gym.spaces.Box) or len(single.shape) != 1 or chunk_len < 1:
@@ -125,6 +132,8 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Reset the wrapped env and remember its observation for rejected steps."""
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_obs = obs
+        env_idx = (options or {}).get("env_idx")  # ManiSkill's partial reset of some sub-envs
+        self.failures[slice(None) if env_idx is None else _as_numpy(env_idx).astype(np.int64)] = 0
         return obs, info
 
     def step(self, chunks):
@@ -137,21 +146,31 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         chunks = _as_numpy(chunks)
         lengths = self._run_lengths(chunks)
         p, reasons, failed = self._score(chunks, lengths)
-        accept = decide_batch(p, self.threshold) | (failed & (self.on_predictor_error == "execute"))
+        thresholds = np.array([raised_threshold(self.threshold, int(k), self.raise_per_failure) for k in self.failures])
+        accept = decide_batch(p, thresholds) | (failed & (self.on_predictor_error == "execute"))
         decision_time = time.perf_counter() - t0
         lengths = np.where(accept, lengths, 0)
         obs, reward, terminated, truncated, info, steps = self._execute(chunks, lengths)
+        self._count_failures(accept, info, terminated | truncated)
         info = dict(info)
         if self.info_key in info:
             raise KeyError(f"info already has a {self.info_key!r} entry from the wrapped env; pass another info_key=")
         verdicts = ["predictor_error_fail_open" if a and f else "accepted" if a else r
                     for a, f, r in zip(accept, failed, reasons)]
         info[self.info_key] = dict(
-            p_success=p, accepted=accept, threshold=self.threshold, steps=steps, reason=np.array(verdicts),
+            p_success=p, accepted=accept, threshold=thresholds, steps=steps, reason=np.array(verdicts),
             predictor_failed=failed, decision_time_s=decision_time,
             dropped_steps=np.where(accept, chunks.shape[1] - lengths, 0),
         )
         return obs, reward, terminated, truncated, info
+
+    def _count_failures(self, accept: np.ndarray, info: dict, episode_over: np.ndarray) -> None:
+        """Count the executed chunks after which their sub-env's task is not done (an env that does
+        not report ``success`` counts none); an episode that ended starts its next one from zero."""
+        success = info.get("success")
+        if success is not None:
+            self.failures += accept & ~_as_numpy(success).reshape(-1).astype(bool)
+        self.failures[episode_over] = 0
 
     def _run_lengths(self, chunks: np.ndarray) -> np.ndarray:
         """(N,) steps of each chunk that can run: all T, or fewer where the sub-env's time limit comes

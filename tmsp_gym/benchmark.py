@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,7 @@ class BenchConfig:
     budget: int = 3  # executed chunks per episode
     max_proposals: int = 8  # step() calls per episode, so a filter that rejects everything ends too
     threshold: float | None = None  # None: the checkpoint's calibrated threshold
+    raise_per_failure: float | None = None  # threshold logit raised per failed execution; None: the checkpoint's
     max_replans: int = 2
     candidates_per_round: int = 2
     seed: int = 0
@@ -169,6 +170,35 @@ def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
     return float(max(fits))
 
 
+def closed_loop_points(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each reject-mode run of the benchmark as an operating point: its threshold, raise per failure,
+    wasted-execution cut and false-rejection rate, measured in the closed loop (re-proposals after a
+    rejection included). The runs must share the checkpoint and the episode block."""
+    if not runs:
+        raise ValueError("closed_loop_points needs at least one benchmark result")
+    keys = [(r["config"].get("checkpoint"), r["config"]["seed"], r["config"]["episodes"]) for r in runs]
+    if len(set(keys)) > 1:
+        raise ValueError(f"closed-loop runs must share checkpoint, episode block and episodes, got {sorted(set(map(str, keys)))}")
+    missing = [i for i, r in enumerate(runs) if "reject" not in r["pooled"]]
+    if missing:
+        raise ValueError(f"runs {missing} have no reject mode: run eval_filter.py with --modes off reject")
+    return [dict(threshold=float(r["threshold"]), raise_per_failure=float(r["config"].get("raise_per_failure") or 0.0),
+                 wasted_cut=r["pooled"]["reject"]["vs_off"]["wasted_execution_reduction"],
+                 false_rejection_rate=r["pooled"]["reject"]["vs_off"]["false_rejection_rate"]) for r in runs]
+
+
+def operating_point_for_budget(points: list[dict[str, Any]], budget: float) -> dict[str, Any]:
+    """The closed-loop point with the largest wasted-execution cut whose false-rejection rate is at
+    most ``budget`` (ties: fewer false rejections). Raises if none fits."""
+    if not 0.0 <= budget < 1.0:
+        raise ValueError(f"a false-rejection budget is a fraction in [0, 1), got {budget}")
+    fits = [pt for pt in points if pt["false_rejection_rate"] <= budget and pt["wasted_cut"] is not None]
+    if not fits:
+        raise ValueError(f"no closed-loop run keeps false rejections within {budget:.0%} "
+                         f"(lowest: {min(pt['false_rejection_rate'] for pt in points):.0%})")
+    return max(fits, key=lambda pt: (pt["wasted_cut"], -pt["false_rejection_rate"]))
+
+
 def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
     """Run every env x policy x mode cell for ``cfg.episodes`` seeded episodes.
 
@@ -183,6 +213,8 @@ def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
 
     predictor = TMSPPredictor.from_pretrained(cfg.checkpoint)
     threshold = predictor.threshold if cfg.threshold is None else cfg.threshold
+    if cfg.raise_per_failure is None:  # recorded as applied, like the threshold
+        cfg = replace(cfg, raise_per_failure=getattr(predictor, "raise_per_failure", 0.0))
     bc_net = None
     if "bc" in cfg.policies:
         from agents.bc import load_bc
@@ -217,7 +249,7 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     if not runs:
         raise ValueError("pool_runs needs at least one benchmark result")
     first = runs[0]
-    same = ("modes", "env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint")
+    same = ("modes", "env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint", "raise_per_failure")
     for run in runs[1:]:
         differing = [k for k in same if run["config"].get(k) != first["config"].get(k)]
         if differing or run["threshold"] != first["threshold"]:
@@ -259,7 +291,7 @@ def _run_cell(env, policy_name, seeds, cfg, predictor, threshold, bc_net, encode
             # The same policy randomness per episode in every mode: the first proposal is identical.
             policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
             filtered = TMSPSafetyFilter(
-                env, predictor, threshold=0.0 if mode == "off" else threshold,
+                env, predictor, threshold=0.0 if mode == "off" else threshold, raise_per_failure=cfg.raise_per_failure,
                 mode="replan" if mode == "replan" else "reject", proposer=policy if mode == "replan" else None,
                 max_replans=cfg.max_replans, candidates_per_round=cfg.candidates_per_round, audit=mode != "off",
                 max_rejections=None, settle_steps=cfg.settle_steps,

@@ -5,6 +5,7 @@ A probability that is NaN (the predictor could not score the candidate) never pa
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,26 @@ def check_threshold(threshold: float) -> float:
     return threshold
 
 
+def check_raise_per_failure(raise_per_failure: float) -> float:
+    """``raise_per_failure`` as a float; raise unless it is finite and >= 0."""
+    raise_per_failure = float(raise_per_failure)
+    if not (math.isfinite(raise_per_failure) and raise_per_failure >= 0.0):
+        raise ValueError(f"raise_per_failure must be a finite number >= 0 (logit units), got {raise_per_failure}")
+    return raise_per_failure
+
+
+def raised_threshold(threshold: float, failures: int, raise_per_failure: float) -> float:
+    """The threshold after ``failures`` executed chunks of this episode failed: its logit raised by
+    ``raise_per_failure`` per failure. A policy that has failed in this scene is likely to fail
+    again with a proposal that looks like the last (a learned policy repeats its mistakes), so each
+    failure is evidence against the next proposal that the predictor, which sees one proposal at a
+    time, does not have. Thresholds 0 and 1 (everything passes, nothing passes) stay as they are."""
+    if failures <= 0 or raise_per_failure == 0.0 or threshold <= 0.0 or threshold >= 1.0:
+        return threshold
+    logit = math.log(threshold / (1.0 - threshold)) + raise_per_failure * failures
+    return 1.0 / (1.0 + math.exp(-logit))
+
+
 def best_passing(p: np.ndarray, threshold: float) -> Decision:
     """The highest-scoring candidate at or above ``threshold``, or a rejection."""
     p = np.asarray(p, dtype=np.float64).reshape(-1)
@@ -59,7 +80,8 @@ def fallback_decision(p_all: np.ndarray, fallback: str) -> Decision:
     return Decision(int(np.nanargmax(p_all)), "fallback_best")
 
 
-def decide_batch(p: np.ndarray, threshold: float) -> np.ndarray:
-    """(E,) accept masks for one candidate per env of a batched env (NaN -> rejected)."""
+def decide_batch(p: np.ndarray, threshold: float | np.ndarray) -> np.ndarray:
+    """(E,) accept masks for one candidate per env of a batched env (NaN -> rejected); ``threshold``
+    is one for all or (E,), one per env."""
     p = np.asarray(p, dtype=np.float64)
     return np.isfinite(p) & (p >= threshold)

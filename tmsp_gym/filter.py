@@ -27,7 +27,16 @@ import numpy as np
 from tmsp_gym.accounting import EpisodeStats
 from tmsp_gym.adapter import HOOKS_NOTE, ManiSkillAdapter, episode_steps_left, missing_adapter_methods
 from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
-from tmsp_gym.decision import FALLBACKS, MODES, Decision, best_passing, check_threshold, fallback_decision
+from tmsp_gym.decision import (
+    FALLBACKS,
+    MODES,
+    Decision,
+    best_passing,
+    check_raise_per_failure,
+    check_threshold,
+    fallback_decision,
+    raised_threshold,
+)
 
 __all__ = ["TMSPSafetyFilter", "chunk_problem", "chunk_actions", "PREDICTOR_ERROR_POLICIES"]
 log = logging.getLogger(__name__)
@@ -89,6 +98,10 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         predictor: anything with ``predict_proba(images, instructions, trajectories, cameras=)``;
             None loads the shipped checkpoint (``tmsp.TMSPPredictor.from_pretrained()``).
         threshold: accept at p >= threshold; None takes the predictor's calibrated ``threshold``.
+        raise_per_failure: each executed chunk of the episode that failed raises the threshold's
+            logit by this much for the rest of the episode (``tmsp_gym.decision.raised_threshold``);
+            None takes the predictor's ``raise_per_failure`` (0 if it has none: the threshold
+            stays). ``info[info_key]["threshold"]`` is the one applied.
         mode: "reject" (a rejected chunk is not executed and the same observation comes back) or
             "replan" (``proposer`` gives new candidates; the best one above threshold runs).
         proposer: an ``agents.base.ChunkPolicy`` (``propose(obs, feedback)``) or a callable
@@ -119,6 +132,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         threshold: float | None = None,
         mode: str = "reject",
         *,
+        raise_per_failure: float | None = None,
         chunk_len: int = 256,
         proposer: Any = None,
         max_replans: int = 3,
@@ -136,7 +150,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         adapter: Any = None,
     ):
         gym.utils.RecordConstructorArgs.__init__(
-            self, threshold=threshold, mode=mode, chunk_len=chunk_len, max_replans=max_replans,
+            self, threshold=threshold, mode=mode, raise_per_failure=raise_per_failure, chunk_len=chunk_len,
+            max_replans=max_replans,
             candidates_per_round=candidates_per_round, fallback=fallback, reject_reward=reject_reward,
             max_rejections=max_rejections, audit=audit, on_predictor_error=on_predictor_error,
             info_key=info_key, record_times=record_times, sensor=sensor, settle_steps=settle_steps,
@@ -155,6 +170,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.image_size = getattr(predictor, "image_size", None)  # the frame side it reads; None: any
         self._check_frame_size(adapter, self.image_size)
         self.threshold = check_threshold(threshold if threshold is not None else getattr(predictor, "threshold", 0.5))
+        self.raise_per_failure = check_raise_per_failure(
+            raise_per_failure if raise_per_failure is not None else getattr(predictor, "raise_per_failure", 0.0))
         self.mode, self.proposer, self.fallback = mode, proposer, fallback
         self.max_replans, self.candidates_per_round = max_replans, candidates_per_round
         self.reject_reward, self.max_rejections, self.audit = float(reject_reward), max_rejections, audit
@@ -214,6 +231,11 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         high = np.tile(space.high, (chunk_len, 1))
         return gym.spaces.Box(low, high, dtype=space.dtype)
 
+    @property
+    def episode_threshold(self) -> float:
+        """The threshold the next decision applies: ``threshold``, raised per failed execution so far."""
+        return raised_threshold(self.threshold, self.stats.wasted_executions, self.raise_per_failure)
+
     # ----- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset the env and the episode stats; ``info[info_key]`` holds the threshold and mode."""
@@ -230,12 +252,13 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._proposal_time, self._scene = 0.0, None
         hook = getattr(self.adapter, "steps_left", None)
         self._steps_left = hook() if callable(hook) else episode_steps_left(self.env)
-        decision, cands, rounds, predictor_failed = self._decide(action)
+        threshold = self.episode_threshold
+        decision, cands, rounds, predictor_failed = self._decide(action, threshold)
         decision_time = time.perf_counter() - t0 - self._proposal_time  # the policy's own time is not the filter's
         self.stats.decisions += 1
         self.stats.decision_time_s += decision_time
-        audits = self._audit_rejected(cands, decision) if self.audit else {}
-        record = self._decision_record(decision, cands, rounds, predictor_failed, decision_time, audits)
+        audits = self._audit_rejected(cands, decision, threshold) if self.audit else {}
+        record = self._decision_record(decision, cands, rounds, predictor_failed, decision_time, audits, threshold)
         if decision.accepted:
             obs, reward, terminated, truncated, info = self._execute(cands.runs[decision.index], record)
         else:
@@ -253,11 +276,12 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info[self.info_key] = record
         return obs, reward, terminated, truncated, info
 
-    def _decision_record(self, decision, cands: _Candidates, rounds, predictor_failed, decision_time, audits) -> dict:
+    def _decision_record(self, decision, cands: _Candidates, rounds, predictor_failed, decision_time, audits,
+                         threshold: float) -> dict:
         p_all = cands.p
         return dict(
             p_success=float(p_all[decision.index]) if decision.accepted else _max_or_nan(p_all),
-            p_candidates=[float(p) for p in p_all], threshold=self.threshold, accepted=decision.accepted,
+            p_candidates=[float(p) for p in p_all], threshold=threshold, accepted=decision.accepted,
             executed=decision.accepted, chosen=-1 if decision.index is None else decision.index, replans=rounds,
             reason=decision.reason, candidate_reasons=list(cands.reasons), predictor_failed=predictor_failed,
             dropped_steps=cands.dropped[decision.index] if decision.accepted else 0,
@@ -265,9 +289,9 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
 
     # ----- deciding ------------------------------------------------------------------------------
-    def _decide(self, first) -> tuple[Decision, _Candidates, int, bool]:
+    def _decide(self, first, threshold: float) -> tuple[Decision, _Candidates, int, bool]:
         cands, predictor_failed = self._score([first])
-        decision = best_passing(cands.p, self.threshold)
+        decision = best_passing(cands.p, threshold)
         if predictor_failed and self.on_predictor_error == "execute" and cands.reasons[0] == "predictor_error":
             return Decision(0, "predictor_error_fail_open"), cands, 0, True
         rounds = 0
@@ -275,10 +299,10 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             while not decision.accepted and rounds < self.max_replans:
                 rounds += 1
                 self.stats.replans += 1
-                feedback = dict(round=rounds, p_success=list(cands.p), threshold=self.threshold, reason=decision.reason)
+                feedback = dict(round=rounds, p_success=list(cands.p), threshold=threshold, reason=decision.reason)
                 new, failed = self._score([self._propose(feedback) for _ in range(self.candidates_per_round)])
                 predictor_failed |= failed
-                round_decision = best_passing(new.p, self.threshold)
+                round_decision = best_passing(new.p, threshold)
                 if round_decision.accepted:
                     assert round_decision.index is not None  # accepted: an index
                     decision = Decision(len(cands.p) + round_decision.index, "accepted_after_replan")
@@ -375,12 +399,12 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return p.astype(np.float64)
 
     # ----- acting ----------------------------------------------------------------------------------
-    def _audit_rejected(self, cands: _Candidates, decision: Decision) -> dict[str, list]:
+    def _audit_rejected(self, cands: _Candidates, decision: Decision, threshold: float) -> dict[str, list]:
         """True outcome of each rejected candidate (below threshold or unscorable by the predictor).
         The executed one and those that passed but lost to a better one are not rejections: None."""
         outcomes: list[bool | None] = []
         for i, run in enumerate(cands.runs):
-            passed = np.isfinite(cands.p[i]) and cands.p[i] >= self.threshold
+            passed = np.isfinite(cands.p[i]) and cands.p[i] >= threshold
             runnable = cands.reasons[i] in ("scored", "predictor_error")
             if i == decision.index or passed or not runnable:
                 outcomes.append(None)
