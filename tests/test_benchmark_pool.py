@@ -24,11 +24,11 @@ def episode(seed: int, mode: str) -> dict:
                 attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
 
 
-def run(seeds: list[int], block: int, threshold: float = 0.7) -> dict:
+def run(seeds: list[int], block: int, threshold: float = 0.7, modes: tuple[str, ...] = MODES) -> dict:
     """A benchmark result shaped as run_benchmark's, for one task/policy cell."""
-    cfg = BenchConfig(modes=MODES, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",))
-    cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in MODES}
-    cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds]) for m in MODES}
+    cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",))
+    cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in modes}
+    cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds]) for m in modes}
     cells = {"TMSPPick-v1/noisy_expert": _summarise_cell(cell, cfg)}
     return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=_pool(cells, cfg))
 
@@ -40,6 +40,13 @@ def test_pooling_blocks_equals_one_run_over_all_their_episodes():
     assert pooled["pooled"] == whole["pooled"]
     assert pooled["cells"] == whole["cells"]
     assert "| all | reject |" in markdown_table(pooled)
+
+
+def test_runs_pool_the_modes_they_all_ran():
+    with_replan = run([10, 11, 12], 0, modes=("off", "reject", "replan"))
+    pooled = pool_runs([with_replan, run([20, 21], 1)])
+    assert list(pooled["config"]["modes"]) == ["off", "reject"] and set(pooled["pooled"]) == {"off", "reject", "sweep"}
+    assert pooled["pooled"] == run([10, 11, 12, 20, 21], 0)["pooled"]
 
 
 def test_one_run_pools_to_itself():

@@ -130,3 +130,12 @@ def test_the_instruction_cache_is_bounded_and_changes_no_value(monkeypatch):
     again, mask_again = enc.encode([texts[0]])  # evicted: encoded again, alone, to the same value
     torch.testing.assert_close(again[0], first[0], rtol=0, atol=1e-6)
     assert torch.equal(mask_again[0], mask[0]) and list(enc._cache) == texts[3:] + texts[:1]
+
+
+@pytest.mark.parametrize("bad", [-1.0, "high", float("nan"), True])
+def test_a_checkpoint_raise_per_failure_that_is_not_a_number_at_least_zero_is_refused(bad):
+    model = TMSPModel(ModelConfig())
+    with pytest.raises(ValueError, match=r"'raise_per_failure' must be a finite number >= 0 \(logit units\), got"):
+        TMSPPredictor(model, dict(threshold=0.5, raise_per_failure=bad), image_encoder=object(), text_encoder=object())
+    ok = TMSPPredictor(model, dict(threshold=0.5, raise_per_failure=1), image_encoder=object(), text_encoder=object())
+    assert ok.raise_per_failure == 1.0

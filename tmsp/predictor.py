@@ -15,6 +15,7 @@ members score the same encodings; its p_success is the sigmoid of their mean tem
 from __future__ import annotations
 
 import hashlib
+import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
@@ -48,7 +49,7 @@ class TMSPPredictor:
         self.threshold = float(metadata.get("threshold", 0.5))
         # The safety filter's default raise of the threshold per failed execution (tmsp_gym.decision);
         # chosen with the threshold on closed-loop runs, so the two travel together. 0: none.
-        self.raise_per_failure = float(metadata.get("raise_per_failure", 0.0))
+        self.raise_per_failure = _raise_per_failure(metadata)
         # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
         self.temperature = float(metadata.get("temperature", 1.0))
         self.image_size = int(metadata.get("image_size", 128))
@@ -164,6 +165,14 @@ class TMSPPredictor:
         if not np.isfinite(p).all():
             raise FloatingPointError("the model returned a non-finite probability")
         return p
+
+
+def _raise_per_failure(metadata: dict) -> float:
+    """The checkpoint's ``raise_per_failure``: a finite number >= 0 (absent: 0)."""
+    value = metadata.get("raise_per_failure", 0.0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"checkpoint 'raise_per_failure' must be a finite number >= 0 (logit units), got {value!r}")
+    return float(value)
 
 
 def _check_members_agree(models) -> None:

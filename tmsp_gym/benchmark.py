@@ -243,13 +243,14 @@ def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
 def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Several ``run_benchmark`` results over disjoint episode blocks (``--seed``) as one: each
     task/policy cell's episodes and proposals joined, then pooled as one run's would be. The runs
-    must share the predictor's threshold, modes and everything but the seed block and episodes."""
+    must share the predictor's threshold and everything but the seed block, episodes and modes; the
+    modes all of them ran are pooled (a run with "replan" pools with one without, as off + reject)."""
     from tmsp.metrics import binary_metrics
 
     if not runs:
         raise ValueError("pool_runs needs at least one benchmark result")
     first = runs[0]
-    same = ("modes", "env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint", "raise_per_failure")
+    same = ("env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint", "raise_per_failure")
     for run in runs[1:]:
         differing = [k for k in same if run["config"].get(k) != first["config"].get(k)]
         if differing or run["threshold"] != first["threshold"]:
@@ -257,7 +258,8 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     seeds = [s for run in runs for s in run["seeds"]]
     if len(set(seeds)) != len(seeds):
         raise ValueError("runs to pool repeat episode seeds: give each run its own --seed block")
-    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds)})
+    modes = tuple(m for m in first["config"]["modes"] if all(m in run["config"]["modes"] for run in runs))
+    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds), "modes": modes})
     cells: dict[str, Any] = {}
     for run in runs:
         for name, cell in run["cells"].items():
