@@ -2,7 +2,7 @@
 the checkpoint's config.json (atomically). The decision threshold is mapped through the same
 transform, so every accept/reject decision stays exactly what it was; only p_success changes.
 
-    python scripts/calibrate_checkpoint.py --checkpoint checkpoints/tmsp-default --data data/paper
+    python scripts/calibrate_checkpoint.py --checkpoint runs/exp/cf-bc2-s1/best --data data/paper
 """
 
 from __future__ import annotations

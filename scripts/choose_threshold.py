@@ -14,8 +14,8 @@ stores its threshold and raise per failure together. The closed loop is what a u
 asked again after a rejection proposes something like its last proposal, so one scene the predictor
 misjudges is rejected again and again; the sweep counts it once.
 
-Pick on an episode block you do not report (block 1 here), then report others (block 0 is the
-default benchmark). The threshold fitted on validation is kept as ``threshold_validation``.
+Pick on episode blocks you do not report (block 1 here; or blocks 1-3 pooled with
+pool_eval_filter.py), then report others (block 0 is the default benchmark). The threshold fitted on validation is kept as ``threshold_validation``.
 """
 
 from __future__ import annotations
@@ -25,6 +25,16 @@ import sys
 from pathlib import Path
 
 from tmsp.cli import make_parser, run_main, setup_logging
+
+
+def dev_blocks(dev: dict) -> list[int]:
+    """The episode blocks (``--seed``) a run, or a pool of runs, covered."""
+    from tmsp_gym.benchmark import EVAL_SEED_BASE
+
+    seeds = dev.get("seeds")
+    if not seeds:
+        return [dev["config"]["seed"]]
+    return sorted({(s - EVAL_SEED_BASE) // 10_000 for s in seeds})
 
 
 def from_sweep(dev: dict, budget: float) -> dict:
@@ -37,7 +47,7 @@ def from_sweep(dev: dict, budget: float) -> dict:
           f"{row['false_rejection_rate']:.0%} false rejections (budget {budget:.0%})")
     return dict(threshold=threshold, raise_per_failure=0.0, source=dict(
         rule="highest sweep threshold within the false-rejection budget", budget=budget,
-        dev_block=dev["config"]["seed"], dev_wasted_saved=row["wasted_saved"],
+        dev_blocks=dev_blocks(dev), dev_wasted_saved=row["wasted_saved"],
         dev_false_rejection_rate=row["false_rejection_rate"]))
 
 
@@ -54,7 +64,7 @@ def from_closed_loop(devs: list[dict], budget: float) -> dict:
           f"(budget {budget:.0%})")
     return dict(threshold=best["threshold"], raise_per_failure=best["raise_per_failure"], source=dict(
         rule="closed-loop reject run with the largest wasted cut within the false-rejection budget", budget=budget,
-        dev_block=devs[0]["config"]["seed"], dev_wasted_cut=best["wasted_cut"],
+        dev_blocks=dev_blocks(devs[0]), dev_wasted_cut=best["wasted_cut"],
         dev_false_rejection_rate=best["false_rejection_rate"], candidates=points))
 
 

@@ -195,3 +195,8 @@ def test_steps_left_per_env_reads_a_batched_time_limit():
     single.reset()
     single.step(np.zeros((1, 2), np.float32))
     assert episode_steps_left_per_env(single).tolist() == [6]
+
+
+def test_a_negative_raise_per_failure_is_refused():
+    with pytest.raises(ValueError, match="raise_per_failure must be a finite number >= 0"):
+        make(raise_per_failure=-1.0)

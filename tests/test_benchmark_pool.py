@@ -90,7 +90,7 @@ def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_p
     from tmsp.predictor import DEFAULT_CHECKPOINT, TMSPPredictor
 
     ckpt = tmp_path / "ckpt"
-    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)
+    shutil.copytree(DEFAULT_CHECKPOINT / "members" / "0", ckpt)  # a single checkpoint: config.json
     before = json.loads((ckpt / "config.json").read_text())["threshold"]
     dev = tmp_path / "dev.json"
     dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=str(ckpt), seed=1))))
@@ -99,7 +99,7 @@ def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_p
     assert choose(["--dev", str(dev), "--budget", "0.1", "--checkpoint", str(ckpt), "--write"]) == 0
     meta = json.loads((ckpt / "config.json").read_text())
     assert meta["threshold"] == 0.5 and meta["threshold_validation"] == before
-    assert meta["threshold_source"]["dev_block"] == 1 and meta["threshold_source"]["budget"] == 0.1
+    assert meta["threshold_source"]["dev_blocks"] == [1] and meta["threshold_source"]["budget"] == 0.1
     assert TMSPPredictor.from_pretrained(ckpt).threshold == 0.5
     assert choose(["--dev", str(dev), "--budget", "0.05", "--checkpoint", str(ckpt), "--write"]) == 0
     assert json.loads((ckpt / "config.json").read_text())["threshold_validation"] == before  # kept, not overwritten
@@ -142,10 +142,10 @@ def test_choose_threshold_closed_loop_writes_threshold_and_raise_together(tmp_pa
 
     from scripts.choose_threshold import main as choose
     from tmsp.cli import run_main
-    from tmsp.predictor import DEFAULT_CHECKPOINT, TMSPPredictor
+    from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE, TMSPPredictor
 
     ckpt = tmp_path / "ckpt"
-    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)
+    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)  # the shipped ensemble: ensemble.json
     devs = []
     for i, r in enumerate(CLOSED):
         path = tmp_path / f"dev{i}.json"
@@ -153,7 +153,7 @@ def test_choose_threshold_closed_loop_writes_threshold_and_raise_together(tmp_pa
         devs.append(str(path))
     assert run_main(choose, ["--dev", *devs]) == 2  # several runs need --closed-loop
     assert choose(["--dev", *devs, "--closed-loop", "--checkpoint", str(ckpt), "--write"]) == 0
-    meta = json.loads((ckpt / "config.json").read_text())
+    meta = json.loads((ckpt / ENSEMBLE_FILE).read_text())
     assert meta["threshold"] == 0.3 and meta["raise_per_failure"] == 1.0
     assert meta["threshold_source"]["dev_wasted_cut"] == 0.66 and len(meta["threshold_source"]["candidates"]) == 4
     loaded = TMSPPredictor.from_pretrained(ckpt)

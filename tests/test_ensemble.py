@@ -15,7 +15,8 @@ from tmsp.config import ModelConfig
 from tmsp.model import TMSPModel
 from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE, TMSPPredictor
 
-CAMERA = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())["camera"]
+SHIPPED_MEMBER = DEFAULT_CHECKPOINT / "members" / "0"  # a single checkpoint of the shipped ensemble
+CAMERA = json.loads((SHIPPED_MEMBER / "config.json").read_text())["camera"]
 
 
 def checkpoint(folder, seed, temperature, variant="traj_in_image"):
@@ -47,9 +48,9 @@ def test_the_ensemble_is_the_sigmoid_of_the_members_mean_scaled_logit(tmp_path):
 
 
 def test_an_ensemble_of_one_checkpoint_twice_scores_as_it_does(tmp_path):
-    ens = TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [DEFAULT_CHECKPOINT, DEFAULT_CHECKPOINT]))
+    ens = TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [SHIPPED_MEMBER, SHIPPED_MEMBER]))
     images, texts, trajs = inputs(b=2, seed=3)
-    want = TMSPPredictor.from_pretrained().predict_proba(images, texts, trajs)
+    want = TMSPPredictor.from_pretrained(SHIPPED_MEMBER).predict_proba(images, texts, trajs)
     np.testing.assert_allclose(ens.predict_proba(images, texts, trajs), want, atol=1e-9)
 
 
@@ -84,7 +85,7 @@ def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path):
     make_dataset(data, frame_size=128)
     b = checkpoint(tmp_path / "b", 1, 1.0)
     out = tmp_path / "ens"
-    args = ["--members", str(DEFAULT_CHECKPOINT), str(b), "--data", str(data), "--out", str(out), "--no-progress"]
+    args = ["--members", str(SHIPPED_MEMBER), str(b), "--data", str(data), "--out", str(out), "--no-progress"]
     assert main(args) == 0
     meta = json.loads((out / ENSEMBLE_FILE).read_text())
     assert meta["members"] == ["members/0", "members/1"] and 0.0 <= meta["threshold"] <= 1.0

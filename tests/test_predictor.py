@@ -109,12 +109,15 @@ def test_unknown_words_are_still_scored(predictor):
 
 
 def test_the_shipped_checkpoint_loads_and_scores():
-    from tmsp.predictor import DEFAULT_CHECKPOINT
+    from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
 
     predictor = TMSPPredictor.from_pretrained()
-    assert (DEFAULT_CHECKPOINT / "model.safetensors").is_file()
-    assert 0.05 <= predictor.threshold <= 0.95 and predictor.metadata["variant"] == "traj_in_image"
-    assert predictor.metadata["data_splits"]["test"]["samples"] == 1000
+    assert (DEFAULT_CHECKPOINT / ENSEMBLE_FILE).is_file() and len(predictor.members) == 2
+    # The operating point chosen on closed-loop runs of benchmark blocks 1-3 (docs/RESULTS.md).
+    assert predictor.threshold == 0.35 and predictor.raise_per_failure == 1.0
+    for member in predictor.metadata["members"]:
+        single = TMSPPredictor.from_pretrained(DEFAULT_CHECKPOINT / member)
+        assert single.metadata["variant"] == "traj_in_image" and single.metadata["data_splits"]["test"]["samples"] == 1000
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
 
