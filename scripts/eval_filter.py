@@ -81,7 +81,9 @@ def main(argv=None) -> int:
     parts = [f"{m}: wasted cut {percent(pooled[m]['vs_off']['wasted_execution_reduction'])}, false rejections "
              f"{percent(pooled[m]['vs_off']['false_rejection_rate'])}, success {pooled[m]['summary']['success_rate']:.2f}"
              for m in cfg.modes if m != "off"]
-    print(f"eval_filter: {result['seconds']:.0f} s; off: success {pooled['off']['summary']['success_rate']:.2f}; " + "; ".join(parts))
+    point = f"threshold {result['threshold']:.2f}, raise {result['config']['raise_per_failure']:.1f} per failure"
+    print(f"eval_filter: {result['seconds']:.0f} s at {point}; off: success {pooled['off']['summary']['success_rate']:.2f}; "
+          + "; ".join(parts))
     return 0
 
 
