@@ -66,6 +66,22 @@ def test_accepted_expert_chunk_executes_and_succeeds(env, predictor):
     np.testing.assert_allclose(a.trajectory(proposal.actions), proposal.ee_trajectory, atol=1e-5)
 
 
+def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, predictor):
+    from agents.failures import FailureInjector
+    from tmsp_gym.decision import raised_threshold
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    f = TMSPSafetyFilter(env, predictor, threshold=0.001)  # the shipped raise (1.0), a threshold that passes all
+    assert f.raise_per_failure == predictor.raise_per_failure == 1.0
+    f.reset(seed=5)
+    wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
+    _, _, _, _, info = f.step(wrong)
+    assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"]  # the simulator says: failed
+    _, _, _, _, info = f.step(wrong)
+    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(0.001, 1, 1.0))
+    assert f.stats.wasted_executions >= 1
+
+
 def test_filtered_env_passes_gymnasium_check_env(env, predictor):
     from gymnasium.utils.env_checker import check_env
 
