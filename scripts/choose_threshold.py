@@ -15,7 +15,8 @@ asked again after a rejection proposes something like its last proposal, so one 
 misjudges is rejected again and again; the sweep counts it once.
 
 Pick on episode blocks you do not report (block 1 here; or blocks 1-3 pooled with
-pool_eval_filter.py), then report others (block 0 is the default benchmark). The threshold fitted on validation is kept as ``threshold_validation``.
+pool_eval_filter.py), then report others (block 0 is the default benchmark). The threshold fitted
+on validation is kept as ``threshold_validation``.
 """
 
 from __future__ import annotations

@@ -49,6 +49,16 @@ def test_runs_pool_the_modes_they_all_ran():
     assert pooled["pooled"] == run([10, 11, 12, 20, 21], 0)["pooled"]
 
 
+def test_runs_from_before_the_raise_pool_with_runs_without_one_only():
+    old = run([10, 11], 0)
+    del old["config"]["raise_per_failure"]  # written before the raise existed: none
+    no_raise, raised = run([20, 21], 1), run([30, 31], 2)
+    no_raise["config"]["raise_per_failure"], raised["config"]["raise_per_failure"] = 0.0, 1.0
+    assert pool_runs([old, no_raise])["runs"] == 2
+    with pytest.raises(ValueError, match="raise_per_failure"):
+        pool_runs([old, raised])
+
+
 def test_one_run_pools_to_itself():
     one = run([1, 2, 3, 4], 0)
     assert pool_runs([one])["pooled"] == one["pooled"]

@@ -94,12 +94,13 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     open: the chunks the failed call was to score run); ``predictor_errors`` counts failed calls."""
 
     def __init__(self, env: gym.Env, predictor: Any = None, threshold: float | None = None, *,
-                 raise_per_failure: float | None = None, chunk_len: int = 256, reject_reward: float = 0.0, on_predictor_error: str = "reject", info_key: str = "tmsp",
-                 sensor: str = "base_camera", instruction: str | list[str] | None = None, adapter: Any = None):
+                 raise_per_failure: float | None = None, chunk_len: int = 256, reject_reward: float = 0.0,
+                 on_predictor_error: str = "reject", info_key: str = "tmsp", sensor: str = "base_camera",
+                 instruction: str | list[str] | None = None, adapter: Any = None):
         gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, raise_per_failure=raise_per_failure,
-                                                 chunk_len=chunk_len,
-                                                 reject_reward=reject_reward, on_predictor_error=on_predictor_error,
-                                                 info_key=info_key, sensor=sensor)
+                                                 chunk_len=chunk_len, reject_reward=reject_reward,
+                                                 on_predictor_error=on_predictor_error, info_key=info_key,
+                                                 sensor=sensor)
         gym.Wrapper.__init__(self, env)
         if on_predictor_error not in PREDICTOR_ERROR_POLICIES:
             raise ValueError(

@@ -252,7 +252,7 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     first = runs[0]
     same = ("env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint", "raise_per_failure")
     for run in runs[1:]:
-        differing = [k for k in same if run["config"].get(k) != first["config"].get(k)]
+        differing = [k for k in same if _config_value(run, k) != _config_value(first, k)]
         if differing or run["threshold"] != first["threshold"]:
             raise ValueError(f"runs to pool must differ only in their episodes; these differ in {differing or ['threshold']}")
     seeds = [s for run in runs for s in run["seeds"]]
@@ -272,6 +272,11 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     cells = {name: _summarise_cell(cell, cfg) for name, cell in cells.items()}
     return dict(config=_config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
                 pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics))
+
+
+def _config_value(run: dict[str, Any], key: str) -> Any:
+    """A run's config value; runs from before the raise per failure existed had none (0)."""
+    return run["config"].get(key, 0.0 if key == "raise_per_failure" else None)
 
 
 def _warm_up(env, predictor) -> None:
