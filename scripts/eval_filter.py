@@ -36,7 +36,8 @@ def plot_curve(result: dict, path: str) -> None:
     ax.axhline(0.70, color="grey", lw=0.8, ls="--")
     ax.set_xlabel("false-rejection rate")
     ax.set_ylabel("wasted executions saved")
-    ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}")
+    raised = result["config"].get("raise_per_failure") or 0.0
+    ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}, raise {raised:.1f} per failure")
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     tmp = path + ".tmp.png"
