@@ -57,6 +57,10 @@ def test_runs_from_before_the_raise_pool_with_runs_without_one_only():
     assert pool_runs([old, no_raise])["runs"] == 2
     with pytest.raises(ValueError, match="raise_per_failure"):
         pool_runs([old, raised])
+    recorded_none = run([40, 41], 3)  # a pool of old runs recorded None
+    assert recorded_none["config"]["raise_per_failure"] is None
+    pooled = pool_runs([recorded_none, no_raise])
+    assert pooled["config"]["raise_per_failure"] == 0.0  # recorded as applied
 
 
 def test_one_run_pools_to_itself():
