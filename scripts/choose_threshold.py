@@ -30,12 +30,12 @@ from tmsp.cli import make_parser, run_main, setup_logging
 
 def dev_blocks(dev: dict) -> list[int]:
     """The episode blocks (``--seed``) a run, or a pool of runs, covered."""
-    from tmsp_gym.benchmark import EVAL_SEED_BASE
+    from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK
 
     seeds = dev.get("seeds")
     if not seeds:
         return [dev["config"]["seed"]]
-    return sorted({(s - EVAL_SEED_BASE) // 10_000 for s in seeds})
+    return sorted({(s - EVAL_SEED_BASE) // SEEDS_PER_BLOCK for s in seeds})
 
 
 def from_sweep(dev: dict, budget: float) -> dict:

@@ -172,3 +172,10 @@ def test_choose_threshold_closed_loop_writes_threshold_and_raise_together(tmp_pa
     assert meta["threshold_source"]["dev_wasted_cut"] == 0.66 and len(meta["threshold_source"]["candidates"]) == 4
     loaded = TMSPPredictor.from_pretrained(ckpt)
     assert loaded.threshold == 0.3 and loaded.raise_per_failure == 1.0
+
+
+def test_the_dev_blocks_of_a_pooled_run_are_read_from_its_seeds():
+    from scripts.choose_threshold import dev_blocks
+
+    assert dev_blocks(dict(seeds=[710_000, 710_007, 730_002], config=dict(seed=1))) == [1, 3]
+    assert dev_blocks(dict(config=dict(seed=2))) == [2]  # no seeds recorded: the run's own block

@@ -20,6 +20,7 @@ log = logging.getLogger(__name__)
 MODES = ("off", "reject", "replan")
 POLICIES = ("noisy_expert", "bc", "expert")
 EVAL_SEED_BASE = 700_000  # disjoint from the dataset's and the BC policy's scenes
+SEEDS_PER_BLOCK = 10_000  # block B (--seed B) runs episode seeds EVAL_SEED_BASE + B * SEEDS_PER_BLOCK + i
 CONTROL_HZ = 20.0  # ManiSkill's Panda control frequency: robot seconds = steps / 20
 # The noisy expert: the expert, noisy experts and each injected failure mode, as often as in the data.
 NOISY_EXPERT_WEIGHTS = {"expert": 1.0, "noise": 2.0, "missed_grasp_offset": 0.3, "missed_grasp_high": 0.3,
@@ -221,7 +222,7 @@ def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
 
         bc_net = load_bc(cfg.bc_checkpoint)
     encoders = (predictor.image_encoder, predictor.text_encoder)
-    seeds = [EVAL_SEED_BASE + cfg.seed * 10_000 + i for i in range(cfg.episodes)]
+    seeds = [EVAL_SEED_BASE + cfg.seed * SEEDS_PER_BLOCK + i for i in range(cfg.episodes)]
     results: dict[str, Any] = {}
     bar = tqdm(total=len(cfg.env_ids) * len(cfg.policies) * len(cfg.modes) * cfg.episodes, unit="episode",
                disable=not cfg.progress, desc="eval_filter")
