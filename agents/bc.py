@@ -8,12 +8,15 @@ meets the table plane, and a small head reads the grasp yaw there. The chunk is 
 expert's own keyframe interpolation. It knows the task family (which env it runs in) but not which
 object is meant: that it must read from the words and the pixels, and that is where it errs.
 
-Asked again after a rejection, it samples another location from its heatmaps (``temperature``).
+Asked again after a rejection, it samples another location from its heatmaps (``temperature``), never
+one it already proposed for the same frame: its heatmaps are peaked, so a plain draw mostly repeats the
+rejected chunk, and a filter in reject mode would then reject the same chunk until the proposal cap.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -91,6 +94,20 @@ def pixel_to_plane(uv: np.ndarray, z: float, intrinsics: np.ndarray, extrinsics:
     return centre + s * ray
 
 
+def untried_cells(logits: np.ndarray, tried, temperature: float, rng: np.random.Generator,
+                  uses_destination: bool = True) -> tuple[int, int]:
+    """A (target, destination) pair of flat cells drawn from the product of the two heatmaps' softmaxes
+    at ``temperature``, leaving out every pair in ``tried``. Without a destination (pick: it is not
+    used) a tried target cell is left out with every destination. Raises if nothing is left."""
+    joint = (logits[0].reshape(-1, 1) + logits[1].reshape(1, -1)) / temperature  # (G*G, G*G)
+    for target, dest in tried:
+        joint[target, dest if uses_destination else slice(None)] = -np.inf
+    if not np.isfinite(joint).any():
+        raise ValueError(f"every one of the {joint.size} cell pairs was tried already")
+    p = np.exp(joint - joint.max()).reshape(-1)
+    return divmod(int(rng.choice(p.size, p=p / p.sum())), joint.shape[1])
+
+
 def local_soft_argmax(logits: np.ndarray, cell: int) -> np.ndarray:
     """Sub-cell (x, y) in grid units around ``cell``: a softmax over its 3x3 neighbourhood, so two
     objects are never averaged into the table between them."""
@@ -126,6 +143,8 @@ class BCPolicy:
         self.temperature = float(temperature)
         self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
         self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
+        self._tried_frame: np.ndarray | None = None  # the frame the cells in _tried were proposed for
+        self._tried: list[tuple[int, int]] = []
 
     @classmethod
     def from_pretrained(cls, env, path: str | Path | None = None, **kwargs) -> BCPolicy:
@@ -158,23 +177,34 @@ class BCPolicy:
         from tmsp_gym.sim import render_frame
 
         frame, k, e = render_frame(self.env)
-        # The first proposal is the mode; re-asked, it samples.
-        return self.propose_for_frame(frame, k, e, get_instruction(self.env), sample=feedback is not None)
+        if self._tried_frame is None or not np.array_equal(frame, self._tried_frame):
+            self._tried_frame, self._tried = frame, []  # a new state: nothing proposed for it yet
+        # The first proposal is the mode; re-asked, it samples a location not yet proposed here.
+        chunk = self.propose_for_frame(frame, k, e, get_instruction(self.env), sample=feedback is not None,
+                                       tried=self._tried)
+        self._tried.append(chunk.info["cells"])
+        return chunk
 
     def propose_for_frame(self, frame: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
-                          instruction: str, sample: bool) -> Chunk:
+                          instruction: str, sample: bool, tried: Sequence[tuple[int, int]] = ()) -> Chunk:
         """The chunk for an already rendered frame of the env's current state (the data engine
-        renders each scene once and asks several times)."""
+        renders each scene once and asks several times). With ``sample``, the (target, destination)
+        cells are drawn; with ``tried`` too, never a pair in it (see ``untried_cells``). The chunk's
+        info has the ``cells`` it used."""
         logits, yaw_vec, dest_z = self.infer(frame, instruction)
+        family = self.env.unwrapped.task_spec().family
+        if sample and tried:
+            cells = untried_cells(logits, tried, self.temperature, self.rng, uses_destination=family != "pick")
+        else:  # independent draws (or the modes), as the data engine's candidates were made
+            cells = self.choose_cell(logits[0], sample), self.choose_cell(logits[1], sample)
         scale = frame.shape[0] / GRID
-        target_uv = local_soft_argmax(logits[0], self.choose_cell(logits[0], sample)) * scale
-        dest_uv = local_soft_argmax(logits[1], self.choose_cell(logits[1], sample)) * scale
+        target_uv = local_soft_argmax(logits[0], cells[0]) * scale
+        dest_uv = local_soft_argmax(logits[1], cells[1]) * scale
         target = pixel_to_plane(target_uv, OBJECT_CENTRE_Z, intrinsics, extrinsics)
         destination = pixel_to_plane(dest_uv, dest_z, intrinsics, extrinsics)
         yaw = math.atan2(yaw_vec[1], yaw_vec[0]) / 4.0
-        family = self.env.unwrapped.task_spec().family
         plan = plan_keyframes(family, target, yaw, destination)
-        return keyframes_to_chunk(self.expert.start_keyframe(), plan, "bc", dict(target=target.tolist()))
+        return keyframes_to_chunk(self.expert.start_keyframe(), plan, "bc", dict(target=target.tolist(), cells=cells))
 
 
 # ----- data and training -----------------------------------------------------------------------

@@ -16,6 +16,7 @@ from agents.bc import (
     project,
     save_bc,
     train_bc,
+    untried_cells,
 )
 
 K = np.array([[110.0, 0, 64], [0, 110.0, 64], [0, 0, 1]])
@@ -69,9 +70,47 @@ def test_shipped_bc_policy_proposes_pd_ee_pose_chunks(sim_env_factory):
     env = sim_env_factory("TMSPPlace-v1")
     env.reset(seed=600_001)
     policy = BCPolicy.from_pretrained(env, rng=np.random.default_rng(0))
-    first, again = policy.propose(), policy.propose(feedback=dict(reason="below_threshold"))
-    for chunk in (first, again):
+    first = policy.propose()
+    again = [policy.propose(feedback=dict(reason="below_threshold")) for _ in range(3)]
+    for chunk in (first, *again):
         assert chunk.actions.shape[1] == 7 and chunk.ee_trajectory.shape == (len(chunk), 8)
         assert np.isfinite(chunk.actions).all() and chunk.control_mode == "pd_ee_pose"
     truth = env.unwrapped.task_spec().target_actor.pose.p[0].cpu().numpy()
     assert np.linalg.norm(np.asarray(first.info["target"])[:2] - truth[:2]) < 0.05  # it found the object
+    cells = [first.info["cells"]] + [c.info["cells"] for c in again]
+    assert len(set(cells)) == len(cells)  # re-asked for the same frame, never the same location twice
+    env.reset(seed=600_002)  # a new frame: what was proposed for the old one no longer counts
+    chunk = policy.propose(feedback=dict(reason="below_threshold"))
+    assert policy._tried == [chunk.info["cells"]]
+
+
+def peaked_logits(target=(3, 4), dest=(12, 12)) -> np.ndarray:
+    logits = np.full((2, GRID, GRID), -30.0)
+    logits[0][target], logits[1][dest] = 30.0, 30.0  # a plain draw is the peak every time
+    return logits
+
+
+def test_untried_cells_never_repeat_a_tried_pair():
+    rng, logits = np.random.default_rng(0), peaked_logits()
+    peak = (3 * GRID + 4, 12 * GRID + 12)
+    tried = [peak]
+    for _ in range(5):
+        cells = untried_cells(logits, tried, 1.0, rng)
+        assert cells not in tried
+        tried.append(cells)
+    # The next most likely pairs keep one of the two peaks.
+    assert all(t == peak[0] or d == peak[1] for t, d in tried[1:])
+
+
+def test_untried_cells_without_a_destination_leave_out_the_tried_target():
+    rng, logits = np.random.default_rng(0), peaked_logits()
+    peak_target = 3 * GRID + 4
+    for _ in range(5):
+        target, _ = untried_cells(logits, [(peak_target, 0)], 1.0, rng, uses_destination=False)
+        assert target != peak_target
+
+
+def test_untried_cells_refuse_when_every_pair_was_tried():
+    logits = np.zeros((2, 1, 1))
+    with pytest.raises(ValueError, match="every one of the 1 cell pairs"):
+        untried_cells(logits, [(0, 0)], 1.0, np.random.default_rng(0))
