@@ -97,15 +97,26 @@ def pixel_to_plane(uv: np.ndarray, z: float, intrinsics: np.ndarray, extrinsics:
 def untried_cells(logits: np.ndarray, tried, temperature: float, rng: np.random.Generator,
                   uses_destination: bool = True) -> tuple[int, int]:
     """A (target, destination) pair of flat cells drawn from the product of the two heatmaps' softmaxes
-    at ``temperature``, leaving out every pair in ``tried``. Without a destination (pick: it is not
-    used) a tried target cell is left out with every destination. Raises if nothing is left."""
+    at ``temperature``, leaving out every pair that would land where a pair in ``tried`` did: both
+    cells in the tried cells' 3x3 windows (``local_soft_argmax`` pulls a neighbour of a peak back onto
+    it). Without a destination (pick: it is not used) only the target cell counts. Raises if nothing
+    is left."""
+    side = logits.shape[-1]
     joint = (logits[0].reshape(-1, 1) + logits[1].reshape(1, -1)) / temperature  # (G*G, G*G)
     for target, dest in tried:
-        joint[target, dest if uses_destination else slice(None)] = -np.inf
+        near_target = _window(target, side)
+        joint[np.ix_(near_target, _window(dest, side) if uses_destination else np.arange(joint.shape[1]))] = -np.inf
     if not np.isfinite(joint).any():
         raise ValueError(f"every one of the {joint.size} cell pairs was tried already")
     p = np.exp(joint - joint.max()).reshape(-1)
     return divmod(int(rng.choice(p.size, p=p / p.sum())), joint.shape[1])
+
+
+def _window(cell: int, side: int) -> np.ndarray:
+    """Flat indices of the 3x3 window around ``cell`` on a side x side grid (clipped at the edges)."""
+    r, c = divmod(cell, side)
+    rows, cols = np.arange(max(r - 1, 0), min(r + 2, side)), np.arange(max(c - 1, 0), min(c + 2, side))
+    return (rows[:, None] * side + cols[None, :]).reshape(-1)
 
 
 def local_soft_argmax(logits: np.ndarray, cell: int) -> np.ndarray:

@@ -90,24 +90,28 @@ def peaked_logits(target=(3, 4), dest=(12, 12)) -> np.ndarray:
     return logits
 
 
-def test_untried_cells_never_repeat_a_tried_pair():
+def near(a: int, b: int) -> bool:
+    return max(abs(a // GRID - b // GRID), abs(a % GRID - b % GRID)) <= 1
+
+
+def test_untried_cells_never_land_where_a_tried_pair_did():
     rng, logits = np.random.default_rng(0), peaked_logits()
     peak = (3 * GRID + 4, 12 * GRID + 12)
     tried = [peak]
     for _ in range(5):
         cells = untried_cells(logits, tried, 1.0, rng)
-        assert cells not in tried
+        assert not any(near(cells[0], t) and near(cells[1], d) for t, d in tried)
         tried.append(cells)
     # The next most likely pairs keep one of the two peaks.
     assert all(t == peak[0] or d == peak[1] for t, d in tried[1:])
 
 
-def test_untried_cells_without_a_destination_leave_out_the_tried_target():
+def test_untried_cells_without_a_destination_leave_out_the_tried_target_window():
     rng, logits = np.random.default_rng(0), peaked_logits()
     peak_target = 3 * GRID + 4
     for _ in range(5):
         target, _ = untried_cells(logits, [(peak_target, 0)], 1.0, rng, uses_destination=False)
-        assert target != peak_target
+        assert not near(target, peak_target)
 
 
 def test_untried_cells_refuse_when_every_pair_was_tried():
