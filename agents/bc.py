@@ -200,8 +200,8 @@ class BCPolicy:
                           instruction: str, sample: bool, tried: Sequence[tuple[int, int]] = ()) -> Chunk:
         """The chunk for an already rendered frame of the env's current state (the data engine
         renders each scene once and asks several times). With ``sample``, the (target, destination)
-        cells are drawn; with ``tried`` too, never a pair in it (see ``untried_cells``). The chunk's
-        info has the ``cells`` it used."""
+        cells are drawn; with ``tried`` too, never where a pair in it landed (``untried_cells``).
+        The chunk's info has the ``cells`` it used."""
         logits, yaw_vec, dest_z = self.infer(frame, instruction)
         family = self.env.unwrapped.task_spec().family
         if sample and tried:

@@ -78,7 +78,8 @@ def test_shipped_bc_policy_proposes_pd_ee_pose_chunks(sim_env_factory):
     truth = env.unwrapped.task_spec().target_actor.pose.p[0].cpu().numpy()
     assert np.linalg.norm(np.asarray(first.info["target"])[:2] - truth[:2]) < 0.05  # it found the object
     cells = [first.info["cells"]] + [c.info["cells"] for c in again]
-    assert len(set(cells)) == len(cells)  # re-asked for the same frame, never the same location twice
+    for i, (t, d) in enumerate(cells):  # re-asked for the same frame, never where it already went
+        assert not any(near(t, t0) and near(d, d0) for t0, d0 in cells[:i])
     env.reset(seed=600_002)  # a new frame: what was proposed for the old one no longer counts
     chunk = policy.propose(feedback=dict(reason="below_threshold"))
     assert policy._tried == [chunk.info["cells"]]
