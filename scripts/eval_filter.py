@@ -13,7 +13,7 @@ import sys
 
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 from tmsp.storage import write_json_atomic
-from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, markdown_table, percent, run_benchmark
+from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, markdown_table, percent, raise_of, run_benchmark
 from tmsp_gym.provenance import provenance
 
 
@@ -36,7 +36,7 @@ def plot_curve(result: dict, path: str) -> None:
     ax.axhline(0.70, color="grey", lw=0.8, ls="--")
     ax.set_xlabel("false-rejection rate")
     ax.set_ylabel("wasted executions saved")
-    raised = result["config"].get("raise_per_failure") or 0.0
+    raised = raise_of(result)  # a pooled or older result may record none
     ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}, raise {raised:.1f} per failure")
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()

@@ -183,7 +183,7 @@ def closed_loop_points(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     missing = [i for i, r in enumerate(runs) if "reject" not in r["pooled"]]
     if missing:
         raise ValueError(f"runs {missing} have no reject mode: run eval_filter.py with --modes off reject")
-    return [dict(threshold=float(r["threshold"]), raise_per_failure=_raise_of(r),
+    return [dict(threshold=float(r["threshold"]), raise_per_failure=raise_of(r),
                  wasted_cut=r["pooled"]["reject"]["vs_off"]["wasted_execution_reduction"],
                  false_rejection_rate=r["pooled"]["reject"]["vs_off"]["false_rejection_rate"]) for r in runs]
 
@@ -254,14 +254,14 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     same = ("env_ids", "policies", "budget", "max_proposals", "checkpoint", "bc_checkpoint")
     for run in runs[1:]:
         differing = [k for k in same if run["config"].get(k) != first["config"].get(k)]
-        differing += ["raise_per_failure"] if _raise_of(run) != _raise_of(first) else []
+        differing += ["raise_per_failure"] if raise_of(run) != raise_of(first) else []
         if differing or run["threshold"] != first["threshold"]:
             raise ValueError(f"runs to pool must differ only in their episodes; these differ in {differing or ['threshold']}")
     seeds = [s for run in runs for s in run["seeds"]]
     if len(set(seeds)) != len(seeds):
         raise ValueError("runs to pool repeat episode seeds: give each run its own --seed block")
     modes = tuple(m for m in first["config"]["modes"] if all(m in run["config"]["modes"] for run in runs))
-    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds), "modes": modes, "raise_per_failure": _raise_of(first)})
+    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds), "modes": modes, "raise_per_failure": raise_of(first)})
     cells: dict[str, Any] = {}
     for run in runs:
         for name, cell in run["cells"].items():
@@ -276,7 +276,7 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics))
 
 
-def _raise_of(run: dict[str, Any]) -> float:
+def raise_of(run: dict[str, Any]) -> float:
     """A run's raise per failure; runs from before it existed recorded none or None (no raise: 0)."""
     return float(run["config"].get("raise_per_failure") or 0.0)
 
