@@ -14,7 +14,7 @@ import json
 import sys
 
 from tmsp.cli import make_parser, run_main, setup_logging
-from tmsp_gym.collect import PRESETS, CollectConfig, collect
+from tmsp_gym.collect import LEAD_INS, PRESETS, CollectConfig, collect
 
 D = CollectConfig  # the dataclass's field defaults are the options' defaults
 
@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
         f"(the BC policy's most likely / a sampled chunk) (default: {' '.join(D.candidates)})",
     )
     p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots (default: checkpoints/bc-default)")
+    p.add_argument("--lead-in", choices=LEAD_INS, default=None,
+                   help="start each scene after this policy's failed chunk (frames after a failure; default: none)")
     p.add_argument("--settle-steps", type=int, default=D.settle_steps, help="steps holding the last action before labelling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -64,7 +66,7 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Colle
     return CollectConfig(
         out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n,
         scenes_per_shard=a.scenes_per_shard, settle_steps=a.settle_steps, camera_size=a.camera_size, progress=not a.no_progress,
-        bc_checkpoint=a.bc_checkpoint, **kwargs,
+        bc_checkpoint=a.bc_checkpoint, lead_in=a.lead_in, **kwargs,
     )
 
 

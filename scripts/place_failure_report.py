@@ -59,8 +59,10 @@ def scan(data: str, progress: bool) -> list[tuple[bool, bool, str, float]]:
     from tmsp.data import load_manifest
     from tmsp.storage import read_shard
     from tmsp_gym.make import make_env
+    from tmsp_gym.sim import require_rebuildable
 
     manifest = load_manifest(data)
+    require_rebuildable(manifest)
     env = make_env("TMSPPlace-v1", obs_mode="state", **{k: v for k, v in manifest["env_kwargs"].items() if k != "obs_mode"})
     base: Any = env.unwrapped  # a TMSP task env: it has task_spec()
     rows = []

@@ -11,6 +11,7 @@ Data-parallel on N processes (gloo on CPU, nccl on N GPUs); --batch-size is the 
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -52,17 +53,21 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (per process under torchrun)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="fine-tune: start from this checkpoint's weights; its model config and variant are used "
+                        "(--variant and --set are refused with it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-resume", action="store_true",
                    help="start over even if OUT/last holds the state of an interrupted run (without it, the run "
                         "resumes; it must have been started with the same options, --threads aside)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
+    variant, model = model_for(p, a)
     cfg = TrainConfig(
         data=a.data, extra_data=tuple(a.extra_data), extra_repeat=a.extra_repeat, counterfactual=a.counterfactual,
-        select_by=a.select_by, out=a.out, variant=a.variant, seed=a.seed, epochs=a.epochs,
+        select_by=a.select_by, out=a.out, variant=variant, seed=a.seed, epochs=a.epochs,
         patience=a.patience, batch_size=a.batch_size, lr=a.lr, num_threads=a.threads, progress=not a.no_progress,
-        resume=not a.no_resume, model=ModelConfig.for_variant(a.variant, **parse_overrides(a.set)),
+        resume=not a.no_resume, init_from=a.init_from, model=model,
     )
     from tmsp.distributed import context_from_env  # heavy (torch): after the arguments, so --help is quick
     from tmsp.train import train
@@ -74,10 +79,22 @@ def main(argv=None) -> int:
     results.update(provenance())
     write_json_atomic(f"{a.out}/results.json", results)
     t = results["test"]["overall"]
-    print(f"{a.variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
+    print(f"{variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
           f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f}); "
           f"checkpoint {results['checkpoint']}")
     return 0
+
+
+def model_for(p: argparse.ArgumentParser, a: argparse.Namespace) -> tuple[str, ModelConfig]:
+    """The variant and model config: the options', or with --init-from the checkpoint's."""
+    if a.init_from is None:
+        return a.variant, ModelConfig.for_variant(a.variant, **parse_overrides(a.set))
+    if a.set or a.variant != p.get_default("variant"):
+        p.error("--init-from takes the checkpoint's model config and variant; leave out --variant and --set")
+    from tmsp.checkpoint import load_checkpoint  # heavy (torch): only with --init-from
+
+    model, meta = load_checkpoint(a.init_from)  # checks the files, not only the config
+    return meta.get("variant", "full"), model.cfg
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from tests.test_storage import make_scenes
 from tmsp.storage import write_shard
 from tmsp.validate import validate_dataset
 from tmsp_gym.collect import PRESETS, CollectConfig, plan_shards, write_manifest
+from tmsp_gym.sim import DatasetEnvs
 
 
 def test_paper_preset_has_the_papers_sizes(tmp_path):
@@ -52,6 +53,7 @@ def test_machine_shards_partition_the_jobs(tmp_path):
         (dict(workers=0), "workers"),
         (dict(shard_index=3, num_shards=3), "shard"),
         (dict(env_ids=()), "env_ids"),
+        (dict(lead_in="teleport"), "lead_in must be None or one of"),
     ],
 )
 def test_bad_config_is_a_clear_error(tmp_path, kwargs, message):
@@ -65,6 +67,22 @@ def test_cli_parses_scenes_shard_and_candidates(tmp_path):
     assert cfg.candidates == ("expert", "noise")
     with pytest.raises(SystemExit):
         parse_args(["--out", str(tmp_path), "--shard", "one"])
+
+
+def test_cli_parses_lead_in_and_the_manifest_records_it(tmp_path):
+    cfg = parse_args(["--out", str(tmp_path), "--scenes", "3", "--lead-in", "bc"])
+    assert cfg.lead_in == "bc"
+    assert write_manifest(cfg)["lead_in"] == "bc"
+    with pytest.raises(SystemExit):
+        parse_args(["--out", str(tmp_path), "--lead-in", "teleport"])
+
+
+def test_a_lead_in_dataset_is_refused_where_a_reset_must_rebuild_its_scenes(tmp_path):
+    (tmp_path / "plain").mkdir()
+    manifest = write_manifest(CollectConfig(out=str(tmp_path), lead_in="noisy_expert"))
+    with pytest.raises(ValueError, match="'noisy_expert' lead-in chunk"):
+        DatasetEnvs(manifest)
+    DatasetEnvs(write_manifest(CollectConfig(out=str(tmp_path / "plain"))))  # no lead-in: fine (no env made yet)
 
 
 @pytest.mark.parametrize("scenes, split", [(1, (1, 0, 0)), (2, (2, 0, 0)), (3, (1, 1, 1)), (25, (21, 2, 2))])

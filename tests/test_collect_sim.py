@@ -129,3 +129,35 @@ def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path):
     (samples,) = [sc[2] for shard in runs[0].values() for sc in shard]
     assert [s[0] for s in samples] == ["bc", "bc_sample", "bc_sample"]
     assert len({s[2] for s in samples}) >= 2  # sampling moves the target
+
+
+def lead_in_scene(lead_in: str, seed: int):
+    """(reset frame, state failed after the lead-in?, scene) from a fresh env, as the collector makes one per shard."""
+    import tmsp_gym  # noqa: F401  (registers the tasks)
+    from agents.bc import BCPolicy, load_bc
+    from tmsp.encoders import ImageEncoder, TextEncoder
+    from tmsp_gym.collect import CollectConfig, collect_scene, run_lead_in
+    from tmsp_gym.make import make_env
+    from tmsp_gym.sim import render_frame
+
+    env = make_env("TMSPPlace-v1", camera_size=128)
+    try:
+        bc = BCPolicy(env, load_bc(None), image_encoder=ImageEncoder(), text_encoder=TextEncoder())
+        cfg = CollectConfig(out="unused", candidates=("expert",), lead_in=lead_in)
+        env.reset(seed=seed)
+        before, _, _ = render_frame(env)
+        assert run_lead_in(env, cfg, np.random.default_rng(seed), bc) > 0
+        failed = not env.unwrapped.evaluate()["success"][0]
+        return before, failed, collect_scene(env, seed, cfg, {}, bc)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("lead_in", ["noisy_expert", "bc"])
+def test_a_lead_in_leaves_a_failed_state_and_the_scene_starts_there(lead_in):
+    before, failed, scene = lead_in_scene(lead_in, 11)
+    assert failed
+    assert np.abs(scene.frame.astype(int) - before).max() > 0  # the frame is of the state the lead-in left
+    assert scene.samples[0].mode == "expert" and np.isfinite(scene.samples[0].planned).all()
+    _, _, again = lead_in_scene(lead_in, 11)
+    assert np.array_equal(scene.frame, again.frame)  # and repeats by seed in a fresh env

@@ -42,9 +42,10 @@ def other_dataset(tmp_path_factory):
 
 
 def run(dataset, out, seed=0, variant="full", extra_data=(), **overrides):
+    model = overrides.pop("model", None) or ModelConfig.for_variant(variant)
     options = {**dict(epochs=2, batch_size=8, num_threads=1, progress=False), **overrides}
     cfg = TrainConfig(
-        data=str(dataset), out=str(out), seed=seed, variant=variant, model=ModelConfig.for_variant(variant),
+        data=str(dataset), out=str(out), seed=seed, variant=variant, model=model,
         extra_data=tuple(map(str, extra_data)), **options,
     )
     return train(cfg)
@@ -281,3 +282,30 @@ def test_select_by_auroc_keeps_the_epoch_of_the_best_validation_auroc(dataset, t
     assert len(aurocs) == 4 and result["best_epoch"] == int(np.argmax(aurocs))
     with pytest.raises(ValueError, match="select_by must be"):
         TrainConfig(data=str(dataset), out=str(tmp_path), select_by="accuracy")
+
+
+def test_init_from_starts_at_the_checkpoints_weights(dataset, other_dataset, tmp_path, monkeypatch):
+    source = run(dataset, tmp_path / "source")["checkpoint"]
+    started = {}
+    fit = tmsp.train._fit
+
+    def record_start(cfg, ctx, model, *args):
+        started.update({k: v.clone() for k, v in model.state_dict().items()})
+        return fit(cfg, ctx, model, *args)
+
+    monkeypatch.setattr(tmsp.train, "_fit", record_start)
+    result = run(other_dataset, tmp_path / "tuned", init_from=source, lr=1e-3)
+    expected = load_file(f"{source}/model.safetensors")
+    assert set(started) == set(expected)
+    for key, value in expected.items():  # normalisation buffers too: the other data's are not used
+        torch.testing.assert_close(started[key], value, rtol=0, atol=0)
+    tuned = load_file(f"{result['checkpoint']}/model.safetensors")
+    assert any(not torch.equal(tuned[k], expected[k]) for k in expected)  # and training moved them
+    meta = json.loads(Path(result["checkpoint"], "config.json").read_text())
+    assert meta["init_from"] == source
+
+
+def test_init_from_refuses_another_model_config(dataset, tmp_path):
+    source = run(dataset, tmp_path / "source")["checkpoint"]
+    with pytest.raises(ValueError, match=r"model config differs in \['d_model'\]"):
+        run(dataset, tmp_path / "tuned", init_from=source, model=ModelConfig.for_variant("full", d_model=32))

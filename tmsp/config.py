@@ -124,6 +124,9 @@ class TrainConfig:
     # Continue from out/last (saved every epoch) when it is there. A resumed run may change only
     # out, progress, num_threads and resume; any other difference is a ValueError naming the fields.
     resume: bool = True
+    # Start from this checkpoint's weights and trajectory normalisation instead of a fresh model
+    # (fine-tuning); ``model`` must equal the checkpoint's model config.
+    init_from: str | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self) -> None:

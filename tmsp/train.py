@@ -115,6 +115,18 @@ def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
     model.traj_std.copy_(flat.std(0).clamp_min(1e-3))
 
 
+def init_weights(model: TMSPModel, checkpoint: str | Path) -> None:
+    """Copy a checkpoint's weights and normalisation buffers into ``model``, whose config must be the
+    checkpoint's (ValueError naming the fields that differ)."""
+    source, _ = load_checkpoint(checkpoint)
+    mine, theirs = config_to_dict(model.cfg), config_to_dict(source.cfg)
+    differ = sorted(k for k in mine if mine[k] != theirs.get(k))
+    if differ:
+        raise ValueError(f"init_from {checkpoint}: its model config differs in {differ} "
+                         f"({[theirs.get(k) for k in differ]} there, {[mine[k] for k in differ]} here)")
+    model.load_state_dict(source.state_dict())
+
+
 def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}  # no copy when already there
 
@@ -214,7 +226,10 @@ def _train(cfg: TrainConfig, ctx: DistContext) -> dict[str, Any]:
     # Seed after feature extraction: building the encoders draws from torch's global RNG.
     torch.manual_seed(cfg.seed)
     model = TMSPModel(cfg.model)
-    set_normalisation(model, feats["train"], cfg.model)
+    if cfg.init_from is not None:
+        init_weights(model, cfg.init_from)
+    else:
+        set_normalisation(model, feats["train"], cfg.model)
     model.to(ctx.device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
@@ -302,6 +317,7 @@ def _metadata(cfg: TrainConfig, state: TrainState, results: dict[str, Any]) -> d
         epoch=state.best_epoch,
         variant=cfg.variant,
         train_config=config_to_dict(cfg),
+        init_from=cfg.init_from,
         data_manifest_sha256=manifest_hash(cfg.data),
         data_splits=load_manifest(cfg.data)["splits"],
         extra_data_manifest_sha256=[manifest_hash(d) for d in cfg.extra_data],

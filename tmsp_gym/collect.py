@@ -2,7 +2,9 @@
 
 Per scene: reset(seed), render the pre-manipulation frame once, snapshot the state, then for each
 candidate restore the snapshot, execute the chunk and a settle period, and label it by the task's
-own ``evaluate()["success"]``. Work is cut into shards of consecutive scenes that never cross a
+own ``evaluate()["success"]``. With a lead-in, a benchmark policy first executes a chunk that fails,
+and the frame and candidates are of the state it left: what a filter sees when a policy is asked
+again after a failed execution, which pre-manipulation frames never show. Work is cut into shards of consecutive scenes that never cross a
 split; a shard file on disk is complete (atomic rename), so a killed run resumes by skipping them.
 The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
 """
@@ -36,6 +38,9 @@ SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
 POLICY_SLOTS = ("bc", "bc_sample")  # candidates proposed by the behaviour-cloned policy
 SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
+LEAD_INS = ("noisy_expert", "bc")  # policies whose failed chunk can precede a scene's frame
+LEAD_IN_TRIES = 4  # lead-in draws from the reset state before an injected failure mode is forced
+LEAD_IN_FORCED_TRIES = 6  # then injected failure modes, until one fails
 
 
 @dataclass
@@ -51,6 +56,9 @@ class CollectConfig:
     # learned policy's proposal: "bc" (its most likely chunk) or "bc_sample" (a draw).
     candidates: tuple[str, ...] = ("expert", "noise", "noise", "failure", "failure")
     bc_checkpoint: str | None = None  # for "bc" slots; None: the shipped checkpoints/bc-default
+    # None: the frame is before any motion (the paper's setting). A name from LEAD_INS: that policy's
+    # chunks run from the reset state until one fails (``run_lead_in``); the scene starts there.
+    lead_in: str | None = None
     scenes_per_shard: int = 20
     settle_steps: int = 10
     camera_size: int = 128
@@ -72,6 +80,8 @@ class CollectConfig:
             raise ValueError(
                 f"candidates must name 'expert', 'failure', {POLICY_SLOTS} or {FAILURE_MODES}; got {self.candidates}"
             )
+        if self.lead_in is not None and self.lead_in not in LEAD_INS:
+            raise ValueError(f"lead_in must be None or one of {LEAD_INS}, got {self.lead_in!r}")
         if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0:
             raise ValueError(
                 f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
@@ -140,15 +150,16 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
 
     t0 = time.perf_counter()
     env.reset(seed=scene_seed)
+    rng = np.random.default_rng(scene_seed)
+    if bc_policy is not None:
+        bc_policy.rng = rng  # its draws depend on the scene seed only
+    lead_steps = run_lead_in(env, cfg, rng, bc_policy) if cfg.lead_in is not None else 0
     t1 = time.perf_counter()
     frame, intrinsics, extrinsics = render_frame(env)
     t2 = time.perf_counter()
     task = env.unwrapped.task_spec()
     scene = SceneRecord(scene_seed, env.unwrapped.spec.id, task.family, get_instruction(env), frame, intrinsics, extrinsics)
-    rng = np.random.default_rng(scene_seed)
     injector = FailureInjector(env, rng)
-    if bc_policy is not None:
-        bc_policy.rng = rng  # its draws depend on the scene seed only
     drawable = [m for m in FAILURE_MODES if m != "noise" and m in MODES_BY_FAMILY[task.family]]
     snapshot = Snapshot(env)
     for k, slot in enumerate(cfg.candidates):
@@ -164,9 +175,41 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
     t3 = time.perf_counter()
-    _add_timing(timing, reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=sum(
+    _add_timing(timing, reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=lead_steps + sum(
         len(s.actions) + cfg.settle_steps for s in scene.samples))
     return scene
+
+
+def run_lead_in(env, cfg: CollectConfig, rng: np.random.Generator, bc_policy=None) -> int:
+    """Execute ``cfg.lead_in``'s chunks from the reset state until one fails; returns the sim steps run.
+
+    Each try starts from the reset state (a success is undone, as the benchmark would have ended
+    there). The BC policy proposes its mode first and draws after; the noisy expert draws its mode
+    as in the benchmark. After ``LEAD_IN_TRIES`` successes, injected failure modes are forced; should
+    all of those succeed too, the scene keeps the last state (its candidates are labelled as always).
+    """
+    from agents.failures import MODES_BY_FAMILY, FailureInjector
+    from tmsp_gym.benchmark import NOISY_EXPERT_WEIGHTS
+    from tmsp_gym.make import get_instruction
+
+    family = env.unwrapped.task_spec().family
+    noisy_expert = FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
+    forced = [m for m in MODES_BY_FAMILY[family] if m != "noise"]
+    reset_state, steps = Snapshot(env), 0
+    for attempt in range(LEAD_IN_TRIES + LEAD_IN_FORCED_TRIES):
+        reset_state.restore()
+        if attempt >= LEAD_IN_TRIES:
+            chunk = noisy_expert.propose(mode=str(rng.choice(forced)))
+        elif cfg.lead_in == "bc":
+            frame, intrinsics, extrinsics = render_frame(env)
+            chunk = bc_policy.propose_for_frame(frame, intrinsics, extrinsics, get_instruction(env), attempt > 0)
+        else:
+            chunk = noisy_expert.propose()
+        _, success = run_chunk(env, chunk.actions, cfg.settle_steps)
+        steps += len(chunk.actions) + cfg.settle_steps
+        if not success:
+            break
+    return steps
 
 
 def _add_timing(timing: dict[str, float], **amounts: float) -> None:
@@ -190,7 +233,7 @@ def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
     timing: dict[str, float] = {}
     envs: dict[str, Any] = {}
     bc_policies: dict[str, Any] = {}
-    uses_bc = any(c in POLICY_SLOTS for c in cfg.candidates)
+    uses_bc = any(c in POLICY_SLOTS for c in cfg.candidates) or cfg.lead_in == "bc"
     if uses_bc:
         from agents.bc import BCPolicy, load_bc
         from tmsp.encoders import ImageEncoder, TextEncoder
@@ -319,6 +362,7 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         shard_sha256=checksums,
         env_ids=list(cfg.env_ids),
         env_kwargs=dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"),
+        lead_in=cfg.lead_in,
         config=asdict(cfg),
         **provenance(),
     )

@@ -55,11 +55,21 @@ class Snapshot:
         self.env._elapsed_steps = self.elapsed.clone()
 
 
+def require_rebuildable(manifest: dict[str, Any]) -> None:
+    """Raise unless a reset to a scene's seed rebuilds its state: a lead-in's frames follow a chunk
+    that the dataset does not store."""
+    lead_in = manifest.get("lead_in") or manifest.get("config", {}).get("lead_in")
+    if lead_in:
+        raise ValueError(f"this dataset's scenes start after a {lead_in!r} lead-in chunk, so a reset to "
+                         "their seeds does not rebuild them; expected a dataset collected without --lead-in")
+
+
 class DatasetEnvs:
     """One state-only env per env id of a collected dataset, made on first use with its manifest's
     env kwargs (so a reset to a scene's seed rebuilds that scene); all closed on exit."""
 
     def __init__(self, manifest: dict[str, Any]):
+        require_rebuildable(manifest)
         self.kwargs = {k: v for k, v in manifest.get("env_kwargs", {}).items() if k != "obs_mode"}
         self.envs: dict[str, Any] = {}
 
