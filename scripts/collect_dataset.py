@@ -14,7 +14,7 @@ import json
 import sys
 
 from tmsp.cli import make_parser, run_main, setup_logging
-from tmsp_gym.collect import LEAD_INS, PRESETS, CollectConfig, collect
+from tmsp_gym.collect import LEAD_INS, PRESETS, SPLITS, CollectConfig, collect
 
 D = CollectConfig  # the dataclass's field defaults are the options' defaults
 
@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=D.seed, help="collection seed")
     p.add_argument("--workers", type=int, default=D.workers, help="parallel processes")
     p.add_argument("--shard", default="0/1", help="i/n: collect only shard i of n")
+    p.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS),
+                   help="collect only these splits' shards (default: all)")
     p.add_argument("--scenes-per-shard", type=int, default=D.scenes_per_shard, help="scenes per HDF5 shard")
     p.add_argument("--camera-size", type=int, default=D.camera_size, help="frame width = height in pixels")
     p.add_argument("--env-ids", nargs="+", default=None, help=f"tasks to cycle through (default: {' '.join(D.env_ids)})")
@@ -64,7 +66,7 @@ def config_from_args(p: argparse.ArgumentParser, a: argparse.Namespace) -> Colle
     except ValueError:
         p.error(f"--shard must look like i/n, got {a.shard!r}")
     return CollectConfig(
-        out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n,
+        out=a.out, seed=a.seed, workers=a.workers, shard_index=i, num_shards=n, splits=tuple(a.splits),
         scenes_per_shard=a.scenes_per_shard, settle_steps=a.settle_steps, camera_size=a.camera_size, progress=not a.no_progress,
         bc_checkpoint=a.bc_checkpoint, lead_in=a.lead_in, **kwargs,
     )

@@ -54,6 +54,7 @@ def test_machine_shards_partition_the_jobs(tmp_path):
         (dict(shard_index=3, num_shards=3), "shard"),
         (dict(env_ids=()), "env_ids"),
         (dict(lead_in="teleport"), "lead_in must be None or one of"),
+        (dict(splits=("train", "holdout")), "splits must be a non-empty subset"),
     ],
 )
 def test_bad_config_is_a_clear_error(tmp_path, kwargs, message):
@@ -67,6 +68,16 @@ def test_cli_parses_scenes_shard_and_candidates(tmp_path):
     assert cfg.candidates == ("expert", "noise")
     with pytest.raises(SystemExit):
         parse_args(["--out", str(tmp_path), "--shard", "one"])
+
+
+def test_only_the_named_splits_are_collected_and_the_rest_stay_missing(tmp_path, monkeypatch):
+    collected = []
+    monkeypatch.setattr(collect, "_run_jobs", lambda todo, cfg, on_shard: collected.extend(todo) or [])
+    cfg = parse_args(["--out", str(tmp_path), "--scenes", "50", "--scenes-per-shard", "5", "--splits", "val", "test",
+                      "--no-progress"])
+    summary = collect.collect(cfg)
+    assert [j.split for j in collected] == ["val", "test"]  # 5 scenes each: one shard per split
+    assert len(summary["manifest"]["missing_shards"]) == 10 and not summary["manifest"]["complete"]
 
 
 def test_cli_parses_lead_in_and_the_manifest_records_it(tmp_path):

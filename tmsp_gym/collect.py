@@ -65,6 +65,9 @@ class CollectConfig:
     workers: int = 1
     shard_index: int = 0
     num_shards: int = 1
+    # Collect only these splits' shards (e.g. a preset's val and test, to evaluate a checkpoint
+    # without its training data); the manifest lists the others as missing.
+    splits: tuple[str, ...] = SPLITS
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -87,6 +90,9 @@ class CollectConfig:
                 f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
                 f"{self.scenes_per_shard}, {self.workers}, {self.settle_steps}"
             )
+        self.splits = tuple(self.splits)
+        if not self.splits or not set(self.splits) <= set(SPLITS):
+            raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {self.splits}")
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {self.shard_index}/{self.num_shards}")
         from tmsp_gym.envs import TASK_FAMILIES
@@ -272,7 +278,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     write_json_atomic(out / "collect_config.json", asdict(cfg))
     for stale in out.glob("*.h5.tmp"):
         stale.unlink()  # left by a killed run; its shard is redone
-    mine = plan_shards(cfg)[cfg.shard_index :: cfg.num_shards]
+    mine = [j for j in plan_shards(cfg)[cfg.shard_index :: cfg.num_shards] if j.split in cfg.splits]
     todo = [j for j in mine if not shard_is_done(j.path)]
     # The manifest is kept current after every shard: a killed run leaves a dataset that validates
     # (with its missing shards listed) and that training can already read.
