@@ -46,6 +46,10 @@ def test_eval_filter_smoke(first_run):
     for cell in result["cells"].values():  # the same seeds in every mode
         seeds = {m: [e["seed"] for e in cell[m]["episodes"]] for m in ("off", "reject", "replan")}
         assert seeds["off"] == seeds["reject"] == seeds["replan"]
+        off_log = cell["proposals"]["off"]
+        # Filter off, an episode goes on only after a failure: its k-th proposal follows k - 1 of them.
+        assert len(off_log["failures_before"]) == len(off_log["p"]) == sum(e["executed"] for e in cell["off"]["episodes"])
+        assert sorted(off_log["failures_before"]) == sorted(k for e in cell["off"]["episodes"] for k in range(e["executed"]))
 
 
 def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):

@@ -65,8 +65,11 @@ class ProposalLog:
 
     p: list[float] = field(default_factory=list)
     success: list[bool] = field(default_factory=list)
+    # Failed executions earlier in the episode: tells first proposals from re-asks after a failure
+    # (-1 where pooled from a run that did not log it).
+    failures_before: list[int] = field(default_factory=list)
 
-    def add(self, record: dict) -> None:
+    def add(self, record: dict, failures_before: int = 0) -> None:
         """Log the scored candidates of one decision whose outcome is known (executed or audited)."""
         audits = record["audit"].get("would_succeed", []) if record["audit"] else []
         for i, p in enumerate(record["p_candidates"]):
@@ -76,6 +79,7 @@ class ProposalLog:
             if outcome is not None and np.isfinite(p):
                 self.p.append(float(p))
                 self.success.append(bool(outcome))
+                self.failures_before.append(int(failures_before))
 
 
 def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=None):
@@ -101,9 +105,10 @@ def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig,
     for _ in range(cfg.max_proposals):
         frame_before = filtered.adapter.frame() if watch is not None else None
         proposal = policy.propose(obs, feedback)
+        failures_before = filtered.stats.wasted_executions
         obs, _, terminated, truncated, info = filtered.step(proposal)
         record = info[filtered.info_key]
-        proposals.add(record)
+        proposals.add(record, failures_before)
         if watch is not None:
             watch(proposal, record, frame_before)
         feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
@@ -268,9 +273,11 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
             joined = cells.setdefault(name, {m: dict(episodes=[]) for m in cfg.modes} | dict(proposals={}))
             for mode in cfg.modes:
                 joined[mode]["episodes"] += cell[mode]["episodes"]
-                log = joined["proposals"].setdefault(mode, dict(p=[], success=[]))
-                log["p"] += cell["proposals"][mode]["p"]
-                log["success"] += cell["proposals"][mode]["success"]
+                log = joined["proposals"].setdefault(mode, dict(p=[], success=[], failures_before=[]))
+                src = cell["proposals"][mode]
+                log["p"] += src["p"]
+                log["success"] += src["success"]
+                log["failures_before"] += src.get("failures_before", [-1] * len(src["p"]))
     cells = {name: _summarise_cell(cell, cfg) for name, cell in cells.items()}
     return dict(config=_config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
                 pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics))
