@@ -58,10 +58,10 @@ def from_closed_loop(devs: list[dict], budget: float) -> dict:
 
     points = closed_loop_points(devs)
     for pt in sorted(points, key=lambda q: (q["raise_per_failure"], q["threshold"])):
-        print(f"  threshold {pt['threshold']:.2f}, raise {pt['raise_per_failure']:.1f}: wasted cut "
+        print(f"  threshold {pt['threshold']:.2f}, raise {pt['raise_per_failure']:g}: wasted cut "
               f"{pt['wasted_cut']:.0%}, false rejections {pt['false_rejection_rate']:.0%}")
     best = operating_point_for_budget(points, budget)
-    print(f"chosen: threshold {best['threshold']:.2f}, raise per failure {best['raise_per_failure']:.1f} "
+    print(f"chosen: threshold {best['threshold']:.2f}, raise per failure {best['raise_per_failure']:g} "
           f"(budget {budget:.0%})")
     return dict(threshold=best["threshold"], raise_per_failure=best["raise_per_failure"], source=dict(
         rule="closed-loop reject run with the largest wasted cut within the false-rejection budget", budget=budget,
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     chosen = from_closed_loop(devs, a.budget) if a.closed_loop else from_sweep(devs[0], a.budget)
     if a.write:
         path = write_operating_point(a.checkpoint, devs, chosen)
-        print(f"wrote threshold {chosen['threshold']:.2f}, raise per failure {chosen['raise_per_failure']:.1f} into {path}")
+        print(f"wrote threshold {chosen['threshold']:.2f}, raise per failure {chosen['raise_per_failure']:g} into {path}")
     return 0
 
 

@@ -37,7 +37,7 @@ def plot_curve(result: dict, path: str) -> None:
     ax.set_xlabel("false-rejection rate")
     ax.set_ylabel("wasted executions saved")
     raised = raise_of(result)  # a pooled or older result may record none
-    ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}, raise {raised:.1f} per failure")
+    ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}, raise {raised:g} per failure")
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     tmp = path + ".tmp.png"
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     parts = [f"{m}: wasted cut {percent(pooled[m]['vs_off']['wasted_execution_reduction'])}, false rejections "
              f"{percent(pooled[m]['vs_off']['false_rejection_rate'])}, success {pooled[m]['summary']['success_rate']:.2f}"
              for m in cfg.modes if m != "off"]
-    point = f"threshold {result['threshold']:.2f}, raise {result['config']['raise_per_failure']:.1f} per failure"
+    point = f"threshold {result['threshold']:.2f}, raise {result['config']['raise_per_failure']:g} per failure"
     print(f"eval_filter: {result['seconds']:.0f} s at {point}; off: success {pooled['off']['summary']['success_rate']:.2f}; "
           + "; ".join(parts))
     return 0

@@ -72,6 +72,19 @@ def test_proposals_of_runs_that_did_not_log_failures_pool_as_unknown():
     assert pooled["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["reject"]["failures_before"] == [-1, -1, 2, 0]
 
 
+def test_auroc_by_state_splits_first_proposals_from_those_after_a_failure():
+    from tmsp.metrics import binary_metrics
+
+    seeds = list(range(10, 40))
+    pooled = pool_runs([run(seeds, 0)])
+    p, y, f = (np.array([s / 1000 % 1 for s in seeds]), np.array([s % 2 == 0 for s in seeds]),
+               np.array([s % 3 for s in seeds]))
+    twice = lambda m: (np.tile(p[m], 2), np.tile(y[m], 2))  # noqa: E731  (both modes log the same proposals)
+    assert pooled["auroc_by_state"]["first"] == binary_metrics(*twice(f == 0))["auroc"]
+    assert pooled["auroc_by_state"]["after_failure"] == binary_metrics(*twice(f > 0))["auroc"]
+    assert pooled["auroc_by_state"]["first"] != pooled["auroc_by_state"]["after_failure"]
+
+
 def test_one_run_pools_to_itself():
     one = run([1, 2, 3, 4], 0)
     assert pool_runs([one])["pooled"] == one["pooled"]

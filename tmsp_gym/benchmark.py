@@ -243,7 +243,8 @@ def run_benchmark(cfg: BenchConfig) -> dict[str, Any]:
     bar.close()
     pooled = _pool(results, cfg)
     return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=results, pooled=pooled,
-                seconds=time.perf_counter() - t0, auroc_all=_auroc(results, binary_metrics))
+                seconds=time.perf_counter() - t0, auroc_all=_auroc(results, binary_metrics),
+                auroc_by_state=_auroc_by_state(results, binary_metrics))
 
 
 def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -280,7 +281,8 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
                 log["failures_before"] += src.get("failures_before", [-1] * len(src["p"]))
     cells = {name: _summarise_cell(cell, cfg) for name, cell in cells.items()}
     return dict(config=_config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
-                pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics))
+                pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics),
+                auroc_by_state=_auroc_by_state(cells, binary_metrics))
 
 
 def raise_of(run: dict[str, Any]) -> float:
@@ -351,12 +353,24 @@ def _pool(results: dict, cfg: BenchConfig) -> dict[str, Any]:
     return pooled
 
 
-def _auroc(results: dict, binary_metrics) -> float | None:
-    p = [x for c in results.values() for m in c["proposals"].values() for x in m["p"]]
-    y = [x for c in results.values() for m in c["proposals"].values() for x in m["success"]]
+def _auroc(results: dict, binary_metrics, after_failure: bool | None = None) -> float | None:
+    """AUROC of p_success over every logged proposal of every mode; with ``after_failure``, over
+    those made after a failed execution in their episode (True) or before any (False) only."""
+    p, y = [], []
+    for log in (m for c in results.values() for m in c["proposals"].values()):
+        failures = log.get("failures_before", [-1] * len(log["p"]))
+        for score, outcome, f in zip(log["p"], log["success"], failures):
+            if after_failure is None or (f >= 0 and (f > 0) == after_failure):
+                p.append(score)
+                y.append(outcome)
     if len(set(y)) < 2:
         return None
     return float(binary_metrics(np.asarray(p), np.asarray(y, dtype=bool))["auroc"])
+
+
+def _auroc_by_state(results: dict, binary_metrics) -> dict[str, float | None]:
+    """AUROC over first proposals (no failure yet in the episode) and over proposals after a failure."""
+    return dict(first=_auroc(results, binary_metrics, False), after_failure=_auroc(results, binary_metrics, True))
 
 
 def _config_dict(cfg: BenchConfig) -> dict[str, Any]:
