@@ -71,14 +71,14 @@ def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, p
     from tmsp_gym.decision import raised_threshold
     from tmsp_gym.filter import TMSPSafetyFilter
 
-    f = TMSPSafetyFilter(env, predictor, threshold=0.001)  # the shipped raise (1.0), a threshold that passes all
-    assert f.raise_per_failure == predictor.raise_per_failure == 1.0
+    f = TMSPSafetyFilter(env, predictor, threshold=0.001)  # the shipped raise (0.5), a threshold that passes all
+    assert f.raise_per_failure == predictor.raise_per_failure == 0.5
     f.reset(seed=5)
     wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"]  # the simulator says: failed
     _, _, _, _, info = f.step(wrong)
-    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(0.001, 1, 1.0))
+    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(0.001, 1, 0.5))
     assert f.stats.wasted_executions >= 1
 
 

@@ -112,12 +112,16 @@ def test_the_shipped_checkpoint_loads_and_scores():
     from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
 
     predictor = TMSPPredictor.from_pretrained()
-    assert (DEFAULT_CHECKPOINT / ENSEMBLE_FILE).is_file() and len(predictor.members) == 2
+    assert (DEFAULT_CHECKPOINT / ENSEMBLE_FILE).is_file() and len(predictor.members) == 4
     # The operating point chosen on closed-loop runs of benchmark blocks 1-3 (docs/RESULTS.md).
-    assert predictor.threshold == 0.35 and predictor.raise_per_failure == 1.0
+    assert predictor.threshold == 0.45 and predictor.raise_per_failure == 0.5
+    starts = []
     for member in predictor.metadata["members"]:
         single = TMSPPredictor.from_pretrained(DEFAULT_CHECKPOINT / member)
-        assert single.metadata["variant"] == "traj_in_image" and single.metadata["data_splits"]["test"]["samples"] == 1000
+        assert single.metadata["variant"] == "traj_in_image"
+        starts.append(single.metadata.get("init_from"))
+    # members 2 and 3 are members 0 and 1 fine-tuned on scenes after a failure
+    assert starts == [None, None, "checkpoints/tmsp-default/members/0", "checkpoints/tmsp-default/members/1"]
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
 
@@ -131,7 +135,8 @@ def test_the_instruction_cache_is_bounded_and_changes_no_value(monkeypatch):
     first, mask = enc.encode(texts)  # 5 new strings in one call: all returned, then the oldest 2 evicted
     assert list(enc._cache) == texts[2:]
     again, mask_again = enc.encode([texts[0]])  # evicted: encoded again, alone, to the same value
-    torch.testing.assert_close(again[0], first[0], rtol=0, atol=1e-6)
+    # to float32 rounding: alone or in a batch of 5, the kernels sum in another order (~2e-6 on 2 threads)
+    torch.testing.assert_close(again[0], first[0], rtol=0, atol=1e-5)
     assert torch.equal(mask_again[0], mask[0]) and list(enc._cache) == texts[3:] + texts[:1]
 
 
