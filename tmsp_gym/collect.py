@@ -4,8 +4,9 @@ Per scene: reset(seed), render the pre-manipulation frame once, snapshot the sta
 candidate restore the snapshot, execute the chunk and a settle period, and label it by the task's
 own ``evaluate()["success"]``. With a lead-in, a benchmark policy first executes a chunk that fails,
 and the frame and candidates are of the state it left: what a filter sees when a policy is asked
-again after a failed execution, which pre-manipulation frames never show. Work is cut into shards of consecutive scenes that never cross a
-split; a shard file on disk is complete (atomic rename), so a killed run resumes by skipping them.
+again after a failed execution, which pre-manipulation frames never show. Work is cut into shards
+of consecutive scenes that never cross a split; a shard file on disk is complete (atomic rename),
+so a killed run resumes by skipping them.
 The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
 """
 
@@ -159,6 +160,7 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
     rng = np.random.default_rng(scene_seed)
     if bc_policy is not None:
         bc_policy.rng = rng  # its draws depend on the scene seed only
+    t_reset = time.perf_counter()
     lead_steps = run_lead_in(env, cfg, rng, bc_policy) if cfg.lead_in is not None else 0
     t1 = time.perf_counter()
     frame, intrinsics, extrinsics = render_frame(env)
@@ -181,8 +183,8 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
     t3 = time.perf_counter()
-    _add_timing(timing, reset=t1 - t0, render=t2 - t1, execute=t3 - t2, scenes=1, steps=lead_steps + sum(
-        len(s.actions) + cfg.settle_steps for s in scene.samples))
+    _add_timing(timing, reset=t_reset - t0, lead_in=t1 - t_reset, render=t2 - t1, execute=t3 - t2, scenes=1,
+                lead_in_steps=lead_steps, steps=sum(len(s.actions) + cfg.settle_steps for s in scene.samples))
     return scene
 
 
@@ -198,6 +200,8 @@ def run_lead_in(env, cfg: CollectConfig, rng: np.random.Generator, bc_policy=Non
     from tmsp_gym.benchmark import NOISY_EXPERT_WEIGHTS
     from tmsp_gym.make import get_instruction
 
+    if cfg.lead_in == "bc" and bc_policy is None:
+        raise ValueError("a 'bc' lead-in needs the BC policy (bc_policy), got None")
     family = env.unwrapped.task_spec().family
     noisy_expert = FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
     forced = [m for m in MODES_BY_FAMILY[family] if m != "noise"]
