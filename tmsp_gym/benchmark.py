@@ -358,8 +358,7 @@ def _auroc(results: dict, binary_metrics, after_failure: bool | None = None) -> 
     those made after a failed execution in their episode (True) or before any (False) only."""
     p, y = [], []
     for log in (m for c in results.values() for m in c["proposals"].values()):
-        failures = log.get("failures_before", [-1] * len(log["p"]))
-        for score, outcome, f in zip(log["p"], log["success"], failures):
+        for score, outcome, f in zip(log["p"], log["success"], log["failures_before"]):
             if after_failure is None or (f >= 0 and (f > 0) == after_failure):
                 p.append(score)
                 y.append(outcome)

@@ -58,7 +58,7 @@ class Snapshot:
 def require_rebuildable(manifest: dict[str, Any]) -> None:
     """Raise unless a reset to a scene's seed rebuilds its state: a lead-in's frames follow a chunk
     that the dataset does not store."""
-    lead_in = manifest.get("lead_in") or manifest.get("config", {}).get("lead_in")
+    lead_in = manifest.get("lead_in")  # written by every collection since lead-ins exist; absent before
     if lead_in:
         raise ValueError(f"this dataset's scenes start after a {lead_in!r} lead-in chunk, so a reset to "
                          "their seeds does not rebuild them; expected a dataset collected without --lead-in")
