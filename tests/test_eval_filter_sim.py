@@ -59,3 +59,31 @@ def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):
     first, second = json.loads(out.read_text()), json.loads(again.read_text())
     assert counts(first) == counts(second)
     assert first["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"] == second["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"]
+
+
+def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):
+    """The BC episode 700000 wasted one chunk more when it followed a noisy-expert reject episode in
+    the same env (the scene kept something across the reset): each episode now rebuilds its scene."""
+    import numpy as np
+
+    from agents.bc import load_bc
+    from tmsp import TMSPPredictor
+    from tmsp_gym.benchmark import BenchConfig, ProposalLog, make_policy, run_episode
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    predictor, bc_net = TMSPPredictor.from_pretrained(), load_bc(None)
+    encoders = (predictor.image_encoder, predictor.text_encoder)
+    env = sim_env_factory("TMSPPick-v1", cpu_gym_wrapper=True)
+    cfg = BenchConfig(env_ids=("TMSPPick-v1",))
+
+    def episode(policy_name: str, threshold: float, seed: int = 700_000):
+        policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
+        filtered = TMSPSafetyFilter(env, predictor, threshold=threshold, raise_per_failure=0.5, audit=threshold > 0,
+                                    max_rejections=None, settle_steps=cfg.settle_steps)
+        log = ProposalLog()
+        stats = run_episode(filtered, policy, seed, cfg, log)
+        return {k: v for k, v in stats.items() if not k.endswith("_time_s")}, log.p, log.success
+
+    alone = episode("bc", 0.0)
+    episode("noisy_expert", predictor.threshold)
+    assert episode("bc", 0.0) == alone

@@ -22,6 +22,9 @@ POLICIES = ("noisy_expert", "bc", "expert")
 EVAL_SEED_BASE = 700_000  # disjoint from the dataset's and the BC policy's scenes
 SEEDS_PER_BLOCK = 10_000  # block B (--seed B) runs episode seeds EVAL_SEED_BASE + B * SEEDS_PER_BLOCK + i
 CONTROL_HZ = 20.0  # ManiSkill's Panda control frequency: robot seconds = steps / 20
+# Every episode rebuilds its scene (~0.2 s): a reset alone keeps something of the earlier episodes in
+# the physics scene, so an episode's outcome would depend on what ran before it in the process.
+FRESH_SCENE = {"reconfigure": True}
 # The noisy expert: the expert, noisy experts and each injected failure mode, as often as in the data.
 NOISY_EXPERT_WEIGHTS = {"expert": 1.0, "noise": 2.0, "missed_grasp_offset": 0.3, "missed_grasp_high": 0.3,
                         "wrong_object": 0.3, "early_close": 0.3, "midair_release": 0.3, "misplacement": 0.3,
@@ -98,9 +101,9 @@ def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=
 
 def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig, proposals: ProposalLog,
                 watch=None) -> dict[str, Any]:
-    """One episode: propose, filter, repeat until success, the budget or the proposal cap.
-    ``watch(proposal, record, frame_before)``, if given, sees every step (for videos)."""
-    obs, _ = filtered.reset(seed=seed)
+    """One episode in a freshly built scene: propose, filter, repeat until success, the budget or the
+    proposal cap. ``watch(proposal, record, frame_before)``, if given, sees every step (for videos)."""
+    obs, _ = filtered.reset(seed=seed, options=FRESH_SCENE)
     feedback = None
     for _ in range(cfg.max_proposals):
         frame_before = filtered.adapter.frame() if watch is not None else None
