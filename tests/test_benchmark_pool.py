@@ -29,7 +29,8 @@ def run(seeds: list[int], block: int, threshold: float = 0.7, modes: tuple[str, 
     cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",))
     cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in modes}
     cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds],
-                                 failures_before=[s % 3 for s in seeds]) for m in modes}
+                                 failures_before=[s % 3 for s in seeds], rejections_before=[s % 2 for s in seeds])
+                         for m in modes}
     cells = {"TMSPPick-v1/noisy_expert": _summarise_cell(cell, cfg)}
     return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=_pool(cells, cfg))
 
@@ -64,12 +65,13 @@ def test_runs_from_before_the_raise_pool_with_runs_without_one_only():
     assert pooled["config"]["raise_per_failure"] == 0.0  # recorded as applied
 
 
-def test_proposals_of_runs_that_did_not_log_failures_pool_as_unknown():
+@pytest.mark.parametrize("count, logged", [("failures_before", [2, 0]), ("rejections_before", [0, 1])])
+def test_proposals_of_runs_that_did_not_log_a_count_pool_as_unknown(count, logged):
     old = run([10, 11], 0)
     for log in old["cells"]["TMSPPick-v1/noisy_expert"]["proposals"].values():
-        del log["failures_before"]  # written before it was logged
+        del log[count]  # written before it was logged
     pooled = pool_runs([old, run([20, 21], 1)])
-    assert pooled["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["reject"]["failures_before"] == [-1, -1, 2, 0]
+    assert pooled["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["reject"][count] == [-1, -1] + logged
 
 
 def test_auroc_by_state_splits_first_proposals_from_those_after_a_failure():

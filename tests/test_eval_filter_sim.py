@@ -50,6 +50,10 @@ def test_eval_filter_smoke(first_run):
         # Filter off, an episode goes on only after a failure: its k-th proposal follows k - 1 of them.
         assert len(off_log["failures_before"]) == len(off_log["p"]) == sum(e["executed"] for e in cell["off"]["episodes"])
         assert sorted(off_log["failures_before"]) == sorted(k for e in cell["off"]["episodes"] for k in range(e["executed"]))
+        assert set(off_log["rejections_before"]) == {0}
+        # Reject mode logs every proposal: each is a state's first (0) or the re-ask after the one before.
+        counts = cell["proposals"]["reject"]["rejections_before"]
+        assert counts[0] == 0 and all(k == 0 or k == prev + 1 for prev, k in zip(counts, counts[1:]))
 
 
 def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):

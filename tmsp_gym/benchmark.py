@@ -71,8 +71,11 @@ class ProposalLog:
     # Failed executions earlier in the episode: tells first proposals from re-asks after a failure
     # (-1 where pooled from a run that did not log it).
     failures_before: list[int] = field(default_factory=list)
+    # Proposals rejected since the last execution: tells the policy's first proposal from a state
+    # from its re-asks there (-1 likewise).
+    rejections_before: list[int] = field(default_factory=list)
 
-    def add(self, record: dict, failures_before: int = 0) -> None:
+    def add(self, record: dict, failures_before: int = 0, rejections_before: int = 0) -> None:
         """Log the scored candidates of one decision whose outcome is known (executed or audited)."""
         audits = record["audit"].get("would_succeed", []) if record["audit"] else []
         for i, p in enumerate(record["p_candidates"]):
@@ -83,6 +86,7 @@ class ProposalLog:
                 self.p.append(float(p))
                 self.success.append(bool(outcome))
                 self.failures_before.append(int(failures_before))
+                self.rejections_before.append(int(rejections_before))
 
 
 def make_policy(name: str, env, rng: np.random.Generator, bc_net=None, encoders=None):
@@ -104,14 +108,15 @@ def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig,
     """One episode in a freshly built scene: propose, filter, repeat until success, the budget or the
     proposal cap. ``watch(proposal, record, frame_before)``, if given, sees every step (for videos)."""
     obs, _ = filtered.reset(seed=seed, options=FRESH_SCENE)
-    feedback = None
+    feedback, rejections_before = None, 0
     for _ in range(cfg.max_proposals):
         frame_before = filtered.adapter.frame() if watch is not None else None
         proposal = policy.propose(obs, feedback)
         failures_before = filtered.stats.wasted_executions
         obs, _, terminated, truncated, info = filtered.step(proposal)
         record = info[filtered.info_key]
-        proposals.add(record, failures_before)
+        proposals.add(record, failures_before, rejections_before)
+        rejections_before = 0 if record["executed"] else rejections_before + 1
         if watch is not None:
             watch(proposal, record, frame_before)
         feedback = None if record["executed"] else dict(p_success=record["p_success"], reason=record["reason"])
@@ -277,11 +282,10 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
             joined = cells.setdefault(name, {m: dict(episodes=[]) for m in cfg.modes} | dict(proposals={}))
             for mode in cfg.modes:
                 joined[mode]["episodes"] += cell[mode]["episodes"]
-                log = joined["proposals"].setdefault(mode, dict(p=[], success=[], failures_before=[]))
+                log = joined["proposals"].setdefault(mode, asdict(ProposalLog()))
                 src = cell["proposals"][mode]
-                log["p"] += src["p"]
-                log["success"] += src["success"]
-                log["failures_before"] += src.get("failures_before", [-1] * len(src["p"]))
+                for key in log:  # a count an older run did not log pools as unknown: -1
+                    log[key] += src.get(key, [-1] * len(src["p"]))
     cells = {name: _summarise_cell(cell, cfg) for name, cell in cells.items()}
     return dict(config=_config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
                 pooled=_pool(cells, cfg), auroc_all=_auroc(cells, binary_metrics),
