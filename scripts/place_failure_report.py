@@ -3,7 +3,7 @@
 For every place sample of a dataset, the scene is reset from its seed (state only, no render) to
 read where the task wants the object; the sample counts as holding the object when the executed
 gripper stays open on it through the middle third of the chunk, and its release point is where the
-planned gripper opens again after closing (``tmsp_gym.grounding.grasp_release_steps``). Prints, per relation ("on" a pad / "next_to" an
+planned gripper opens again after closing (``tmsp.head.grasp_release_steps``). Prints, per relation ("on" a pad / "next_to" an
 object), success rates and release distances from the destination, and how well that distance
 alone separates successes from failures (AUROC).
 
@@ -31,7 +31,7 @@ def holds_object(executed: np.ndarray) -> bool:
 
 def release_step(planned: np.ndarray) -> int:
     """The step at which the planned gripper opens after closing (the last step if it never does)."""
-    from tmsp_gym.grounding import grasp_release_steps
+    from tmsp.head import grasp_release_steps
 
     release = grasp_release_steps(planned)[1]
     return len(planned) - 1 if release is None else release

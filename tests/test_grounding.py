@@ -205,3 +205,18 @@ def test_labels_of_a_real_collection_are_where_the_expert_grasps(tmp_path):
     for split in ("train", "val", "test"):
         if load_manifest(out)["splits"].get(split, {}).get("scenes"):
             assert torch.isfinite(load_grounding(out, split)).all()  # place: a target and a destination
+    # The locator's training scenes come from the same reset and render as the collector's frames.
+    from tmsp.storage import read_shard
+    from tmsp_gym.grounding import grounding_scene
+    from tmsp_gym.make import make_env
+
+    env = make_env("TMSPPlace-v1", camera_size=128)
+    try:
+        for name in load_manifest(out)["shards"]:
+            for scene in read_shard(out / name):
+                row = grounding_scene(env, scene.seed)
+                np.testing.assert_array_equal(row["frame"], scene.frame)
+                assert row["instruction"] == scene.instruction and row["family"] == "place"
+                assert np.isfinite(row["target_uv"]).all() and np.isfinite(row["dest_uv"]).all()
+    finally:
+        env.close()

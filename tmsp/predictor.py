@@ -37,7 +37,7 @@ class TMSPPredictor:
     """p(success) of proposed end-effector trajectories, from the frame before manipulation and the
     instruction. ``threshold`` is the decision threshold calibrated on the validation split."""
 
-    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None):
+    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None, head=None):
         from tmsp.encoders import ImageEncoder, TextEncoder
 
         self.model = model.eval()
@@ -56,6 +56,8 @@ class TMSPPredictor:
         self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
         self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
         self._image_cache: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
+        # Corrects the logit with the trajectory's distances to where the words point (tmsp.head).
+        self.head = head
 
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, **kwargs) -> TMSPPredictor:
@@ -67,7 +69,8 @@ class TMSPPredictor:
             loaded = [load_checkpoint(folder / m) for m in meta["members"]]
             members = [(model, float(m.get("temperature", 1.0))) for model, m in loaded]
             camera = loaded[0][1].get("camera")
-            return cls(loaded[0][0], {"camera": camera, **meta}, members=members, **kwargs)
+            head = read_head(folder, meta["head"]) if meta.get("head") else None
+            return cls(loaded[0][0], {"camera": camera, **meta}, members=members, head=head, **kwargs)
         model, meta = load_checkpoint(folder)
         return cls(model, meta, **kwargs)
 
@@ -143,12 +146,25 @@ class TMSPPredictor:
         checkpoint that places the trajectory in the image; None: the fixed camera its training
         scenes were rendered with (the TMSP* tasks' base camera), from its metadata.
         """
+        logits, features = self.score_parts(images, instructions, trajectories, cameras)
+        if self.head is not None:
+            logits = self.head.logits(features)
+        p = 1.0 / (1.0 + np.exp(-logits))
+        if not np.isfinite(p).all():
+            raise FloatingPointError("the model returned a non-finite probability")
+        return p
+
+    @torch.no_grad()
+    def score_parts(self, images, instructions: Sequence[str], trajectories,
+                    cameras: Sequence[tuple[np.ndarray, np.ndarray]] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(the members' logit (B,) before any head, the head's inputs (B, F) or None without a head);
+        arguments as ``predict_proba``. Fitting a head (``scripts/fit_head.py``) reads both."""
         images = self._check_images(images)
         batch = len(images)
         instructions = self._check_instructions(instructions, batch)
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
-        if self.needs_camera:
+        if self.needs_camera or self.head is not None:
             if cameras is None:
                 cameras = self._training_cameras(batch)
             if len(cameras) != batch:
@@ -157,14 +173,17 @@ class TMSPPredictor:
         text, text_mask = self.text_encoder.encode(instructions)
         width = max(1, int(text_mask.sum(1).max()))
         text, text_mask = text[:, :width], text_mask[:, :width]
-        traj, lengths = self._trajectory_batch(trajectories, cameras)
+        checked = [validate_trajectory(t) for t in trajectories]
+        traj, lengths = self._trajectory_batch(checked, cameras)
         inputs = dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
                       img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
-        logits = torch.stack([model(inputs).double() / t for model, t in self.members]).mean(0)
-        p = torch.sigmoid(logits / self.temperature).numpy()
-        if not np.isfinite(p).all():
-            raise FloatingPointError("the model returned a non-finite probability")
-        return p
+        mean_logit = torch.stack([model(inputs).double() / t for model, t in self.members]).mean(0)
+        logits: np.ndarray = (mean_logit / self.temperature).numpy()
+        if self.head is None:
+            return logits, None
+        assert cameras is not None  # set above whenever there is a head
+        cams = [(np.asarray(k), np.asarray(e), self.image_size) for k, e in cameras]
+        return logits, self.head.features(logits, inputs, checked, cams)
 
 
 def _raise_per_failure(metadata: dict) -> float:
@@ -180,6 +199,17 @@ def _check_members_agree(models) -> None:
     keys = {(m.cfg.traj_resample, m.cfg.camera_traj) for m in models}
     if len(keys) > 1:
         raise ValueError(f"ensemble members must share traj_resample and camera_traj, got {sorted(keys)}")
+
+
+def read_head(folder: str | Path, name: str):
+    """The grounding head ``folder/name`` (JSON) with its locator in ``folder/locator``."""
+    from tmsp.head import HEAD_VERSION, GroundingHead
+    from tmsp.locator import load_locator
+
+    path = Path(folder) / name
+    meta = read_versioned_json(path, HEAD_VERSION, "grounding head")
+    locator, _ = load_locator(Path(folder) / meta.get("locator", "locator"))
+    return GroundingHead.from_json(locator, meta)
 
 
 def read_ensemble(folder: str | Path) -> dict:

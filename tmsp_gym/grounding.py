@@ -14,6 +14,7 @@ import numpy as np
 
 from tmsp.data import load_manifest
 from tmsp.features import project_to_camera, save_grounding
+from tmsp.head import grasp_release_steps
 from tmsp.storage import SceneRecord, read_shard
 
 log = logging.getLogger(__name__)
@@ -97,20 +98,6 @@ def expert_grasps(scene: SceneRecord, closed_below: float = 0.5) -> list[tuple[n
     return out
 
 
-def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple[int | None, int | None]:
-    """The step at which a planned (T, 8) trajectory first closes its gripper (channel 7 below
-    ``closed_below`` of its first value) and the first step after it at which it opens again; None
-    for a grasp that never happens (or a gripper that starts closed), and for a release that does not."""
-    grip = planned[:, 7]
-    if grip[0] <= 0:
-        return None, None
-    closed = np.flatnonzero(grip < closed_below * grip[0])
-    if not len(closed):
-        return None, None
-    opened = np.flatnonzero(grip[closed[0]:] >= closed_below * grip[0])
-    return int(closed[0]), int(closed[0] + opened[0]) if len(opened) else None
-
-
 def write_grounding_labels(root: str | Path) -> dict[str, Any]:
     """Compute and save the dataset's grounding labels (``DIR/features/grounding.npz``); returns a
     summary: scenes, labels in the frame, and the expert checks' median, 95th percentile, max (cm)."""
@@ -133,3 +120,53 @@ def write_grounding_labels(root: str | Path) -> dict[str, Any]:
 
 def _in_frame(uv: np.ndarray) -> int:
     return int((np.isfinite(uv).all(1) & (uv >= 0).all(1) & (uv < 1).all(1)).sum())
+
+
+# ----- scenes for training a locator: frames, instructions and where the words point ----------------
+GROUNDING_SEED_BASE = 2_000_000  # disjoint from the datasets', the BC policy's and the benchmark's seeds
+
+
+def grounding_scene(env, seed: int) -> dict[str, Any]:
+    """Reset ``env`` to ``seed`` and read, as the collector would, its frame and instruction, and the
+    target's and destination's (u, v) in that frame (NaN for none)."""
+    from tmsp_gym.make import get_instruction
+    from tmsp_gym.sim import render_frame
+
+    env.reset(seed=seed)
+    frame, intrinsics, extrinsics = render_frame(env)
+    target, dest = task_positions(env)
+    size = frame.shape[0]
+    return dict(seed=seed, env_id=env.unwrapped.spec.id, family=env.unwrapped.task_spec().family,
+                instruction=get_instruction(env), frame=frame,
+                target_uv=project_uv(target, intrinsics, extrinsics, size),
+                dest_uv=project_uv(dest, intrinsics, extrinsics, size))
+
+
+def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: int = 128) -> dict[str, np.ndarray]:
+    """One scene per (env id, seed) pair, cycling env ids over ``seeds``: arrays ``frames`` (N, H, W, 3)
+    uint8, ``instructions``, ``env_ids``, ``families`` (N,) str, ``seeds`` (N,), ``target_uv`` and
+    ``dest_uv`` (N, 2) float32."""
+    from tmsp_gym.make import make_env
+
+    envs = {env_id: make_env(env_id, camera_size=camera_size) for env_id in env_ids}
+    try:
+        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed) for i, seed in enumerate(seeds)]
+    finally:
+        for env in envs.values():
+            env.close()
+    return dict(frames=np.stack([r["frame"] for r in rows]), seeds=np.array(seeds, np.int64),
+                instructions=np.array([r["instruction"] for r in rows]), env_ids=np.array([r["env_id"] for r in rows]),
+                families=np.array([r["family"] for r in rows]),
+                target_uv=np.stack([r["target_uv"] for r in rows]).astype(np.float32),
+                dest_uv=np.stack([r["dest_uv"] for r in rows]).astype(np.float32))
+
+
+def save_grounding_scenes(path: str | Path, scenes: dict[str, np.ndarray]) -> Path:
+    """Write ``scenes`` (``collect_grounding_scenes``) to ``path`` (.npz) under a temporary name, then
+    rename it, so a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **scenes)
+    tmp.replace(path)
+    return path

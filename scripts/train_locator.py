@@ -1,0 +1,83 @@
+"""Train the grounding locator on labelled scenes from scripts/collect_grounding.py.
+
+    python scripts/train_locator.py --scenes data/grounding/part0.npz data/grounding/part1.npz \
+        --out runs/locator
+
+The scenes' frozen features are computed once and cached beside the first scene file
+(``<name>.features.safetensors``, keyed by the scene files' names and sizes). Prints the held-out
+scenes' metrics as JSON and writes them into the locator's metadata.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from tmsp.cli import make_parser, run_main, setup_logging
+
+log = logging.getLogger("train_locator")
+
+
+def load_scene_features(paths: list[str]) -> dict:
+    """Cached features of the scene files (computed on first use)."""
+    import numpy as np
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    key = hashlib.sha256(json.dumps([(Path(p).name, Path(p).stat().st_size) for p in paths]).encode()).hexdigest()[:16]
+    cache = Path(paths[0]).with_name(f"{Path(paths[0]).stem}.features-{key}.safetensors")
+    if cache.is_file():
+        return load_file(str(cache))
+    from tmsp.encoders import ImageEncoder, TextEncoder
+    from tmsp.locator import scene_features
+
+    arrays = [np.load(p) for p in paths]
+    cat = {k: np.concatenate([a[k] for a in arrays]) for k in ("frames", "instructions", "families", "target_uv", "dest_uv")}
+    log.info("computing features of %d scenes (once)", len(cat["frames"]))
+    with torch.no_grad():
+        feats = scene_features(cat["frames"], [str(s) for s in cat["instructions"]], [str(s) for s in cat["families"]],
+                               cat["target_uv"], cat["dest_uv"], ImageEncoder(), TextEncoder())
+    tmp = cache.with_name(cache.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in feats.items()}, str(tmp))
+    tmp.replace(cache)
+    return feats
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from tmsp.locator import LocatorConfig, LocatorTrainConfig
+
+    d, m = LocatorTrainConfig(), LocatorConfig()
+    p = make_parser(__doc__)
+    p.add_argument("--scenes", nargs="+", required=True, metavar="NPZ", help="scene files of collect_grounding.py")
+    p.add_argument("--out", required=True, help="folder for locator.safetensors + locator.json")
+    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (one-cycle)")
+    p.add_argument("--grounding-dim", type=int, default=m.grounding_dim, help="width of the map features")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the split and the initialisation")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    for path in a.scenes:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"scene file {path} not found (write it with scripts/collect_grounding.py)")
+    import torch
+
+    from tmsp.locator import save_locator, train_locator
+
+    torch.set_num_threads(a.threads)
+    cfg = LocatorTrainConfig(epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, seed=a.seed)
+    model_cfg = LocatorConfig(grounding_dim=a.grounding_dim)
+    feats = load_scene_features(a.scenes)
+    model, metrics = train_locator(feats, cfg, model_cfg, log=log.info)
+    save_locator(a.out, model, dict(metrics=metrics, train_config=vars(cfg), scenes=[Path(s).name for s in a.scenes]))
+    print(json.dumps(metrics))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

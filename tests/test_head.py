@@ -1,0 +1,152 @@
+"""The grounding head: trajectory points in the frame, distance features, the logistic fit, and a
+predictor folder that uses it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_ensemble import CAMERA, checkpoint, ensemble
+from tests.test_predictor import inputs
+from tmsp.features import project_to_camera
+from tmsp.head import (
+    GEOMETRY,
+    PATH_POINTS,
+    GroundingHead,
+    choose_l2,
+    feature_names,
+    fit_logistic,
+    geometry_features,
+    grasp_release_steps,
+    head_features,
+    trajectory_points,
+)
+from tmsp.locator import GroundingLocator, LocatorConfig, save_locator
+from tmsp.predictor import TMSPPredictor
+
+K, E = np.asarray(CAMERA["intrinsics"]), np.asarray(CAMERA["extrinsics"])
+
+
+def place_like(t=20, grasp=5, release=12):
+    traj = np.zeros((t, 8), np.float32)
+    traj[:, 0] = np.linspace(0.0, 0.1, t)
+    traj[:, 1] = np.linspace(-0.1, 0.1, t)
+    traj[:, 2] = 0.05
+    traj[:, 3] = 1.0
+    traj[:, 7] = 0.04
+    traj[grasp:release, 7] = 0.0
+    return traj
+
+
+def test_grasp_and_release_steps():
+    assert grasp_release_steps(place_like()) == (5, 12)
+    held = place_like(release=20)
+    assert grasp_release_steps(held) == (5, None)
+    open_all = place_like()
+    open_all[:, 7] = 0.04
+    assert grasp_release_steps(open_all) == (None, None)
+
+
+def test_trajectory_points_project_the_grasp_and_the_table_under_release_and_end():
+    traj = place_like()
+    pts = trajectory_points(traj, (K, E, 128))
+    xyz = traj[:, :3].astype(np.float64)
+    np.testing.assert_allclose(pts["grasp"], project_to_camera(xyz[5:6], K, E, 128)[0, :2] * 128, rtol=1e-5)
+    table = xyz.copy()
+    table[:, 2] = 0.0
+    np.testing.assert_allclose(pts["release"], project_to_camera(table[12:13], K, E, 128)[0, :2] * 128, rtol=1e-5)
+    np.testing.assert_allclose(pts["final"], project_to_camera(table[-1:], K, E, 128)[0, :2] * 128, rtol=1e-5)
+    assert pts["path"].shape == (PATH_POINTS, 2)
+    assert np.isnan(trajectory_points(place_like(release=20), (K, E, 128))["release"]).all()
+
+
+def test_geometry_features_values_and_missing_points():
+    points = dict(grasp=np.array([10.0, 10.0]), release=np.array([np.nan, np.nan]), final=np.array([0.0, 4.0]),
+                  path=np.array([[0.0, 0.0], [3.0, 0.0]]))
+    g = geometry_features(points, target=np.array([7.0, 6.0]), dest=np.array([0.0, 0.0]))
+    want = [np.log1p(5.0), 0.0, 0.0, 1.0, np.log1p(4.0), np.log1p(np.hypot(4.0, 6.0)), np.log1p(np.hypot(7.0, 2.0))]
+    np.testing.assert_allclose(g, want)
+    assert len(g) == len(GEOMETRY)
+
+
+def test_head_features_weigh_the_geometry_by_family():
+    x = head_features(1.5, np.array([0.2, 0.8, 0.0]), 0.9, 0.4, np.arange(len(GEOMETRY), dtype=float))
+    names = feature_names()
+    assert len(x) == len(names)
+    assert x[names.index("tmsp_logit")] == 1.5 and x[names.index("dest_mass")] == 0.4
+    assert x[names.index("place:final_dest")] == pytest.approx(0.8 * 4) and x[names.index("push:final_dest")] == 0.0
+    assert x[names.index("pick:tmsp_logit")] == pytest.approx(0.2 * 1.5)
+
+
+def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20000, 3)) * [1.0, 2.0, 0.5] + [0.0, 1.0, -1.0]
+    true_w = np.array([1.5, -0.5, 0.0])
+    y = (rng.random(20000) < 1 / (1 + np.exp(-(x @ true_w + 0.3)))).astype(float)
+    w, b, mean, std = fit_logistic(x, y, l2=1e-6)
+    np.testing.assert_allclose(w / std, true_w, atol=0.06)  # back to raw units
+    assert b - (w / std) @ mean == pytest.approx(0.3, abs=0.06)
+    w_big, *_ = fit_logistic(x, y, l2=1e6)
+    assert np.abs(w_big).max() < 0.01
+    best, scores = choose_l2(x, y, candidates=(0.1, 1e6))
+    assert best == 0.1 and scores[1e6] <= scores[0.1]
+    assert best in scores and max(scores.values()) > 0.7
+    with pytest.raises(ValueError, match="expected x"):
+        fit_logistic(x[:, 0], y)
+
+
+def test_head_json_round_trip_and_refusals():
+    n = len(feature_names())
+    head = GroundingHead(GroundingLocator(LocatorConfig(8)), np.arange(n) / n, 0.5, np.zeros(n), np.ones(n))
+    meta = head.to_json()
+    again = GroundingHead.from_json(head.locator, json.loads(json.dumps(meta)))
+    np.testing.assert_array_equal(again.weights, head.weights)
+    with pytest.raises(ValueError, match="differ from this code"):
+        GroundingHead.from_json(head.locator, dict(meta, features=meta["features"][:-1]))
+    with pytest.raises(ValueError, match="entries each"):
+        GroundingHead(head.locator, [0.0], 0.0, [0.0], [1.0])
+    with pytest.raises(ValueError, match="std entries must be > 0"):
+        GroundingHead(head.locator, np.zeros(n), 0.0, np.zeros(n), np.zeros(n))
+
+
+@pytest.fixture(scope="module")
+def head_folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("head")
+    folder = ensemble(root / "ens", [checkpoint(root / "a", 0, 1.0), checkpoint(root / "b", 1, 1.0)])
+    torch.manual_seed(0)
+    save_locator(folder / "locator", GroundingLocator(LocatorConfig(8)), {})
+    n = len(feature_names())
+    rng = np.random.default_rng(1)
+    head = GroundingHead(GroundingLocator(LocatorConfig(8)), rng.normal(size=n), -0.2, rng.normal(size=n), np.ones(n) * 2)
+    (folder / "head.json").write_text(json.dumps(head.to_json()))
+    meta = json.loads((folder / "ensemble.json").read_text())
+    (folder / "ensemble.json").write_text(json.dumps(dict(meta, head="head.json")))
+    return folder
+
+
+def test_a_predictor_with_a_head_scores_through_it(head_folder):
+    pred = TMSPPredictor.from_pretrained(head_folder)
+    images, texts, trajs = inputs(b=3)
+    trajs = [place_like(), place_like(t=30, release=25), place_like(t=25, release=25)]
+    base, feats = pred.score_parts(images, texts, trajs)
+    assert feats.shape == (3, len(feature_names()))
+    np.testing.assert_allclose(feats[:, 0], base)  # the members' logit is the head's first input
+    p = pred.predict_proba(images, texts, trajs)
+    np.testing.assert_allclose(p, 1 / (1 + np.exp(-pred.head.logits(feats))), rtol=1e-12)
+    shutil.copytree(head_folder, head_folder.parent / "no_head", ignore=shutil.ignore_patterns("head.json", "locator"))
+    meta = json.loads((head_folder.parent / "no_head" / "ensemble.json").read_text())
+    meta.pop("head")
+    (head_folder.parent / "no_head" / "ensemble.json").write_text(json.dumps(meta))
+    plain = TMSPPredictor.from_pretrained(head_folder.parent / "no_head")
+    np.testing.assert_allclose(plain.predict_proba(images, texts, trajs), 1 / (1 + np.exp(-base)), rtol=1e-9)
+    assert plain.score_parts(images, texts, trajs)[1] is None
+
+
+def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
+    shutil.copytree(head_folder, tmp_path / "h", ignore=shutil.ignore_patterns("locator"))
+    with pytest.raises(FileNotFoundError, match="locator"):
+        TMSPPredictor.from_pretrained(tmp_path / "h")

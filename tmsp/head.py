@@ -1,0 +1,196 @@
+"""The grounding head: corrects the TMSP logit with where the trajectory goes relative to where the
+words point.
+
+The transformer reads "where is the blue pad" and "does the release point land on it" from a few
+thousand labelled chunks, and misses it for a policy that takes the object to the wrong pad. The
+locator (``tmsp.locator``) learns the first from many simulator-labelled scenes; this head measures
+the second directly: pixel distances in the frame between the target (destination) the locator finds
+and the points where the trajectory closes the gripper, opens it again, passes and ends, weighted by
+the task family the locator reads from the instruction. A logistic regression over those distances
+and the TMSP logit, fitted on labelled chunks (``scripts/fit_head.py``), gives the final logit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from tmsp.features import project_to_camera, resample_trajectory
+from tmsp.locator import FAMILIES, GroundingLocator, map_positions
+
+GEOMETRY = ("grasp_target", "no_grasp", "release_dest", "no_release", "final_dest", "path_target", "final_target")
+PATH_POINTS = 32  # the path is resampled to this many points for its closest approach to the target
+HEAD_VERSION = 1
+
+
+def feature_names() -> list[str]:
+    """Names of the head's inputs, in order."""
+    names = ["tmsp_logit", *(f"p_{f}" for f in FAMILIES), "target_mass", "dest_mass"]
+    return names + [f"{f}:{g}" for f in FAMILIES for g in ("tmsp_logit", *GEOMETRY)]
+
+
+def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple[int | None, int | None]:
+    """The step at which a planned (T, 8) trajectory first closes its gripper (channel 7 below
+    ``closed_below`` of its first value) and the first step after it at which it opens again; None
+    for a grasp that never happens (or a gripper that starts closed), and for a release that does not."""
+    grip = planned[:, 7]
+    if grip[0] <= 0:
+        return None, None
+    closed = np.flatnonzero(grip < closed_below * grip[0])
+    if not len(closed):
+        return None, None
+    opened = np.flatnonzero(grip[closed[0]:] >= closed_below * grip[0])
+    return int(closed[0]), int(closed[0] + opened[0]) if len(opened) else None
+
+
+def trajectory_points(traj: np.ndarray, camera: tuple[np.ndarray, np.ndarray, int]) -> dict[str, np.ndarray]:
+    """Where a (T, 8) trajectory acts, in pixels of the frame: ``grasp`` (the TCP where the gripper
+    closes; NaN if it never does), ``release`` and ``final`` (the table point under the TCP where it
+    opens again and at the end: a placed or pushed object rests there; NaN for no release) and
+    ``path`` (PATH_POINTS table points under the whole path)."""
+    k, e, size = camera
+    xyz = np.asarray(traj[:, :3], dtype=np.float64)
+    table = xyz.copy()
+    table[:, 2] = 0.0  # the table's surface
+
+    def pixels(points: np.ndarray) -> np.ndarray:
+        return project_to_camera(points, k, e, size)[:, :2] * size
+
+    grasp, release = grasp_release_steps(traj)
+    nan = np.full(2, np.nan)
+    return dict(grasp=pixels(xyz[grasp : grasp + 1])[0] if grasp is not None else nan,
+                release=pixels(table[release : release + 1])[0] if release is not None else nan,
+                final=pixels(table[-1:])[0],
+                path=pixels(resample_trajectory(table, PATH_POINTS)))
+
+
+def geometry_features(points: dict[str, np.ndarray], target: np.ndarray, dest: np.ndarray) -> np.ndarray:
+    """(len(GEOMETRY),) log1p pixel distances between the trajectory's points and the located target
+    and destination (pixels); a missing grasp or release gives distance 0 and its flag 1."""
+
+    def dist(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.log1p(np.linalg.norm(a - b)))
+
+    has_grasp, has_release = np.isfinite(points["grasp"]).all(), np.isfinite(points["release"]).all()
+    path_target = float(np.log1p(np.linalg.norm(points["path"] - target, axis=1).min()))
+    return np.array([
+        dist(points["grasp"], target) if has_grasp else 0.0, 0.0 if has_grasp else 1.0,
+        dist(points["release"], dest) if has_release else 0.0, 0.0 if has_release else 1.0,
+        dist(points["final"], dest), path_target, dist(points["final"], target),
+    ])
+
+
+def head_features(tmsp_logit: float, family_p: np.ndarray, target_mass: float, dest_mass: float,
+                  geometry: np.ndarray) -> np.ndarray:
+    """One chunk's input vector (``feature_names``): the TMSP logit and the geometry counted once per
+    family, weighted by that family's probability, so each family gets its own weights."""
+    per_family = np.outer(family_p, np.concatenate([[tmsp_logit], geometry])).ravel()
+    return np.concatenate([[tmsp_logit], family_p, [target_mass, dest_mass], per_family])
+
+
+class GroundingHead:
+    """A locator plus a logistic regression over ``feature_names`` (standardised inputs)."""
+
+    def __init__(self, locator: GroundingLocator, weights: Sequence[float] | np.ndarray, bias: float,
+                 mean: Sequence[float] | np.ndarray, std: Sequence[float] | np.ndarray):
+        n = len(feature_names())
+        if not (len(weights) == len(mean) == len(std) == n):
+            raise ValueError(f"head weights, mean and std must have {n} entries each, got {len(weights)}, "
+                             f"{len(mean)}, {len(std)}")
+        if min(std) <= 0:
+            raise ValueError(f"head std entries must be > 0, got min {min(std)}")
+        self.locator = locator.eval()
+        self.weights, self.bias = np.asarray(weights, np.float64), float(bias)
+        self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+
+    @torch.no_grad()
+    def features(self, tmsp_logits: np.ndarray, inputs: dict[str, torch.Tensor], trajectories: list[np.ndarray],
+                 cameras: list[tuple[np.ndarray, np.ndarray, int]]) -> np.ndarray:
+        """(B, n_features) for a batch: the TMSP logits (B,), the model inputs (frozen image and text
+        features), the validated trajectories and the (K, E, image size) cameras."""
+        maps, family = self.locator(inputs)
+        uv, mass = map_positions(maps)  # (B, 2, 2), (B, 2)
+        family_p = torch.softmax(family, -1).numpy()
+        rows = []
+        for i, traj in enumerate(trajectories):
+            size = cameras[i][2]
+            target, dest = uv[i, 0].numpy() * size, uv[i, 1].numpy() * size
+            geometry = geometry_features(trajectory_points(traj, cameras[i]), target, dest)
+            rows.append(head_features(float(tmsp_logits[i]), family_p[i], float(mass[i, 0]), float(mass[i, 1]), geometry))
+        return np.stack(rows)
+
+    def logits(self, features: np.ndarray) -> np.ndarray:
+        """(B,) final logits of (B, n_features) inputs."""
+        return ((features - self.mean) / self.std) @ self.weights + self.bias
+
+    def to_json(self) -> dict[str, Any]:
+        """The linear part as plain JSON (the locator is saved beside it)."""
+        return dict(format_version=HEAD_VERSION, format="tmsp-grounding-head", locator="locator", features=feature_names(),
+                    weights=self.weights.tolist(), bias=self.bias, mean=self.mean.tolist(), std=self.std.tolist())
+
+    @classmethod
+    def from_json(cls, locator: GroundingLocator, meta: dict[str, Any]) -> GroundingHead:
+        """Inverse of ``to_json``; refuses a head fitted on other inputs than this code computes."""
+        if meta.get("features") != feature_names():
+            raise ValueError(f"head features {meta.get('features')} differ from this code's {feature_names()}")
+        return cls(locator, meta["weights"], meta["bias"], meta["mean"], meta["std"])
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """L2-regularised logistic regression by Newton's method on standardised inputs:
+    (weights, bias, mean, std). ``l2`` is the penalty on the weights (not the bias)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.ndim != 2 or len(x) != len(y) or len(x) < 2:
+        raise ValueError(f"expected x (N, F) and y (N,) with N >= 2, got {x.shape} and {y.shape}")
+    mean, std = x.mean(0), x.std(0)
+    std[std < 1e-8] = 1.0  # a constant input keeps weight 0 under the penalty
+    z = np.hstack([(x - mean) / std, np.ones((len(x), 1))])
+    w = np.zeros(z.shape[1])
+    penalty = np.full(z.shape[1], l2)
+    penalty[-1] = 0.0
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-(z @ w)))
+        grad = z.T @ (p - y) + penalty * w
+        hess = (z * (p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    return w[:-1], float(w[-1]), mean, std
+
+
+def split_features(predictor, ds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(head inputs (N, F), labels (N,), the members' logits (N,)) of a ``TMSPDataset`` split,
+    scored scene by scene through ``predictor.score_parts`` (the product path); the predictor needs a
+    head (its locator computes the inputs; the weights are not used)."""
+    xs: list[np.ndarray] = []
+    ys: list[float] = []
+    zs: list[np.ndarray] = []
+    for scene in ds.scenes:
+        trajs = [s.planned for s in scene.samples]
+        z, x = predictor.score_parts(np.stack([scene.frame] * len(trajs)), [scene.instruction] * len(trajs), trajs,
+                                     cameras=[(scene.intrinsics, scene.extrinsics)] * len(trajs))
+        xs.append(x)
+        zs.append(z)
+        ys.extend(float(s.label) for s in scene.samples)
+    n = len(feature_names())
+    return (np.concatenate(xs) if xs else np.zeros((0, n)), np.array(ys), np.concatenate(zs) if zs else np.zeros(0))
+
+
+def choose_l2(x: np.ndarray, y: np.ndarray, candidates: Sequence[float] = (0.1, 1.0, 10.0, 100.0), folds: int = 5,
+              seed: int = 0) -> tuple[float, dict[float, float]]:
+    """The penalty with the best mean held-out AUROC over ``folds`` random folds, and each one's."""
+    from tmsp.metrics import auroc
+
+    fold = np.random.default_rng(seed).permutation(len(y)) % folds
+    scores = {}
+    for l2 in candidates:
+        held_out = []
+        for k in range(folds):
+            w, b, mean, std = fit_logistic(x[fold != k], y[fold != k], l2=l2)
+            held_out.append(auroc(((x[fold == k] - mean) / std) @ w + b, y[fold == k]))
+        scores[l2] = float(np.mean(held_out))
+    return max(scores, key=lambda k: scores[k]), scores
