@@ -68,9 +68,10 @@ def main(argv=None) -> int:
     head = GroundingHead(locator, w, b, mean, std)
     report = {}
     for d in a.data:
-        x, y, z = feats[(d, "test")]
-        if len(y) and 0 < y.mean() < 1:
-            report[d] = dict(n=len(y), auroc_before=auroc(z, y), auroc_after=auroc(head.logits(x), y))
+        x_test, y_test, z_test = feats[(d, "test")]
+        if len(y_test) and 0 < y_test.mean() < 1:
+            report[d] = dict(n=len(y_test), auroc_before=auroc(z_test, y_test),
+                             auroc_after=auroc(head.logits(x_test), y_test))
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)  # left by a killed run
     shutil.copytree(source, tmp)

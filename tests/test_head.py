@@ -150,3 +150,24 @@ def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
     shutil.copytree(head_folder, tmp_path / "h", ignore=shutil.ignore_patterns("locator"))
     with pytest.raises(FileNotFoundError, match="locator"):
         TMSPPredictor.from_pretrained(tmp_path / "h")
+
+
+def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):
+    from scripts.fit_head import main as fit_head
+    from tests.test_data import make_dataset
+    from tmsp.cli import run_main
+
+    (tmp_path / "ds").mkdir()
+    make_dataset(tmp_path / "ds", frame_size=128)
+    source = ensemble(tmp_path / "ens", [checkpoint(tmp_path / "a", 0, 1.0), checkpoint(tmp_path / "b", 1, 1.0)])
+    save_locator(tmp_path / "loc", GroundingLocator(LocatorConfig(8)), dict(metrics=dict(note="m")))
+    args = ["--locator", str(tmp_path / "loc"), "--data", str(tmp_path / "ds"), "--checkpoint", str(source)]
+    assert run_main(fit_head, [*args, "--out", str(tmp_path / "h"), "--val-only", "elsewhere"]) == 2
+    assert not (tmp_path / "h").exists()
+    assert fit_head([*args, "--out", str(tmp_path / "h")]) == 0
+    head = json.loads((tmp_path / "h" / "head.json").read_text())
+    assert head["fit_chunks"] == 16 and head["locator_metrics"] == dict(note="m")  # train 12 + val 4
+    pred = TMSPPredictor.from_pretrained(tmp_path / "h")
+    assert pred.head is not None and pred.threshold == 0.4  # the source's threshold, until chosen again
+    assert run_main(fit_head, [*args, "--out", str(tmp_path / "h")]) == 2  # it exists: refused
+    assert run_main(fit_head, [*args, "--checkpoint", str(tmp_path / "h"), "--out", str(tmp_path / "h2")]) == 2
