@@ -9,7 +9,8 @@ A dataset named in --val-only gives its val chunks only: the members were traine
 split, so their logit there is over-confident and would get too much weight. The L2 penalty is
 chosen by 5-fold cross-validated AUROC, then the head is fitted on all the chunks. OUT (must not exist; written whole or not at all) is a copy of --checkpoint with the
 locator in OUT/locator, the head in OUT/head.json and ensemble.json naming it; the test split of each
-dataset is reported before and after the head in ensemble.json's ``head_metrics``. The decision
+dataset is reported before and after the head in ensemble.json's ``head_metrics`` (the source's
+``metrics`` and ``threshold_validation``, of its scores without the head, get the suffix ``_before_head``). The decision
 threshold is kept from --checkpoint: choose it again for the new scores (scripts/choose_threshold.py).
 """
 
@@ -78,6 +79,9 @@ def main(argv=None) -> int:
     shutil.copytree(a.locator, tmp / "locator")
     write_json_atomic(tmp / "head.json", dict(head.to_json(), l2=l2, l2_val_auroc={str(k): v for k, v in l2_scores.items()},
                                               fit_splits=[f"{d}:{s}" for d, s in fit], fit_chunks=len(y), locator_metrics=locator_meta.get("metrics")))
+    for key in ("metrics", "threshold_validation"):  # of the source's scores without the head
+        if key in meta:
+            meta[f"{key}_before_head"] = meta.pop(key)
     meta.update(head="head.json", head_metrics=report, head_source=dict(checkpoint=str(source), locator=a.locator))
     write_json_atomic(tmp / ENSEMBLE_FILE, meta)
     tmp.rename(out)
