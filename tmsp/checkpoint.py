@@ -20,15 +20,22 @@ WEIGHTS, META = "model.safetensors", "config.json"
 
 def save_checkpoint(folder: str | Path, model: TMSPModel, metadata: dict[str, Any]) -> Path:
     """Write ``folder/model.safetensors`` and ``folder/config.json`` (each atomically)."""
+    meta = dict(format_version=CHECKPOINT_VERSION, model=config_to_dict(model.cfg), **metadata)
+    return save_weights_and_json(folder, model, WEIGHTS, META, meta)
+
+
+def save_weights_and_json(folder: str | Path, model: torch.nn.Module, weights: str, meta_name: str,
+                          meta: dict[str, Any]) -> Path:
+    """``folder/weights`` (the model's state dict, safetensors) and ``folder/meta_name`` (JSON), each
+    written under a temporary name and then renamed."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / (WEIGHTS + ".tmp")
+    tmp = folder / (weights + ".tmp")
     save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(tmp))
-    os.replace(tmp, folder / WEIGHTS)
-    meta = dict(format_version=CHECKPOINT_VERSION, model=config_to_dict(model.cfg), **metadata)
-    tmp_meta = folder / (META + ".tmp")
+    os.replace(tmp, folder / weights)
+    tmp_meta = folder / (meta_name + ".tmp")
     tmp_meta.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
-    os.replace(tmp_meta, folder / META)
+    os.replace(tmp_meta, folder / meta_name)
     return folder
 
 

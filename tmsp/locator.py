@@ -10,18 +10,16 @@ Reads top-down: the module -> reading positions off its maps -> training -> chec
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import nn
 
-from tmsp.checkpoint import read_versioned_json
+from tmsp.checkpoint import read_versioned_json, save_weights_and_json
 from tmsp.config import ModelConfig
 from tmsp.model import GroundingMaps, _sentence, grounding_label_count, grounding_loss
 
@@ -210,16 +208,8 @@ def scene_features(frames: np.ndarray, instructions: list[str], families: list[s
 # ----- checkpoint I/O ---------------------------------------------------------------------------------
 def save_locator(folder: str | Path, model: GroundingLocator, metadata: dict[str, Any]) -> Path:
     """``folder/locator.safetensors`` and ``folder/locator.json``, each written then renamed."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / (WEIGHTS + ".tmp")
-    save_file({k: v.detach().contiguous() for k, v in model.state_dict().items()}, str(tmp))
-    os.replace(tmp, folder / WEIGHTS)
     meta = dict(format_version=LOCATOR_VERSION, format="tmsp-locator", config=asdict(model.cfg), **metadata)
-    tmp_meta = folder / (META + ".tmp")
-    tmp_meta.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str))
-    os.replace(tmp_meta, folder / META)
-    return folder
+    return save_weights_and_json(folder, model, WEIGHTS, META, meta)
 
 
 def load_locator(folder: str | Path) -> tuple[GroundingLocator, dict[str, Any]]:
