@@ -150,6 +150,10 @@ def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
     shutil.copytree(head_folder, tmp_path / "h", ignore=shutil.ignore_patterns("locator"))
     with pytest.raises(FileNotFoundError, match="locator"):
         TMSPPredictor.from_pretrained(tmp_path / "h")
+    meta = json.loads((tmp_path / "h" / "head.json").read_text())
+    (tmp_path / "h" / "head.json").write_text(json.dumps(dict(meta, locator="../elsewhere")))
+    with pytest.raises(ValueError, match="must be a folder inside"):
+        TMSPPredictor.from_pretrained(tmp_path / "h")
 
 
 def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):

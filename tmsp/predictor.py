@@ -149,7 +149,7 @@ class TMSPPredictor:
         logits, features = self.score_parts(images, instructions, trajectories, cameras)
         if self.head is not None:
             logits = self.head.logits(features)
-        p = 1.0 / (1.0 + np.exp(-logits))
+        p = torch.sigmoid(torch.from_numpy(logits)).numpy()
         if not np.isfinite(p).all():
             raise FloatingPointError("the model returned a non-finite probability")
         return p
@@ -208,7 +208,10 @@ def read_head(folder: str | Path, name: str):
 
     path = Path(folder) / name
     meta = read_versioned_json(path, HEAD_VERSION, "grounding head")
-    locator, _ = load_locator(Path(folder) / meta.get("locator", "locator"))
+    where = str(meta.get("locator", "locator"))
+    if Path(where).is_absolute() or ".." in Path(where).parts:
+        raise ValueError(f"{path}: 'locator' must be a folder inside {folder}, got {where!r}")
+    locator, _ = load_locator(Path(folder) / where)
     return GroundingHead.from_json(locator, meta)
 
 
