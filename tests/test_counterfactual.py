@@ -201,7 +201,9 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
     p_own = predictor.predict_proba(*args, [it["instruction"] for it in items], trajs, cameras=cams)
     assert result["overall"]["mean_p"] == pytest.approx(float(p_alt.mean()), abs=1e-5)
     assert result["overall"]["rejected"] == pytest.approx(float((p_alt < predictor.threshold).mean()))
-    assert not np.allclose(p_alt, p_own)  # the words were swapped, not the samples' own scored
+    # The words were swapped, not the samples' own scored (relative: on these random frames and
+    # trajectories the shipped head's p is near 0, under allclose's absolute tolerance).
+    assert not np.allclose(p_alt, p_own, rtol=1e-3, atol=0)
     assert result["overall"]["own"]["mean_p"] == pytest.approx(float(p_own.mean()), abs=1e-5)
 
 

@@ -71,14 +71,20 @@ def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, p
     from tmsp_gym.decision import raised_threshold
     from tmsp_gym.filter import TMSPSafetyFilter
 
-    f = TMSPSafetyFilter(env, predictor, threshold=0.001)  # the shipped raise (0.5), a threshold that passes all
-    assert f.raise_per_failure == predictor.raise_per_failure == 0.5
-    f.reset(seed=5)
+    probe = TMSPSafetyFilter(env, predictor)
+    probe.reset(seed=5)
     wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
+    a = probe.adapter
+    p = predictor.predict_proba(a.frame()[None], [a.instruction()], [a.trajectory(wrong.actions)],
+                                cameras=[a.camera()])[0]
+    threshold = p / 2  # passes this chunk, so the simulator runs it; the shipped raise (1.5)
+    f = TMSPSafetyFilter(env, predictor, threshold=threshold)
+    assert f.raise_per_failure == predictor.raise_per_failure == 1.5
+    f.reset(seed=5)
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"]  # the simulator says: failed
     _, _, _, _, info = f.step(wrong)
-    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(0.001, 1, 0.5))
+    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(threshold, 1, 1.5))
     assert f.stats.wasted_executions >= 1
 
 
