@@ -21,7 +21,7 @@ from torch import nn
 
 from tmsp.checkpoint import read_versioned_json, save_weights_and_json
 from tmsp.config import ModelConfig
-from tmsp.model import GroundingMaps, _sentence, grounding_label_count, grounding_loss
+from tmsp.model import GroundingMaps, _sentence, _usable_labels, grounding_label_count, grounding_loss
 
 FAMILIES = ("pick", "place", "push")
 LOCATOR_VERSION = 1
@@ -130,7 +130,7 @@ def locator_metrics(model: GroundingLocator, feats: dict[str, torch.Tensor], idx
     out: dict[str, Any] = dict(family_accuracy=float(torch.cat(family).float().mean()))
     w = logits.shape[-1]
     for k, name in enumerate(("target", "destination")):
-        ok = torch.isfinite(uv[:, k]).all(-1) & (uv[:, k] >= 0).all(-1) & (uv[:, k] < 1).all(-1)
+        ok = _usable_labels(uv)[:, k]
         cell = (uv[ok, k] * w).long()
         peak = logits[ok, k].flatten(1).argmax(-1)
         err = (read[ok, k] - uv[ok, k]).norm(dim=-1) * 128

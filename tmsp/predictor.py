@@ -117,11 +117,11 @@ class TMSPPredictor:
             self._image_cache.popitem(last=False)
         return {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in IMAGE_FEATURES}
 
-    def _trajectory_batch(self, trajectories, cameras) -> tuple[torch.Tensor, torch.Tensor]:
+    def _trajectory_batch(self, trajectories: list[np.ndarray], cameras) -> tuple[torch.Tensor, torch.Tensor]:
+        """Model inputs of trajectories already checked by ``validate_trajectory``."""
         cfg = self.model.cfg
         feats, lengths = [], []
         for i, traj in enumerate(trajectories):
-            traj = validate_trajectory(traj)
             cam = None
             if cfg.camera_traj:
                 k, e = cameras[i]
