@@ -77,14 +77,14 @@ def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, p
     a = probe.adapter
     p = predictor.predict_proba(a.frame()[None], [a.instruction()], [a.trajectory(wrong.actions)],
                                 cameras=[a.camera()])[0]
-    threshold = p / 2  # passes this chunk, so the simulator runs it; the shipped raise (1.5)
+    threshold = p / 2  # passes this chunk, so the simulator runs it; the shipped raise (test_predictor pins it)
     f = TMSPSafetyFilter(env, predictor, threshold=threshold)
-    assert f.raise_per_failure == predictor.raise_per_failure == 1.5
+    assert f.raise_per_failure == predictor.raise_per_failure > 0
     f.reset(seed=5)
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"]  # the simulator says: failed
     _, _, _, _, info = f.step(wrong)
-    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(threshold, 1, 1.5))
+    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(threshold, 1, predictor.raise_per_failure))
     assert f.stats.wasted_executions >= 1
 
 

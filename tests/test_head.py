@@ -14,21 +14,36 @@ from tests.test_ensemble import CAMERA, checkpoint, ensemble
 from tests.test_predictor import inputs
 from tmsp.features import project_to_camera
 from tmsp.head import (
+    DISPLACED_M,
     GEOMETRY,
     PATH_POINTS,
     GroundingHead,
     choose_l2,
+    chunk_feature_names,
+    chunk_measurements,
     feature_names,
     fit_logistic,
     geometry_features,
     grasp_release_steps,
     head_features,
+    one_state_head,
+    rest_position,
+    split_by_state,
+    start_displaced,
     trajectory_points,
 )
 from tmsp.locator import GroundingLocator, LocatorConfig, save_locator
 from tmsp.predictor import TMSPPredictor
 
 K, E = np.asarray(CAMERA["intrinsics"]), np.asarray(CAMERA["extrinsics"])
+REST = np.array([0.0, -0.1, 0.05])  # where place_like starts
+
+
+def make_head(weights, bias, mean, std, low=None, high=None, locator=None):
+    n = len(feature_names())
+    low = np.full(n, -1e9) if low is None else low
+    high = np.full(n, 1e9) if high is None else high
+    return GroundingHead(locator or GroundingLocator(LocatorConfig(8)), weights, bias, mean, std, REST, low, high)
 
 
 def place_like(t=20, grasp=5, release=12):
@@ -75,11 +90,55 @@ def test_geometry_features_values_and_missing_points():
 
 def test_head_features_weigh_the_geometry_by_family():
     x = head_features(1.5, np.array([0.2, 0.8, 0.0]), 0.9, 0.4, np.arange(len(GEOMETRY), dtype=float))
-    names = feature_names()
+    names = chunk_feature_names()
     assert len(x) == len(names)
     assert x[names.index("tmsp_logit")] == 1.5 and x[names.index("dest_mass")] == 0.4
     assert x[names.index("place:final_dest")] == pytest.approx(0.8 * 4) and x[names.index("push:final_dest")] == 0.0
     assert x[names.index("pick:tmsp_logit")] == pytest.approx(0.2 * 1.5)
+
+
+def test_the_start_state_puts_the_measurements_in_its_own_slot():
+    traj = place_like()
+    assert not start_displaced(traj, REST)
+    assert start_displaced(traj, REST + [0.0, 0.0, DISPLACED_M * 1.01])
+    assert not start_displaced(traj, REST + [0.0, DISPLACED_M * 0.99, 0.0])
+    m = np.arange(1.0, len(chunk_feature_names()) + 1)
+    names = feature_names()
+    rest, displaced = split_by_state(m, False), split_by_state(m, True)
+    assert len(rest) == len(names) == 2 * len(m) + 1
+    assert rest[names.index("rest:dest_mass")] == m[chunk_feature_names().index("dest_mass")]
+    assert rest[names.index("displaced:dest_mass")] == 0.0 and rest[-1] == 0.0
+    np.testing.assert_array_equal(displaced[len(m):-1], m)
+    assert not displaced[: len(m)].any() and displaced[names.index("displaced")] == 1.0
+    starts = [place_like() + [dx, 0, 0, 0, 0, 0, 0, 0] for dx in (0.0, 0.01, 0.5)]
+    np.testing.assert_allclose(rest_position(starts), REST + [0.01, 0.0, 0.0], atol=1e-7)
+    with pytest.raises(ValueError, match="rest pose"):
+        rest_position([])
+
+
+def test_the_head_clips_its_inputs_to_the_fitted_range():
+    n = len(feature_names())
+    head = make_head(np.ones(n), 0.0, np.zeros(n), np.ones(n), low=np.full(n, -1.0), high=np.full(n, 2.0))
+    x = np.zeros((3, n))
+    x[1, 0], x[2, 0] = 1.5, 1e6
+    np.testing.assert_allclose(head.logits(x), [0.0, 1.5, 2.0])  # far outside: no more sure than the range's edge
+    with pytest.raises(ValueError, match="low must be <= high"):
+        make_head(np.ones(n), 0.0, np.zeros(n), np.ones(n), low=np.full(n, 3.0), high=np.full(n, 2.0))
+
+
+def test_a_one_state_head_scores_a_chunk_the_same_from_either_start():
+    rng = np.random.default_rng(2)
+    k = len(chunk_feature_names())
+    m = rng.normal(size=(400, k)) * rng.uniform(0.5, 3.0, k) + rng.normal(size=k)
+    y = (rng.random(400) < 1 / (1 + np.exp(-(m[:, 0] - m[:, 3])))).astype(float)
+    displaced = rng.random(400) < 0.4
+    x = np.stack([split_by_state(row, bool(d)) for row, d in zip(m, displaced)])
+    np.testing.assert_array_equal(chunk_measurements(x), m)
+    w, b, mean, std = one_state_head(x, y, l2=1.0)
+    head = make_head(w, b, mean, std)
+    w1, b1, mean1, std1 = fit_logistic(m, y, l2=1.0)  # the same fit without the state split
+    np.testing.assert_allclose(head.logits(x), ((m - mean1) / std1) @ w1 + b1, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(head.logits(x[:1]), head.logits(split_by_state(m[0], not displaced[0])[None]), rtol=1e-12)
 
 
 def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
@@ -101,16 +160,21 @@ def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
 
 def test_head_json_round_trip_and_refusals():
     n = len(feature_names())
-    head = GroundingHead(GroundingLocator(LocatorConfig(8)), np.arange(n) / n, 0.5, np.zeros(n), np.ones(n))
+    head = make_head(np.arange(n) / n, 0.5, np.zeros(n), np.ones(n), low=-np.arange(n), high=np.arange(n))
     meta = head.to_json()
-    again = GroundingHead.from_json(head.locator, json.loads(json.dumps(meta)))
-    np.testing.assert_array_equal(again.weights, head.weights)
+    again = GroundingHead.from_json(head.locator, json.loads(json.dumps(meta, allow_nan=False)))
+    for name in ("weights", "mean", "std", "low", "high", "rest"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(head, name))
     with pytest.raises(ValueError, match="differ from this code"):
         GroundingHead.from_json(head.locator, dict(meta, features=meta["features"][:-1]))
+    with pytest.raises(ValueError, match="differ from this code"):
+        GroundingHead.from_json(head.locator, dict(meta, displaced_m=0.1))
     with pytest.raises(ValueError, match="entries each"):
-        GroundingHead(head.locator, [0.0], 0.0, [0.0], [1.0])
+        make_head([0.0], 0.0, [0.0], [1.0])
     with pytest.raises(ValueError, match="std entries must be > 0"):
-        GroundingHead(head.locator, np.zeros(n), 0.0, np.zeros(n), np.zeros(n))
+        make_head(np.zeros(n), 0.0, np.zeros(n), np.zeros(n))
+    with pytest.raises(ValueError, match="rest must be a finite TCP position"):
+        GroundingHead(head.locator, np.zeros(n), 0.0, np.zeros(n), np.ones(n), [0.0, 0.0], head.low, head.high)
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +185,7 @@ def head_folder(tmp_path_factory):
     save_locator(folder / "locator", GroundingLocator(LocatorConfig(8)), {})
     n = len(feature_names())
     rng = np.random.default_rng(1)
-    head = GroundingHead(GroundingLocator(LocatorConfig(8)), rng.normal(size=n), -0.2, rng.normal(size=n), np.ones(n) * 2)
+    head = make_head(rng.normal(size=n), -0.2, rng.normal(size=n), np.ones(n) * 2)
     (folder / "head.json").write_text(json.dumps(head.to_json()))
     meta = json.loads((folder / "ensemble.json").read_text())
     (folder / "ensemble.json").write_text(json.dumps(dict(meta, head="head.json")))
@@ -134,7 +198,11 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
     trajs = [place_like(), place_like(t=30, release=25), place_like(t=25, release=25)]
     base, feats = pred.score_parts(images, texts, trajs)
     assert feats.shape == (3, len(feature_names()))
-    np.testing.assert_allclose(feats[:, 0], base)  # the members' logit is the head's first input
+    np.testing.assert_allclose(feats[:, 0], base)  # the members' logit is the head's first input (at rest)
+    moved = [t + [0, 0, 0.2, 0, 0, 0, 0, 0] for t in trajs]  # the same chunks from a displaced start
+    base_moved, feats_moved = pred.score_parts(images, texts, moved)
+    np.testing.assert_allclose(feats_moved[:, len(chunk_feature_names())], base_moved)
+    assert not feats[:, -1].any() and feats_moved[:, -1].all()
     p = pred.predict_proba(images, texts, trajs)
     np.testing.assert_allclose(p, 1 / (1 + np.exp(-pred.head.logits(feats))), rtol=1e-12)
     shutil.copytree(head_folder, head_folder.parent / "no_head", ignore=shutil.ignore_patterns("head.json", "locator"))
@@ -156,7 +224,8 @@ def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
         TMSPPredictor.from_pretrained(tmp_path / "h")
 
 
-def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):
+def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path, monkeypatch):
+    import scripts.fit_head
     from scripts.fit_head import main as fit_head
     from tests.test_data import make_dataset
     from tmsp.cli import run_main
@@ -167,11 +236,25 @@ def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(
     save_locator(tmp_path / "loc", GroundingLocator(LocatorConfig(8)), dict(metrics=dict(note="m")))
     args = ["--locator", str(tmp_path / "loc"), "--data", str(tmp_path / "ds"), "--checkpoint", str(source)]
     assert run_main(fit_head, [*args, "--out", str(tmp_path / "h"), "--val-only", "elsewhere"]) == 2
+    # 16 chunks cannot weigh two start states apart: refused unless one set of weights is asked for
+    assert run_main(fit_head, [*args, "--out", str(tmp_path / "h")]) == 2
     assert not (tmp_path / "h").exists()
+    assert fit_head([*args, "--out", str(tmp_path / "one"), "--one-state"]) == 0
+    one = json.loads((tmp_path / "one" / "head.json").read_text())
+    k = len(chunk_feature_names())
+    assert one["one_state"] and one["weights"][:k] == one["weights"][k : 2 * k] and one["weights"][-1] == 0.0
+    monkeypatch.setattr(scripts.fit_head, "MIN_PER_STATE", 0)
     assert fit_head([*args, "--out", str(tmp_path / "h")]) == 0
     head = json.loads((tmp_path / "h" / "head.json").read_text())
     assert head["fit_chunks"] == 16 and head["locator_metrics"] == dict(note="m")  # train 12 + val 4
+    assert head["rest_from"] == [str(tmp_path / "ds")] and len(head["rest"]) == 3 and not head["one_state"]
     pred = TMSPPredictor.from_pretrained(tmp_path / "h")
     assert pred.head is not None and pred.threshold == 0.4  # the source's threshold, until chosen again
     assert run_main(fit_head, [*args, "--out", str(tmp_path / "h")]) == 2  # it exists: refused
     assert run_main(fit_head, [*args, "--checkpoint", str(tmp_path / "h"), "--out", str(tmp_path / "h2")]) == 2
+    shutil.copytree(tmp_path / "ds", tmp_path / "after")
+    manifest = json.loads((tmp_path / "after" / "manifest.json").read_text())
+    (tmp_path / "after" / "manifest.json").write_text(json.dumps(dict(manifest, lead_in="noisy_expert")))
+    lead_in_only = ["--locator", str(tmp_path / "loc"), "--data", str(tmp_path / "after"), "--checkpoint", str(source)]
+    assert run_main(fit_head, [*lead_in_only, "--out", str(tmp_path / "h3")]) == 2  # no chunks from a reset: no rest pose
+    assert not (tmp_path / "h3").exists()

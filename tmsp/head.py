@@ -8,6 +8,12 @@ the second directly: pixel distances in the frame between the target (destinatio
 and the points where the trajectory closes the gripper, opens it again, passes and ends, weighted by
 the task family the locator reads from the instruction. A logistic regression over those distances
 and the TMSP logit, fitted on labelled chunks (``scripts/fit_head.py``), gives the final logit.
+
+The same chunk is worth less after a failed execution (the object knocked aside, the arm mid-way):
+the head keeps two sets of weights, one for chunks that start at the arm's rest pose (the first
+attempt after a reset) and one for chunks that start displaced from it (after an execution). Inputs
+are clipped to the range the head was fitted on, so a scene unlike any seen cannot drive it to a
+certainty it never learned.
 """
 
 from __future__ import annotations
@@ -23,13 +29,42 @@ from tmsp.locator import FAMILIES, GroundingLocator, map_positions
 
 GEOMETRY = ("grasp_target", "no_grasp", "release_dest", "no_release", "final_dest", "path_target", "final_target")
 PATH_POINTS = 32  # the path is resampled to this many points for its closest approach to the target
-HEAD_VERSION = 1
+# A chunk starting farther than this from the rest pose uses the displaced weights. From a reset the
+# start lies within 6 cm of it (99th percentile 5.5-5.9 cm); after a failed execution 95 % lie beyond.
+DISPLACED_M = 0.06
+STATES = ("rest", "displaced")
+HEAD_VERSION = 2
+Vector = Sequence[float] | np.ndarray
+
+
+def chunk_feature_names() -> list[str]:
+    """Names of one chunk's measurements (``head_features``), before the state split."""
+    names = ["tmsp_logit", *(f"p_{f}" for f in FAMILIES), "target_mass", "dest_mass"]
+    return names + [f"{f}:{g}" for f in FAMILIES for g in ("tmsp_logit", *GEOMETRY)]
 
 
 def feature_names() -> list[str]:
-    """Names of the head's inputs, in order."""
-    names = ["tmsp_logit", *(f"p_{f}" for f in FAMILIES), "target_mass", "dest_mass"]
-    return names + [f"{f}:{g}" for f in FAMILIES for g in ("tmsp_logit", *GEOMETRY)]
+    """Names of the head's inputs, in order: every measurement once per start state, and the state."""
+    return [f"{state}:{name}" for state in STATES for name in chunk_feature_names()] + ["displaced"]
+
+
+def start_displaced(traj: np.ndarray, rest: np.ndarray) -> bool:
+    """Whether a (T, 8) trajectory starts more than DISPLACED_M from the rest TCP position ``rest``."""
+    return bool(np.linalg.norm(np.asarray(traj[0, :3], np.float64) - rest) > DISPLACED_M)
+
+
+def rest_position(trajectories: Sequence[np.ndarray]) -> np.ndarray:
+    """The rest TCP position (3,): the median start of trajectories proposed right after a reset."""
+    if not len(trajectories):
+        raise ValueError("need at least one trajectory proposed after a reset to find the rest pose")
+    return np.median(np.stack([np.asarray(t[0, :3], np.float64) for t in trajectories]), axis=0)
+
+
+def split_by_state(measurements: np.ndarray, displaced: bool) -> np.ndarray:
+    """A chunk's head input (``feature_names``): its measurements in the slot of its start state."""
+    zeros = np.zeros_like(measurements)
+    pair = (zeros, measurements) if displaced else (measurements, zeros)
+    return np.concatenate([*pair, [float(displaced)]])
 
 
 def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple[int | None, int | None]:
@@ -85,26 +120,34 @@ def geometry_features(points: dict[str, np.ndarray], target: np.ndarray, dest: n
 
 def head_features(tmsp_logit: float, family_p: np.ndarray, target_mass: float, dest_mass: float,
                   geometry: np.ndarray) -> np.ndarray:
-    """One chunk's input vector (``feature_names``): the TMSP logit and the geometry counted once per
-    family, weighted by that family's probability, so each family gets its own weights."""
+    """One chunk's measurements (``chunk_feature_names``): the TMSP logit and the geometry counted once
+    per family, weighted by that family's probability, so each family gets its own weights."""
     per_family = np.outer(family_p, np.concatenate([[tmsp_logit], geometry])).ravel()
     return np.concatenate([[tmsp_logit], family_p, [target_mass, dest_mass], per_family])
 
 
 class GroundingHead:
-    """A locator plus a logistic regression over ``feature_names`` (standardised inputs)."""
+    """A locator plus a logistic regression over ``feature_names`` (standardised inputs, clipped to
+    [low, high], the range it was fitted on). ``rest`` is the TCP position (3,) chunks start from
+    after a reset."""
 
-    def __init__(self, locator: GroundingLocator, weights: Sequence[float] | np.ndarray, bias: float,
-                 mean: Sequence[float] | np.ndarray, std: Sequence[float] | np.ndarray):
+    def __init__(self, locator: GroundingLocator, weights: Vector, bias: float, mean: Vector, std: Vector,
+                 rest: Vector, low: Vector, high: Vector):
         n = len(feature_names())
-        if not (len(weights) == len(mean) == len(std) == n):
-            raise ValueError(f"head weights, mean and std must have {n} entries each, got {len(weights)}, "
-                             f"{len(mean)}, {len(std)}")
+        lengths = [len(v) for v in (weights, mean, std, low, high)]
+        if set(lengths) != {n}:
+            raise ValueError(f"head weights, mean, std, low and high must have {n} entries each, got {lengths}")
         if min(std) <= 0:
             raise ValueError(f"head std entries must be > 0, got min {min(std)}")
+        if np.any(np.asarray(low) > np.asarray(high)):
+            raise ValueError("head low must be <= high everywhere")
+        if np.shape(rest) != (3,) or not np.isfinite(rest).all():
+            raise ValueError(f"head rest must be a finite TCP position (x, y, z), got {rest!r}")
         self.locator = locator.eval()
         self.weights, self.bias = np.asarray(weights, np.float64), float(bias)
         self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+        self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+        self.rest = np.asarray(rest, np.float64)
 
     @torch.no_grad()
     def features(self, tmsp_logits: np.ndarray, inputs: dict[str, torch.Tensor], trajectories: list[np.ndarray],
@@ -119,24 +162,28 @@ class GroundingHead:
             size = cameras[i][2]
             target, dest = uv[i, 0].numpy() * size, uv[i, 1].numpy() * size
             geometry = geometry_features(trajectory_points(traj, cameras[i]), target, dest)
-            rows.append(head_features(float(tmsp_logits[i]), family_p[i], float(mass[i, 0]), float(mass[i, 1]), geometry))
+            measured = head_features(float(tmsp_logits[i]), family_p[i], float(mass[i, 0]), float(mass[i, 1]), geometry)
+            rows.append(split_by_state(measured, start_displaced(traj, self.rest)))
         return np.stack(rows)
 
     def logits(self, features: np.ndarray) -> np.ndarray:
         """(B,) final logits of (B, n_features) inputs."""
-        return ((features - self.mean) / self.std) @ self.weights + self.bias
+        clipped = np.clip(features, self.low, self.high)
+        return ((clipped - self.mean) / self.std) @ self.weights + self.bias
 
     def to_json(self) -> dict[str, Any]:
         """The linear part as plain JSON (the locator is saved beside it)."""
         return dict(format_version=HEAD_VERSION, format="tmsp-grounding-head", locator="locator", features=feature_names(),
-                    weights=self.weights.tolist(), bias=self.bias, mean=self.mean.tolist(), std=self.std.tolist())
+                    weights=self.weights.tolist(), bias=self.bias, mean=self.mean.tolist(), std=self.std.tolist(),
+                    low=self.low.tolist(), high=self.high.tolist(), rest=self.rest.tolist(), displaced_m=DISPLACED_M)
 
     @classmethod
     def from_json(cls, locator: GroundingLocator, meta: dict[str, Any]) -> GroundingHead:
         """Inverse of ``to_json``; refuses a head fitted on other inputs than this code computes."""
-        if meta.get("features") != feature_names():
-            raise ValueError(f"head features {meta.get('features')} differ from this code's {feature_names()}")
-        return cls(locator, meta["weights"], meta["bias"], meta["mean"], meta["std"])
+        if meta.get("features") != feature_names() or meta.get("displaced_m") != DISPLACED_M:
+            raise ValueError(f"head features {meta.get('features')} (displaced beyond {meta.get('displaced_m')} m) differ "
+                             f"from this code's {feature_names()} (beyond {DISPLACED_M} m)")
+        return cls(locator, meta["weights"], meta["bias"], meta["mean"], meta["std"], meta["rest"], meta["low"], meta["high"])
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
@@ -160,6 +207,23 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int 
         if np.abs(step).max() < 1e-10:
             break
     return w[:-1], float(w[-1]), mean, std
+
+
+def chunk_measurements(x: np.ndarray) -> np.ndarray:
+    """(N, ``chunk_feature_names``) from head inputs (N, ``feature_names``): each chunk's measurements,
+    whichever state slot holds them (the other is zero)."""
+    k = len(chunk_feature_names())
+    return x[:, :k] + x[:, k : 2 * k]
+
+
+def one_state_head(x: np.ndarray, y: np.ndarray, l2: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Fit one set of weights for both start states on head inputs ``x`` (N, ``feature_names``):
+    (weights, bias, mean, std) in that layout, each state's slot with the same weights. For fit data
+    with too few chunks after an execution to weigh them apart."""
+    w, b, mean, std = fit_logistic(chunk_measurements(x), y, l2=l2)
+    per_unit = w / std
+    n = len(feature_names())
+    return np.concatenate([per_unit, per_unit, [0.0]]), float(b - per_unit @ mean), np.zeros(n), np.ones(n)
 
 
 def split_features(predictor, ds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
