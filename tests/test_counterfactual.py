@@ -202,7 +202,7 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
     assert result["overall"]["mean_p"] == pytest.approx(float(p_alt.mean()), abs=1e-5)
     assert result["overall"]["rejected"] == pytest.approx(float((p_alt < predictor.threshold).mean()))
     # The words were swapped, not the samples' own scored (relative: on these random frames and
-    # trajectories the shipped head's p is near 0, under allclose's absolute tolerance).
+    # trajectories the shipped head's p can be near 0, under allclose's absolute tolerance).
     assert not np.allclose(p_alt, p_own, rtol=1e-3, atol=0)
     assert result["overall"]["own"]["mean_p"] == pytest.approx(float(p_own.mean()), abs=1e-5)
 
