@@ -18,6 +18,8 @@ from collections.abc import Sequence
 
 from tmsp.cli import make_parser, run_main, setup_logging
 
+LEAD_INS = ("noisy_expert", "bc")  # tmsp_gym.collect.LEAD_INS, without importing the simulator before parsing
+
 DEFAULT_ENV_IDS = ["TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"]
 
 
@@ -28,6 +30,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed-offset", type=int, default=0, help="first seed, past GROUNDING_SEED_BASE")
     p.add_argument("--env-ids", nargs="+", default=DEFAULT_ENV_IDS, help="tasks, in turn")
     p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels")
+    p.add_argument("--lead-in", choices=LEAD_INS, default=None,
+                   help="run this policy's chunks until one fails before the frame (the state after a failure)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     if a.scenes < 1 or a.seed_offset < 0:
@@ -36,7 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     seeds = [GROUNDING_SEED_BASE + a.seed_offset + i for i in range(a.scenes)]
-    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size)
+    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size, a.lead_in)
     path = save_grounding_scenes(a.out, scenes)
     print(json.dumps(dict(out=str(path), scenes=len(seeds), seconds=round(time.perf_counter() - t0, 1))))
     return 0

@@ -10,7 +10,6 @@ scenes' metrics as JSON and writes them into the locator's metadata.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import sys
@@ -20,31 +19,6 @@ from pathlib import Path
 from tmsp.cli import make_parser, run_main, setup_logging
 
 log = logging.getLogger("train_locator")
-
-
-def load_scene_features(paths: list[str]) -> dict:
-    """Cached features of the scene files (computed on first use)."""
-    import numpy as np
-    import torch
-    from safetensors.torch import load_file, save_file
-
-    key = hashlib.sha256(json.dumps([(Path(p).name, Path(p).stat().st_size) for p in paths]).encode()).hexdigest()[:16]
-    cache = Path(paths[0]).with_name(f"{Path(paths[0]).stem}.features-{key}.safetensors")
-    if cache.is_file():
-        return load_file(str(cache))
-    from tmsp.encoders import ImageEncoder, TextEncoder
-    from tmsp.locator import scene_features
-
-    arrays = [np.load(p) for p in paths]
-    cat = {k: np.concatenate([a[k] for a in arrays]) for k in ("frames", "instructions", "families", "target_uv", "dest_uv")}
-    log.info("computing features of %d scenes (once)", len(cat["frames"]))
-    with torch.no_grad():
-        feats = scene_features(cat["frames"], [str(s) for s in cat["instructions"]], [str(s) for s in cat["families"]],
-                               cat["target_uv"], cat["dest_uv"], ImageEncoder(), TextEncoder())
-    tmp = cache.with_name(cache.name + ".tmp")
-    save_file({k: v.contiguous() for k, v in feats.items()}, str(tmp))
-    tmp.replace(cache)
-    return feats
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -67,12 +41,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise FileNotFoundError(f"scene file {path} not found (write it with scripts/collect_grounding.py)")
     import torch
 
-    from tmsp.locator import save_locator, train_locator
+    from tmsp.locator import cached_scene_features, save_locator, train_locator
 
     torch.set_num_threads(a.threads)
     cfg = LocatorTrainConfig(epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, seed=a.seed)
     model_cfg = LocatorConfig(grounding_dim=a.grounding_dim)
-    feats = load_scene_features(a.scenes)
+    feats = cached_scene_features(a.scenes)
     model, metrics = train_locator(feats, cfg, model_cfg, log=log.info)
     save_locator(a.out, model, dict(metrics=metrics, train_config=vars(cfg), scenes=[Path(s).name for s in a.scenes]))
     print(json.dumps(metrics))

@@ -220,3 +220,30 @@ def test_labels_of_a_real_collection_are_where_the_expert_grasps(tmp_path):
                 assert np.isfinite(row["target_uv"]).all() and np.isfinite(row["dest_uv"]).all()
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path):
+    out = tmp_path / "ds"
+    collect = [sys.executable, str(REPO / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "1",
+               "--seed", "8", "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1",
+               "--candidates", "expert", "--lead-in", "noisy_expert"]
+    done = subprocess.run(collect, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    from tmsp.storage import read_shard
+    from tmsp_gym.grounding import grounding_scene
+    from tmsp_gym.make import make_env
+
+    (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
+    env = make_env("TMSPPlace-v1", camera_size=128)  # fresh, as a collector's shard is
+    try:
+        row = grounding_scene(env, scene.seed, lead_in="noisy_expert")
+        at_reset = grounding_scene(env, scene.seed)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(row["frame"], scene.frame)  # the same failure, the same state
+    assert row["instruction"] == scene.instruction
+    assert np.isfinite(row["target_uv"]).all() and np.isfinite(row["dest_uv"]).all()
+    assert not np.array_equal(row["frame"], at_reset["frame"])  # the arm left its rest pose
+    np.testing.assert_array_equal(row["dest_uv"], at_reset["dest_uv"])  # a destination does not move
+

@@ -78,6 +78,9 @@ def test_metrics_skip_missing_destinations():
     feats["uv"][::2, 1] = float("nan")  # a pick names no destination
     metrics = locator_metrics(GroundingLocator(LocatorConfig(8)), feats, torch.arange(20))
     assert metrics["target"]["labels"] == 20 and metrics["destination"]["labels"] == 10
+    feats["uv"][:, 1] = float("nan")  # only picks
+    metrics = locator_metrics(GroundingLocator(LocatorConfig(8)), feats, torch.arange(20))
+    assert metrics["destination"] == {"labels": 0} and metrics["target"]["labels"] == 20
 
 
 def test_save_load_round_trip_is_exact(tmp_path):
@@ -128,3 +131,44 @@ def test_collect_and_train_scripts_end_to_end(tmp_path):
     assert metrics["train_scenes"] == 6 - metrics["val_scenes"]
     load_locator(tmp_path / "loc")
     assert list(tmp_path.glob("g.features-*.safetensors"))  # the features are cached for the next run
+    # Frames after a failed chunk: a second file, trained on beside the first, then measured alone.
+    after = tmp_path / "after.npz"
+    done = subprocess.run([sys.executable, "scripts/collect_grounding.py", "--out", str(after), "--scenes", "3",
+                           "--seed-offset", "50", "--lead-in", "noisy_expert"], **run)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert not np.array_equal(np.load(after)["frames"][0], z["frames"][0])
+    done = subprocess.run([sys.executable, "scripts/train_locator.py", "--scenes", str(scenes), str(after), "--out",
+                           str(tmp_path / "loc2"), "--epochs", "1", "--threads", "1"], **run)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1])["train_scenes"] + 1 == 9  # 6 + 3, one held out
+    report_path = tmp_path / "report.json"
+    done = subprocess.run([sys.executable, "scripts/eval_locator.py", "--locator", str(tmp_path / "loc2"), "--scenes",
+                           str(after), "--json", str(report_path), "--threads", "1"], **run)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(report_path.read_text())
+    assert report["count"] == 3 and report["all"]["target"]["labels"] == 3
+    assert report["pick"]["destination"] == {"labels": 0} and report["place"]["destination"]["labels"] == 1
+
+
+def test_scene_files_concatenate_with_their_own_instruction_widths(tmp_path, monkeypatch):
+    import tmsp.locator as locator
+
+    def fake_features(frames, instructions, families, target_uv, dest_uv, image_encoder, text_encoder):
+        n, width = len(frames), max(len(s.split()) for s in instructions)
+        return dict(text=torch.ones(n, width, 2), text_mask=torch.ones(n, width, dtype=torch.bool),
+                    uv=torch.zeros(n, 2, 2), family=torch.zeros(n, dtype=torch.int64))
+
+    monkeypatch.setattr(locator, "scene_features", fake_features)
+    monkeypatch.setattr("tmsp.encoders.ImageEncoder", lambda: None)
+    monkeypatch.setattr("tmsp.encoders.TextEncoder", lambda: None)
+    paths = []
+    for name, words in (("a", "one two"), ("b", "one two three four")):
+        np.savez(tmp_path / f"{name}.npz", frames=np.zeros((2, 4, 4, 3), np.uint8), instructions=np.array([words] * 2),
+                 families=np.array(["pick"] * 2), target_uv=np.zeros((2, 2)), dest_uv=np.zeros((2, 2)))
+        paths.append(tmp_path / f"{name}.npz")
+    feats = locator.cached_scene_features(paths)
+    assert feats["text"].shape == (4, 4, 2) and feats["text_mask"].sum(1).tolist() == [2, 2, 4, 4]
+    assert len(list(tmp_path.glob("*.features-*.safetensors"))) == 2  # one cache per file
+    monkeypatch.setattr(locator, "scene_features", None)  # a second run reads the caches only
+    again = locator.cached_scene_features(paths)
+    assert all(torch.equal(again[k], feats[k]) for k in feats)

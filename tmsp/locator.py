@@ -131,6 +131,9 @@ def locator_metrics(model: GroundingLocator, feats: dict[str, torch.Tensor], idx
     w = logits.shape[-1]
     for k, name in enumerate(("target", "destination")):
         ok = _usable_labels(uv)[:, k]
+        if not ok.any():  # a pick has no destination
+            out[name] = dict(labels=0)
+            continue
         cell = (uv[ok, k] * w).long()
         peak = logits[ok, k].flatten(1).argmax(-1)
         err = (read[ok, k] - uv[ok, k]).norm(dim=-1) * 128
@@ -202,6 +205,41 @@ def scene_features(frames: np.ndarray, instructions: list[str], families: list[s
     feats = {k: torch.cat(v) for k, v in out.items()}
     feats["uv"] = torch.from_numpy(np.stack([target_uv, dest_uv], axis=1).astype(np.float32))  # (N, 2, 2)
     feats["family"] = torch.tensor([FAMILIES.index(f) for f in families], dtype=torch.int64)
+    return feats
+
+
+def cached_scene_features(paths: list[str | Path]) -> dict[str, torch.Tensor]:
+    """``scene_features`` of the scene files (``collect_grounding.py``), concatenated. Each file's are
+    cached beside it under a key of its name and size, so a later run with more files encodes only
+    the new ones."""
+    parts = [_file_scene_features(Path(p)) for p in paths]
+    width = max(f["text"].shape[1] for f in parts)
+    for f in parts:  # instructions are padded to the longest of their own file
+        pad = width - f["text"].shape[1]
+        f["text"] = nn.functional.pad(f["text"], (0, 0, 0, pad))
+        f["text_mask"] = nn.functional.pad(f["text_mask"], (0, pad))
+    return {k: torch.cat([f[k] for f in parts]) for k in parts[0]}
+
+
+def _file_scene_features(path: Path) -> dict[str, torch.Tensor]:
+    import hashlib
+    import json
+
+    from safetensors.torch import save_file
+
+    from tmsp.encoders import ImageEncoder, TextEncoder
+
+    key = hashlib.sha256(json.dumps([path.name, path.stat().st_size]).encode()).hexdigest()[:16]
+    cache = path.with_name(f"{path.stem}.features-{key}.safetensors")
+    if cache.is_file():
+        return load_file(str(cache))
+    a = np.load(path)
+    with torch.no_grad():
+        feats = scene_features(a["frames"], [str(s) for s in a["instructions"]], [str(s) for s in a["families"]],
+                               a["target_uv"], a["dest_uv"], ImageEncoder(), TextEncoder())
+    tmp = cache.with_name(cache.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in feats.items()}, str(tmp))
+    tmp.replace(cache)
     return feats
 
 

@@ -126,13 +126,24 @@ def _in_frame(uv: np.ndarray) -> int:
 GROUNDING_SEED_BASE = 2_000_000  # disjoint from the datasets', the BC policy's and the benchmark's seeds
 
 
-def grounding_scene(env, seed: int) -> dict[str, Any]:
+def grounding_scene(env, seed: int, lead_in: str | None = None, bc_policy=None) -> dict[str, Any]:
     """Reset ``env`` to ``seed`` and read, as the collector would, its frame and instruction, and the
-    target's and destination's (u, v) in that frame (NaN for none)."""
+    target's and destination's (u, v) in that frame (NaN for none).
+
+    ``lead_in`` (a name from ``tmsp_gym.collect.LEAD_INS``) first runs that policy's chunks until one
+    fails, as a lead-in dataset's scene does: the frame then shows the arm where the failure left it,
+    often over the table, and the objects where it left them."""
     from tmsp_gym.make import get_instruction
     from tmsp_gym.sim import render_frame
 
     env.reset(seed=seed)
+    if lead_in is not None:
+        from tmsp_gym.collect import CollectConfig, run_lead_in
+
+        rng = np.random.default_rng(seed)
+        if bc_policy is not None:
+            bc_policy.rng = rng  # its draws depend on the scene seed only
+        run_lead_in(env, CollectConfig(out="", lead_in=lead_in), rng, bc_policy)
     frame, intrinsics, extrinsics = render_frame(env)
     target, dest = task_positions(env)
     size = frame.shape[0]
@@ -142,15 +153,19 @@ def grounding_scene(env, seed: int) -> dict[str, Any]:
                 dest_uv=project_uv(dest, intrinsics, extrinsics, size))
 
 
-def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: int = 128) -> dict[str, np.ndarray]:
+def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: int = 128,
+                             lead_in: str | None = None) -> dict[str, np.ndarray]:
     """One scene per (env id, seed) pair, cycling env ids over ``seeds``: arrays ``frames`` (N, H, W, 3)
     uint8, ``instructions``, ``env_ids``, ``families`` (N,) str, ``seeds`` (N,), ``target_uv`` and
-    ``dest_uv`` (N, 2) float32."""
+    ``dest_uv`` (N, 2) float32. ``lead_in``: see ``grounding_scene``; a "bc" lead-in uses the shipped
+    BC policy."""
     from tmsp_gym.make import make_env
 
     envs = {env_id: make_env(env_id, camera_size=camera_size) for env_id in env_ids}
+    bc_policies = _bc_policies(envs) if lead_in == "bc" else {}
     try:
-        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed) for i, seed in enumerate(seeds)]
+        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed, lead_in, bc_policies.get(env_ids[i % len(env_ids)]))
+                for i, seed in enumerate(seeds)]
     finally:
         for env in envs.values():
             env.close()
@@ -159,6 +174,15 @@ def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: 
                 families=np.array([r["family"] for r in rows]),
                 target_uv=np.stack([r["target_uv"] for r in rows]).astype(np.float32),
                 dest_uv=np.stack([r["dest_uv"] for r in rows]).astype(np.float32))
+
+
+def _bc_policies(envs: dict[str, Any]) -> dict[str, Any]:
+    """The shipped BC policy on each env, sharing one network and one pair of encoders."""
+    from agents.bc import BCPolicy, load_bc
+    from tmsp.encoders import ImageEncoder, TextEncoder
+
+    net, image_encoder, text_encoder = load_bc(None), ImageEncoder(), TextEncoder()
+    return {k: BCPolicy(env, net, image_encoder=image_encoder, text_encoder=text_encoder) for k, env in envs.items()}
 
 
 def save_grounding_scenes(path: str | Path, scenes: dict[str, np.ndarray]) -> Path:
