@@ -107,6 +107,21 @@ class FakePredictor:
         return bad[self.fail]
 
 
+class StartFramePredictor(FakePredictor):
+    """A FakePredictor that reads ``start_images`` as a grounding head would, and records them."""
+
+    reads_start_frames = True
+
+    def __init__(self):
+        super().__init__()
+        self.starts: list[np.ndarray] = []
+
+    def predict_proba(self, images, instructions, trajectories, cameras=None, start_images=None):
+        assert start_images is not None and np.shape(start_images) == np.shape(images)
+        self.starts.append(np.asarray(start_images).copy())
+        return super().predict_proba(images, instructions, trajectories, cameras)
+
+
 class ScriptedProposer:
     """Proposes the given chunks in order (a replanning policy under test's control)."""
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.fakes import FakeBatchedAdapter, FakeBatchedEnv, FakePredictor, chunk, fake_frame
+from tests.fakes import FakeBatchedAdapter, FakeBatchedEnv, FakePredictor, StartFramePredictor, chunk, fake_frame
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
 
 
@@ -200,3 +200,23 @@ def test_steps_left_per_env_reads_a_batched_time_limit():
 def test_a_negative_raise_per_failure_is_refused():
     with pytest.raises(ValueError, match="raise_per_failure must be a finite number >= 0"):
         make(raise_per_failure=-1.0)
+
+
+def test_each_sub_env_reads_the_destination_in_its_own_episodes_first_frame():
+    predictor, adapter = StartFramePredictor(), FakeBatchedAdapter(2)
+    f, _ = make(predictor=predictor, n=2, adapter=adapter)
+    first = adapter._frames.copy()
+    later = 255 - first
+    f.step(np.stack([chunk(0.8), chunk(0.8)]))
+    adapter._frames = later
+    ends = np.stack([chunk(0.8), chunk(0.8)])
+    ends[0, :, 1] = 1.0  # sub-env 0's episode ends with this chunk
+    f.step(ends)
+    f.step(np.stack([chunk(0.8), chunk(0.8)]))  # sub-env 0 starts a new episode on the later frame
+    assert np.array_equal(predictor.starts[1], first)
+    assert np.array_equal(predictor.starts[2][0], later[0]) and np.array_equal(predictor.starts[2][1], first[1])
+    f.reset(options={"env_idx": np.array([1])})  # a partial reset of sub-env 1
+    adapter._frames = third = first // 2
+    f.step(np.stack([chunk(0.8), chunk(0.8)]))
+    assert np.array_equal(predictor.starts[3][0], later[0]) and np.array_equal(predictor.starts[3][1], third[1])
+

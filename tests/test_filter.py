@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, ScriptedProposer, chunk, fake_frame
+from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, ScriptedProposer, StartFramePredictor, chunk, fake_frame
 from tmsp_gym.filter import TMSPSafetyFilter
 from tmsp_gym.flatten import FlattenChunkActions
 
@@ -384,3 +384,30 @@ def test_a_passing_candidate_that_loses_to_a_better_one_is_not_a_rejection():
     _, _, _, _, info = f.step(chunk(0.2))
     assert info["tmsp"]["audit"]["would_succeed"] == [False, None, None]  # only the 0.2 one was rejected
     assert f.stats.audited == 1 and f.stats.false_rejections == 0
+
+
+def test_the_destination_is_read_in_the_episodes_first_frame_while_the_camera_stays():
+    predictor, adapter = StartFramePredictor(), FakeAdapter()
+    f, _ = make(predictor=predictor, adapter=adapter, threshold=0.0)
+    first = adapter._frame
+    f.step(chunk(0.3))  # runs and fails: the arm now stands over the table
+    adapter._frame = 255 - first
+    f.step(chunk(0.3, length=4))
+    assert [np.array_equal(s[0], first) for s in predictor.starts] == [True, True]
+    adapter.camera = lambda: (np.eye(3), np.eye(3, 4))  # the camera moved: its old pixels no longer match
+    f.step(chunk(0.3))
+    assert np.array_equal(predictor.starts[-1][0], adapter._frame)
+    adapter.camera = lambda: None
+    f.reset(seed=1)  # a new episode: its own first frame
+    f.step(chunk(0.3))
+    assert np.array_equal(predictor.starts[-1][0], adapter._frame)
+    adapter._frame = first
+    f.step(chunk(0.3))
+    assert np.array_equal(predictor.starts[-1][0], 255 - first)
+
+
+def test_a_predictor_that_reads_no_start_frame_is_not_given_one():
+    f, _ = make()  # FakePredictor.predict_proba has no start_images parameter: a call with one would fail
+    _, _, _, _, info = f.step(chunk(0.8))
+    assert info["tmsp"]["executed"]
+

@@ -205,11 +205,27 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
     assert not feats[:, -1].any() and feats_moved[:, -1].all()
     p = pred.predict_proba(images, texts, trajs)
     np.testing.assert_allclose(p, 1 / (1 + np.exp(-pred.head.logits(feats))), rtol=1e-12)
+    # The destination can come from the episode's first frame; the rest stays the frame's own.
+    assert pred.reads_start_frames
+    _, same = pred.score_parts(images, texts, trajs, start_images=images)
+    np.testing.assert_array_equal(same, feats)
+    start = images[::-1].copy()
+    _, from_start = pred.score_parts(start, texts, trajs)
+    _, mixed = pred.score_parts(images, texts, trajs, start_images=start)
+    names = chunk_feature_names()
+    dest, target = names.index("dest_mass"), names.index("target_mass")
+    assert not np.allclose(from_start[:, dest], feats[:, dest])
+    np.testing.assert_allclose(mixed[:, dest], from_start[:, dest])
+    np.testing.assert_allclose(mixed[:, target], feats[:, target])
+    np.testing.assert_allclose(mixed[:, 0], feats[:, 0])  # the members read the frame itself
+    with pytest.raises(ValueError, match="start_images must match"):
+        pred.score_parts(images, texts, trajs, start_images=images[:2])
     shutil.copytree(head_folder, head_folder.parent / "no_head", ignore=shutil.ignore_patterns("head.json", "locator"))
     meta = json.loads((head_folder.parent / "no_head" / "ensemble.json").read_text())
     meta.pop("head")
     (head_folder.parent / "no_head" / "ensemble.json").write_text(json.dumps(meta))
     plain = TMSPPredictor.from_pretrained(head_folder.parent / "no_head")
+    assert not plain.reads_start_frames
     np.testing.assert_allclose(plain.predict_proba(images, texts, trajs), 1 / (1 + np.exp(-base)), rtol=1e-9)
     assert plain.score_parts(images, texts, trajs)[1] is None
 

@@ -151,11 +151,17 @@ class GroundingHead:
 
     @torch.no_grad()
     def features(self, tmsp_logits: np.ndarray, inputs: dict[str, torch.Tensor], trajectories: list[np.ndarray],
-                 cameras: list[tuple[np.ndarray, np.ndarray, int]]) -> np.ndarray:
+                 cameras: list[tuple[np.ndarray, np.ndarray, int]],
+                 start_inputs: dict[str, torch.Tensor] | None = None) -> np.ndarray:
         """(B, n_features) for a batch: the TMSP logits (B,), the model inputs (frozen image and text
-        features), the validated trajectories and the (K, E, image size) cameras."""
+        features), the validated trajectories and the (K, E, image size) cameras. ``start_inputs``:
+        the same inputs of each episode's first frame, seen by the same camera, where the destination
+        is read instead (it does not move, and the arm may hide it later); None: the frame's own."""
         maps, family = self.locator(inputs)
         uv, mass = map_positions(maps)  # (B, 2, 2), (B, 2)
+        if start_inputs is not None:
+            start_uv, start_mass = map_positions(self.locator(start_inputs)[0])
+            uv[:, 1], mass[:, 1] = start_uv[:, 1], start_mass[:, 1]
         family_p = torch.softmax(family, -1).numpy()
         rows = []
         for i, traj in enumerate(trajectories):

@@ -75,6 +75,11 @@ class TMSPPredictor:
         return cls(model, meta, **kwargs)
 
     @property
+    def reads_start_frames(self) -> bool:
+        """Whether ``predict_proba`` reads ``start_images`` (a grounding head does)."""
+        return self.head is not None
+
+    @property
     def needs_camera(self) -> bool:
         """Whether the model needs camera parameters (camera-projected trajectory channels)."""
         return self.model.cfg.camera_traj
@@ -137,6 +142,7 @@ class TMSPPredictor:
         instructions: Sequence[str],
         trajectories,
         cameras: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+        start_images=None,
     ) -> np.ndarray:
         """p(success) (B,) float64.
 
@@ -145,8 +151,11 @@ class TMSPPredictor:
         (B, T, 8) array; cameras: B (intrinsics (3, 3), extrinsics (3, 4)) pairs, read only by a
         checkpoint that places the trajectory in the image; None: the fixed camera its training
         scenes were rendered with (the TMSP* tasks' base camera), from its metadata.
+        start_images: like images, each episode's first frame from the same camera, before anything
+        moved; read only by a checkpoint with a grounding head (``reads_start_frames``), which finds
+        the destination there: after a failed chunk the arm often hides it. None: the frames' own.
         """
-        logits, features = self.score_parts(images, instructions, trajectories, cameras)
+        logits, features = self.score_parts(images, instructions, trajectories, cameras, start_images)
         if self.head is not None:
             logits = self.head.logits(features)
         p = torch.sigmoid(torch.from_numpy(logits)).numpy()
@@ -156,11 +165,14 @@ class TMSPPredictor:
 
     @torch.no_grad()
     def score_parts(self, images, instructions: Sequence[str], trajectories,
-                    cameras: Sequence[tuple[np.ndarray, np.ndarray]] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                    cameras: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                    start_images=None) -> tuple[np.ndarray, np.ndarray | None]:
         """(the members' logit (B,) before any head, the head's inputs (B, F) or None without a head);
         arguments as ``predict_proba``. Fitting a head (``scripts/fit_head.py``) reads both."""
         images = self._check_images(images)
         batch = len(images)
+        if start_images is not None and self._check_images(start_images).shape != images.shape:
+            raise ValueError(f"start_images must match images {images.shape}, got {np.shape(start_images)}")
         instructions = self._check_instructions(instructions, batch)
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
@@ -183,7 +195,11 @@ class TMSPPredictor:
             return logits, None
         assert cameras is not None  # set above whenever there is a head
         cams = [(np.asarray(k), np.asarray(e), self.image_size) for k, e in cameras]
-        return logits, self.head.features(logits, inputs, checked, cams)
+        start_inputs = None
+        if start_images is not None:
+            start_img = self._encode_images(np.asarray(start_images))
+            start_inputs = {**inputs, **{f"img_{k}": v for k, v in start_img.items()}}
+        return logits, self.head.features(logits, inputs, checked, cams, start_inputs)
 
 
 def _raise_per_failure(metadata: dict) -> float:

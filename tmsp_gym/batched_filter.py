@@ -30,7 +30,7 @@ import torch
 from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
 from tmsp_gym.decision import check_raise_per_failure, check_threshold, decide_batch, raised_threshold
-from tmsp_gym.filter import PREDICTOR_ERROR_POLICIES
+from tmsp_gym.filter import PREDICTOR_ERROR_POLICIES, episode_start_frame
 from tmsp_gym.sim import sensor_cameras, sensor_frames
 
 log = logging.getLogger(__name__)
@@ -119,6 +119,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.raise_per_failure = check_raise_per_failure(
             raise_per_failure if raise_per_failure is not None else getattr(predictor, "raise_per_failure", 0.0))
         self.failures = np.zeros(self.num_envs, dtype=np.int64)  # failed executions in each sub-env's episode
+        self._starts: list[tuple | None] = [None] * self.num_envs  # (frame, camera) of each episode's first scored step
         self.reject_reward, self.info_key = float(reject_reward), info_key
         single = getattr(env.unwrapped, "single_action_space", env.action_space)
         if not isinstance(single, gym.spaces.Box) or len(single.shape) != 1 or chunk_len < 1:
@@ -134,7 +135,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_obs = obs
         env_idx = (options or {}).get("env_idx")  # ManiSkill's partial reset of some sub-envs
-        self.failures[slice(None) if env_idx is None else _as_numpy(env_idx).astype(np.int64)] = 0
+        reset_envs = range(self.num_envs) if env_idx is None else _as_numpy(env_idx).astype(np.int64).reshape(-1)
+        for i in reset_envs:
+            self.failures[i], self._starts[i] = 0, None
         return obs, info
 
     def step(self, chunks):
@@ -172,6 +175,8 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if success is not None:
             self.failures += accept & ~_as_numpy(success).reshape(-1).astype(bool)
         self.failures[episode_over] = 0
+        for i in np.flatnonzero(episode_over):
+            self._starts[i] = None
 
     def _run_lengths(self, chunks: np.ndarray) -> np.ndarray:
         """(N,) steps of each chunk that can run: all T, or fewer where the sub-env's time limit comes
@@ -217,10 +222,17 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             valid.append(i)
         if not valid:
             return p, reasons, failed
+        extra = {}
+        if getattr(self.predictor, "reads_start_frames", False):
+            starts = []
+            for i in valid:
+                self._starts[i] = start = self._starts[i] or (np.array(frames[i]), cameras[i])
+                starts.append(episode_start_frame(start, frames[i], cameras[i]))
+            extra["start_images"] = np.stack(starts)
         try:
             scores = np.asarray(self.predictor.predict_proba(
                 np.stack([frames[i] for i in valid]), [instructions[i] for i in valid], trajectories,
-                cameras=[cameras[i] for i in valid]))
+                cameras=[cameras[i] for i in valid], **extra))
             problem = probability_problem(scores, len(valid))
             if problem:
                 raise FloatingPointError(f"predictor output: {problem}")

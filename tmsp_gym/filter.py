@@ -70,6 +70,18 @@ class _Candidates:
         self.reasons += other.reasons
 
 
+def episode_start_frame(start: tuple[np.ndarray, Any], frame: np.ndarray, camera: Any) -> np.ndarray:
+    """The frame a predictor reads the destination in: the episode's first (``start`` = (frame,
+    camera)) while the camera has not moved since, else ``frame`` (a moved camera's pixels no longer
+    match). A destination does not move; after a failed chunk the arm, over the table, may hide it."""
+    start_frame, start_camera = start
+    if (start_camera is None) != (camera is None):
+        return frame
+    if camera is not None and not all(np.allclose(a, b) for a, b in zip(start_camera, camera)):
+        return frame
+    return start_frame
+
+
 class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """A gymnasium wrapper whose action is a chunk of the wrapped env's actions, Box (chunk_len, A).
 
@@ -183,6 +195,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_success = False
         self._proposal_time = 0.0
         self._scene: tuple | None = None
+        self._start: tuple | None = None  # (frame, camera) of the episode's first scored step
         self._steps_left: int | None = None
         self._warned: set[str] = set()
 
@@ -242,6 +255,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(seed=seed, options=options)
         self._refuse_key_collision(info)
         self.stats = EpisodeStats()
+        self._start = None
         self._last_obs, self._last_success = obs, bool(np.asarray(info.get("success", False)).any())
         info[self.info_key] = dict(threshold=self.threshold, mode=self.mode)
         return obs, info
@@ -392,7 +406,12 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         frame, instruction, camera = self._scene_inputs()
         n = len(trajectories)
         cameras = [camera] * n if camera is not None else None
-        p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras))
+        extra = {}
+        if getattr(self.predictor, "reads_start_frames", False):
+            self._start = self._start or (np.array(frame), camera)  # a copy: the renderer may reuse its buffer
+            extra["start_images"] = np.stack([episode_start_frame(self._start, frame, camera)] * n)
+        p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras,
+                                                    **extra))
         problem = probability_problem(p, n)
         if problem:
             raise FloatingPointError(f"predictor output: {problem}")
