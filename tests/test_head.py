@@ -209,7 +209,7 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
     assert pred.reads_start_frames
     _, same = pred.score_parts(images, texts, trajs, start_images=images)
     np.testing.assert_array_equal(same, feats)
-    start = images[::-1].copy()
+    start = inputs(b=3, seed=5)[0]  # another frame
     _, from_start = pred.score_parts(start, texts, trajs)
     _, mixed = pred.score_parts(images, texts, trajs, start_images=start)
     names = chunk_feature_names()
