@@ -354,6 +354,9 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.stats.unscorable += sum(r != "scored" for r in cands.reasons)
         if not valid:
             return cands, False
+        if self._start is None:  # the episode's first frame that passed the checks, kept even if the predictor fails
+            frame, _, camera = self._scene_inputs()
+            self._start = (np.array(frame), camera)  # a copy: the renderer may reuse its buffer
         try:
             cands.p[valid] = self._predict([cast(np.ndarray, trajectories[i]) for i in valid])  # scored: has one
         except Exception as error:  # fail closed or open, as configured; never execute silently
@@ -407,8 +410,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         n = len(trajectories)
         cameras = [camera] * n if camera is not None else None
         extra = {}
-        if getattr(self.predictor, "reads_start_frames", False):
-            self._start = self._start or (np.array(frame), camera)  # a copy: the renderer may reuse its buffer
+        if getattr(self.predictor, "reads_start_frames", False) and self._start is not None:
             extra["start_images"] = np.stack([episode_start_frame(self._start, frame, camera)] * n)
         p = np.asarray(self.predictor.predict_proba(np.stack([frame] * n), [instruction] * n, trajectories, cameras=cameras,
                                                     **extra))
