@@ -5,6 +5,7 @@
 model-only: the model on precomputed features (batch 1 and 64), ms per sample (every member of
 an ensemble);
 end-to-end: ``predict_proba`` for one decision (a new frame, a cached instruction, one trajectory);
+and, for a predictor that reads it, with the episode's first frame as the filter passes it;
 render: ManiSkill rendering one 128x128 base-camera frame (TMSPPick-v1).
 All figures are medians over ``--runs`` repetitions after warm-up.
 """
@@ -76,6 +77,14 @@ def main(argv=None) -> int:
         predictor.predict_proba(frame, text, traj, cameras=cams)
 
     result["end_to_end_ms_per_decision_batch1"] = median_ms(decision, a.runs)
+    if predictor.reads_start_frames:  # as the safety filter calls it: the episode's first frame, encoded once
+        start = rng.integers(0, 256, size=(1, 128, 128, 3), dtype=np.uint8)
+
+        def decision_with_start():
+            frame = rng.integers(0, 256, size=(1, 128, 128, 3), dtype=np.uint8)
+            predictor.predict_proba(frame, text, traj, cameras=cams, start_images=start)
+
+        result["end_to_end_ms_per_decision_batch1_start_frame"] = median_ms(decision_with_start, a.runs)
     import tmsp_gym
     from tmsp_gym.provenance import provenance
     from tmsp_gym.sim import render_frame
