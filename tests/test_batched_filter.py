@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.fakes import FakeBatchedAdapter, FakeBatchedEnv, FakePredictor, StartFramePredictor, chunk, fake_frame
+from tests.fakes import (
+    FakeBatchedAdapter,
+    FakeBatchedEnv,
+    FakePredictor,
+    StartFramePredictor,
+    chunk,
+    fake_frame,
+)
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
 
 

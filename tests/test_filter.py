@@ -9,7 +9,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, ScriptedProposer, StartFramePredictor, chunk, fake_frame
+from tests.fakes import (
+    FakeAdapter,
+    FakeChunkEnv,
+    FakePredictor,
+    ScriptedProposer,
+    StartFramePredictor,
+    chunk,
+    fake_frame,
+)
 from tmsp_gym.filter import TMSPSafetyFilter
 from tmsp_gym.flatten import FlattenChunkActions
 
