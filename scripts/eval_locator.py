@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp.cli import make_parser, require_files, run_main, setup_logging
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -27,9 +27,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    for path in a.scenes:
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"scene file {path} not found (write it with scripts/collect_grounding.py)")
+    require_files(a.scenes, "scene file", "write it with scripts/collect_grounding.py")
     import torch
 
     from tmsp.locator import FAMILIES, cached_scene_features, load_locator, locator_metrics

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp.cli import make_parser, require_files, run_main, setup_logging
 
 log = logging.getLogger("train_locator")
 
@@ -36,9 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    for path in a.scenes:
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"scene file {path} not found (write it with scripts/collect_grounding.py)")
+    require_files(a.scenes, "scene file", "write it with scripts/collect_grounding.py")
     import torch
 
     from tmsp.locator import cached_scene_features, save_locator, train_locator

@@ -5,10 +5,11 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-from tmsp.cli import EXIT_BAD_INPUT, KNOWN_ERRORS, HelpFormatter, make_parser, prepare_outputs, run_main
+from tmsp.cli import EXIT_BAD_INPUT, KNOWN_ERRORS, HelpFormatter, make_parser, prepare_outputs, require_files, run_main
 
 
 def help_text(**options) -> str:
@@ -72,6 +73,17 @@ def test_verbose_logs_the_traceback_of_a_known_error(caplog):
 def test_prepare_outputs_makes_parent_folders(tmp_path):
     prepare_outputs(tmp_path / "a" / "b" / "x.json", None, tmp_path / "c.png")
     assert (tmp_path / "a" / "b").is_dir() and not (tmp_path / "a" / "b" / "x.json").exists()
+
+
+def test_require_files_names_the_missing_one_and_how_to_make_it(tmp_path):
+    (tmp_path / "a.npz").write_bytes(b"")
+    require_files([tmp_path / "a.npz"], "scene file", "unused")
+    with pytest.raises(FileNotFoundError, match=r"scene file .*b.npz not found \(run the collector\)"):
+        require_files([tmp_path / "a.npz", tmp_path / "b.npz"], "scene file", "run the collector")
+    repo = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "scripts/eval_locator.py", "--locator", str(tmp_path), "--scenes",
+                           str(tmp_path / "b.npz")], cwd=repo, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    assert done.returncode == EXIT_BAD_INPUT and "b.npz not found (write it with scripts/collect_grounding.py)" in done.stderr
 
 
 def test_importing_tmsp_cli_does_not_import_torch():

@@ -82,6 +82,14 @@ def prepare_outputs(*paths: str | Path | None) -> None:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
 
 
+def require_files(paths: Sequence[str | Path], what: str, how: str) -> None:
+    """Raise FileNotFoundError naming the first of ``paths`` that is not a file, ``what`` it is and
+    ``how`` to make one; checked before the heavy imports, so a typo fails in a second."""
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{what} {path} not found ({how})")
+
+
 def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
     """``main(argv)``, with a known failure (``KNOWN_ERRORS``) turned into ``error: <message>`` on
     stderr and exit status 2 instead of a traceback (which ``--verbose`` logs as well)."""
