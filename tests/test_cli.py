@@ -9,7 +9,15 @@ from pathlib import Path
 
 import pytest
 
-from tmsp.cli import EXIT_BAD_INPUT, KNOWN_ERRORS, HelpFormatter, make_parser, prepare_outputs, require_files, run_main
+from tmsp.cli import (
+    EXIT_BAD_INPUT,
+    KNOWN_ERRORS,
+    HelpFormatter,
+    make_parser,
+    prepare_outputs,
+    require_files,
+    run_main,
+)
 
 
 def help_text(**options) -> str:
