@@ -18,8 +18,6 @@ from collections.abc import Sequence
 
 from tmsp.cli import make_parser, run_main, setup_logging
 
-LEAD_INS = ("noisy_expert", "bc")  # tmsp_gym.collect.LEAD_INS, without importing the simulator before parsing
-
 DEFAULT_ENV_IDS = ["TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"]
 
 
@@ -30,8 +28,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed-offset", type=int, default=0, help="first seed, past GROUNDING_SEED_BASE")
     p.add_argument("--env-ids", nargs="+", default=DEFAULT_ENV_IDS, help="tasks, in turn")
     p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels")
-    p.add_argument("--lead-in", choices=LEAD_INS, default=None,
-                   help="run this policy's chunks until one fails before the frame (the state after a failure)")
+    p.add_argument("--lead-in", default=None, metavar="POLICY",
+                   help="run this policy's chunks until one fails before the frame, the state after a failure "
+                        "(a name from tmsp_gym.collect.LEAD_INS: noisy_expert or bc)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     if a.scenes < 1 or a.seed_offset < 0:

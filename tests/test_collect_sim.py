@@ -147,8 +147,10 @@ def lead_in_scene(lead_in: str, seed: int):
         env.reset(seed=seed)
         before, _, _ = render_frame(env)
         with pytest.raises(ValueError, match="needs the BC policy"):
-            run_lead_in(env, CollectConfig(out="unused", lead_in="bc"), np.random.default_rng(seed), None)
-        assert run_lead_in(env, cfg, np.random.default_rng(seed), bc) > 0
+            run_lead_in(env, "bc", cfg.settle_steps, np.random.default_rng(seed), None)
+        with pytest.raises(ValueError, match="lead_in must be one of"):
+            run_lead_in(env, "expert", cfg.settle_steps, np.random.default_rng(seed), None)
+        assert run_lead_in(env, lead_in, cfg.settle_steps, np.random.default_rng(seed), bc) > 0
         failed = not env.unwrapped.evaluate()["success"][0]
         return before, failed, collect_scene(env, seed, cfg, {}, bc)
     finally:

@@ -10,13 +10,15 @@ Reads top-down: the module -> reading positions off its maps -> training -> chec
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from tmsp.checkpoint import read_versioned_json, save_weights_and_json
@@ -222,11 +224,6 @@ def cached_scene_features(paths: list[str | Path]) -> dict[str, torch.Tensor]:
 
 
 def _file_scene_features(path: Path) -> dict[str, torch.Tensor]:
-    import hashlib
-    import json
-
-    from safetensors.torch import save_file
-
     from tmsp.encoders import ImageEncoder, TextEncoder
 
     key = hashlib.sha256(json.dumps([path.name, path.stat().st_size]).encode()).hexdigest()[:16]

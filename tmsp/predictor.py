@@ -171,8 +171,10 @@ class TMSPPredictor:
         arguments as ``predict_proba``. Fitting a head (``scripts/fit_head.py``) reads both."""
         images = self._check_images(images)
         batch = len(images)
-        if start_images is not None and self._check_images(start_images).shape != images.shape:
-            raise ValueError(f"start_images must match images {images.shape}, got {np.shape(start_images)}")
+        if start_images is not None:
+            start_images = self._check_images(start_images)
+            if start_images.shape != images.shape:
+                raise ValueError(f"start_images must match images {images.shape}, got {start_images.shape}")
         instructions = self._check_instructions(instructions, batch)
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
@@ -197,7 +199,7 @@ class TMSPPredictor:
         cams = [(np.asarray(k), np.asarray(e), self.image_size) for k, e in cameras]
         start_inputs = None
         if start_images is not None:
-            start_img = self._encode_images(np.asarray(start_images))
+            start_img = self._encode_images(start_images)
             start_inputs = {**inputs, **{f"img_{k}": v for k, v in start_img.items()}}
         return logits, self.head.features(logits, inputs, checked, cams, start_inputs)
 

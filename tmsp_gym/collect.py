@@ -161,7 +161,7 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
     if bc_policy is not None:
         bc_policy.rng = rng  # its draws depend on the scene seed only
     t_reset = time.perf_counter()
-    lead_steps = run_lead_in(env, cfg, rng, bc_policy) if cfg.lead_in is not None else 0
+    lead_steps = run_lead_in(env, cfg.lead_in, cfg.settle_steps, rng, bc_policy) if cfg.lead_in is not None else 0
     t1 = time.perf_counter()
     frame, intrinsics, extrinsics = render_frame(env)
     t2 = time.perf_counter()
@@ -188,8 +188,9 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
     return scene
 
 
-def run_lead_in(env, cfg: CollectConfig, rng: np.random.Generator, bc_policy=None) -> int:
-    """Execute ``cfg.lead_in``'s chunks from the reset state until one fails; returns the sim steps run.
+def run_lead_in(env, lead_in: str, settle_steps: int, rng: np.random.Generator, bc_policy=None) -> int:
+    """Execute ``lead_in``'s chunks (a name from ``LEAD_INS``) from the reset state until one fails,
+    each followed by ``settle_steps``; returns the sim steps run.
 
     Each try starts from the reset state (a success is undone, as the benchmark would have ended
     there). The BC policy proposes its mode first and draws after; the noisy expert draws its mode
@@ -200,7 +201,9 @@ def run_lead_in(env, cfg: CollectConfig, rng: np.random.Generator, bc_policy=Non
     from tmsp_gym.benchmark import NOISY_EXPERT_WEIGHTS
     from tmsp_gym.make import get_instruction
 
-    if cfg.lead_in == "bc" and bc_policy is None:
+    if lead_in not in LEAD_INS:
+        raise ValueError(f"lead_in must be one of {LEAD_INS}, got {lead_in!r}")
+    if lead_in == "bc" and bc_policy is None:
         raise ValueError("a 'bc' lead-in needs the BC policy (bc_policy), got None")
     family = env.unwrapped.task_spec().family
     noisy_expert = FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
@@ -210,13 +213,13 @@ def run_lead_in(env, cfg: CollectConfig, rng: np.random.Generator, bc_policy=Non
         reset_state.restore()
         if attempt >= LEAD_IN_TRIES:
             chunk = noisy_expert.propose(mode=str(rng.choice(forced)))
-        elif cfg.lead_in == "bc":
+        elif lead_in == "bc":
             frame, intrinsics, extrinsics = render_frame(env)
             chunk = bc_policy.propose_for_frame(frame, intrinsics, extrinsics, get_instruction(env), attempt > 0)
         else:
             chunk = noisy_expert.propose()
-        _, success = run_chunk(env, chunk.actions, cfg.settle_steps)
-        steps += len(chunk.actions) + cfg.settle_steps
+        _, success = run_chunk(env, chunk.actions, settle_steps)
+        steps += len(chunk.actions) + settle_steps
         if not success:
             break
     return steps

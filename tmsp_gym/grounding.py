@@ -143,7 +143,7 @@ def grounding_scene(env, seed: int, lead_in: str | None = None, bc_policy=None) 
         rng = np.random.default_rng(seed)
         if bc_policy is not None:
             bc_policy.rng = rng  # its draws depend on the scene seed only
-        run_lead_in(env, CollectConfig(out="", lead_in=lead_in), rng, bc_policy)
+        run_lead_in(env, lead_in, CollectConfig.settle_steps, rng, bc_policy)  # as a lead-in dataset's scene
     frame, intrinsics, extrinsics = render_frame(env)
     target, dest = task_positions(env)
     size = frame.shape[0]
@@ -159,8 +159,11 @@ def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: 
     uint8, ``instructions``, ``env_ids``, ``families`` (N,) str, ``seeds`` (N,), ``target_uv`` and
     ``dest_uv`` (N, 2) float32. ``lead_in``: see ``grounding_scene``; a "bc" lead-in uses the shipped
     BC policy."""
+    from tmsp_gym.collect import LEAD_INS
     from tmsp_gym.make import make_env
 
+    if lead_in is not None and lead_in not in LEAD_INS:  # before any env is made
+        raise ValueError(f"lead_in must be None or one of {LEAD_INS}, got {lead_in!r}")
     envs = {env_id: make_env(env_id, camera_size=camera_size) for env_id in env_ids}
     bc_policies = _bc_policies(envs) if lead_in == "bc" else {}
     try:
