@@ -8,16 +8,17 @@ STAMP := $(VENV)/.installed
 
 setup: $(STAMP) .vulkan/lvp_icd.json
 
-.vulkan/lvp_icd.json: tools/fetch_vulkan.sh
+.vulkan/lvp_icd.json: tmsp_gym/fetch_vulkan.sh
 	bash tools/setup_system.sh
-	bash tools/fetch_vulkan.sh .vulkan
+	bash tmsp_gym/fetch_vulkan.sh .vulkan
 
-# torch first: an unpinned torch pulled in by another package would be a multi-GB CUDA build.
-$(STAMP): pyproject.toml
+# Exact versions from constraints.txt (pyproject.toml has ranges). torch first: an unpinned torch
+# pulled in by another package would be a multi-GB CUDA build.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt torch
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 demo: setup

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -319,7 +320,8 @@ def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None,
 
 
 # ----- checkpoint ------------------------------------------------------------------------------
-DEFAULT_BC = Path(__file__).resolve().parent.parent / "checkpoints" / "bc-default"
+# Package data, as tmsp.predictor.DEFAULT_CHECKPOINT: the same path in a checkout and an installed wheel.
+DEFAULT_BC = Path(str(resources.files("agents") / "checkpoints" / "bc-default"))
 
 
 def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:

@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="candidate slots per scene: expert, failure (a drawn mode), a mode name, or bc / bc_sample "
         f"(the BC policy's most likely / a sampled chunk) (default: {' '.join(D.candidates)})",
     )
-    p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots (default: checkpoints/bc-default)")
+    p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots (default: agents/checkpoints/bc-default)")
     p.add_argument("--lead-in", choices=LEAD_INS, default=None,
                    help="start each scene after this policy's failed chunk (frames after a failure; default: none)")
     p.add_argument("--settle-steps", type=int, default=D.settle_steps, help="steps holding the last action before labelling")

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     p.add_argument("--raise-per-failure", type=float, default=None,
                    help="raise the threshold's logit by this per failed execution in an episode (default: the checkpoint's)")
     p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
-    p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: checkpoints/bc-default)")
+    p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: agents/checkpoints/bc-default)")
     p.add_argument("--seed", type=int, default=d.seed, help="episode seed block")
     p.add_argument("--json", default=None, help="write everything here")
     p.add_argument("--curve", default=None, help="write the trade-off curve PNG here")

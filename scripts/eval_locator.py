@@ -1,6 +1,6 @@
 """Measure a grounding locator on labelled scenes it was not trained on.
 
-    python scripts/eval_locator.py --locator checkpoints/tmsp-default/locator \
+    python scripts/eval_locator.py --locator tmsp/checkpoints/tmsp-default/locator \
         --scenes data/grounding_after/noisy_expert_part0.npz --json docs/bench/locator_after.json
 
 Per map (target object, destination): the share of scenes whose most likely cell is the labelled

@@ -1,7 +1,7 @@
 """Make an ensemble predictor folder from checkpoints: it scores as one predictor (the sigmoid of the
 members' mean temperature-scaled logit) with a threshold fitted on a validation split.
 
-    python scripts/make_ensemble.py --members checkpoints/tmsp-default/members/0 runs/exp/cf-bc2-s1/best \
+    python scripts/make_ensemble.py --members tmsp/checkpoints/tmsp-default/members/0 runs/exp/cf-bc2-s1/best \
         --data data/paper --out runs/exp/ensemble
 
 The members are copied into OUT/members/ (the folder is self-contained), the threshold is the

@@ -1,7 +1,7 @@
 """Train the behaviour-cloning chunk policy (agents.bc) on expert plans of freshly reset scenes,
 then measure it on held-out scenes: localisation error and task success of its chunks.
 
-    python scripts/train_bc.py --out checkpoints/bc-default --scenes 200 --eval-scenes 20
+    python scripts/train_bc.py --out agents/checkpoints/bc-default --scenes 200 --eval-scenes 20
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     from agents.bc import BCConfig, collect_bc_data, save_bc, train_bc
 
     p = make_parser(__doc__)
-    p.add_argument("--out", default="checkpoints/bc-default", help="checkpoint folder")
+    p.add_argument("--out", default="agents/checkpoints/bc-default", help="checkpoint folder")
     p.add_argument("--scenes", type=int, default=200, help="training scenes per task family")
     p.add_argument("--eval-scenes", type=int, default=20, help="held-out scenes per family")
     p.add_argument("--epochs", type=int, default=BCConfig.epochs, help="epochs")

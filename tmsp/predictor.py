@@ -18,6 +18,7 @@ import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,9 @@ from tmsp.checkpoint import load_checkpoint, read_versioned_json
 from tmsp.encoders import IMAGE_FEATURES
 from tmsp.features import trajectory_features, validate_trajectory
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "tmsp-default"
+# Package data: found the same way in a repository checkout and in an installed wheel. A Path (not a
+# Traversable): the weights load by file name, and wheels install unzipped.
+DEFAULT_CHECKPOINT = Path(str(resources.files("tmsp") / "checkpoints" / "tmsp-default"))
 IMAGE_CACHE_SIZE = 32
 ENSEMBLE_FILE = "ensemble.json"
 ENSEMBLE_VERSION = 1

@@ -1,36 +1,62 @@
-"""Find the software Vulkan driver the project fetched, so SAPIEN can start without user set-up.
+"""Find a software Vulkan driver, so SAPIEN can start without user set-up.
 
 SAPIEN needs a Vulkan device even for state-only simulation. Debian 12's stock lavapipe lacks
-``descriptorBindingPartiallyBound`` and is rejected; ``tools/fetch_vulkan.sh`` fetches a newer one
-into ``.vulkan/`` of the repository. This module points ``VK_ICD_FILENAMES`` at it when unset.
+``descriptorBindingPartiallyBound`` and is rejected; ``fetch_vulkan.sh`` (shipped in this package)
+fetches a newer one. ``configure_vulkan`` points ``VK_ICD_FILENAMES`` at the first driver found:
+the user's own setting, else the ``.vulkan/`` of a repository checkout (``make setup``), else the
+per-user one of an installed package (``tmsp-setup-vulkan``, in ``$XDG_CACHE_HOME/tmsp-gym/vulkan``).
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
+from collections.abc import Sequence
+from importlib import resources
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_ICD = REPO_ROOT / ".vulkan" / "lvp_icd.json"
+ICD_FILE = "lvp_icd.json"
+# Where `make setup` puts it; inside site-packages there is no such folder, so an install skips it.
+CHECKOUT_DRIVER_DIR = Path(__file__).resolve().parent.parent / ".vulkan"
 HOW_TO_GET_ONE = (
     "SAPIEN needs a Vulkan driver with descriptorBindingPartiallyBound (e.g. Mesa >= 24 lavapipe). "
-    "Run `make setup` (or `bash tools/fetch_vulkan.sh .vulkan`) in the tmsp-gym repository, "
-    "or set VK_ICD_FILENAMES to a working ICD JSON file."
+    "Run `tmsp-setup-vulkan` (fetches one into $XDG_CACHE_HOME/tmsp-gym/vulkan), or `make setup` in a "
+    "tmsp-gym repository checkout, or set VK_ICD_FILENAMES to a working ICD JSON file."
 )
 
 
-def configure_vulkan(icd_path: Path | None = None) -> str | None:
-    """Set ``VK_ICD_FILENAMES`` to the project's driver if the user has not set it.
+def user_driver_dir() -> Path:
+    """The per-user driver folder: ``$XDG_CACHE_HOME/tmsp-gym/vulkan`` (``~/.cache`` when unset)."""
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "tmsp-gym" / "vulkan"
 
-    Returns the ICD file in use, or None when neither the user nor the project provides one.
+
+def driver_candidates() -> list[Path]:
+    """ICD files looked for, in order: a repository checkout's, then the per-user one."""
+    return [CHECKOUT_DRIVER_DIR / ICD_FILE, user_driver_dir() / ICD_FILE]
+
+
+def configure_vulkan(candidates: Sequence[str | Path] | None = None) -> str | None:
+    """Set ``VK_ICD_FILENAMES`` to the first existing file of ``candidates`` (default:
+    ``driver_candidates()``) if the user has not set it.
+
+    Returns the ICD file in use, or None when neither the user nor a candidate provides one.
     """
     if os.environ.get("VK_ICD_FILENAMES"):
         return os.environ["VK_ICD_FILENAMES"]
-    icd = Path(icd_path) if icd_path is not None else DEFAULT_ICD
-    if not icd.is_file():
-        return None
-    os.environ["VK_ICD_FILENAMES"] = str(icd)
-    return str(icd)
+    for icd in map(Path, driver_candidates() if candidates is None else candidates):
+        if icd.is_file():
+            os.environ["VK_ICD_FILENAMES"] = str(icd)
+            return str(icd)
+    return None
+
+
+def fetch_driver(dest: str | Path | None = None) -> int:
+    """Run the shipped ``fetch_vulkan.sh`` into ``dest`` (default: ``user_driver_dir()``); its exit
+    status (0 also when the driver is already there). It prints its own progress and errors."""
+    folder = Path(dest) if dest is not None else user_driver_dir()
+    with resources.as_file(resources.files("tmsp_gym") / "fetch_vulkan.sh") as script:
+        return subprocess.run(["bash", str(script), str(folder)], stdin=subprocess.DEVNULL).returncode
 
 
 def explain_vulkan_error(error: BaseException) -> RuntimeError:
