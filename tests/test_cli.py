@@ -1,11 +1,15 @@
-"""tmsp.cli: the help formatter, the error wrapper, output folders (no subprocess, no torch)."""
+"""tmsp.cli: the help formatter, the error wrapper, output folders, options from a config dataclass
+(no torch)."""
 
 from __future__ import annotations
 
+import argparse
 import logging
 import subprocess
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
@@ -13,11 +17,58 @@ from tmsp.cli import (
     EXIT_BAD_INPUT,
     KNOWN_ERRORS,
     HelpFormatter,
+    add_config_options,
+    config_from_args,
+    field_comments,
     make_parser,
     prepare_outputs,
     require_files,
     run_main,
 )
+from tmsp.config import ModelConfig, TrainConfig
+
+
+@dataclass
+class Toy:
+    """A config with one field of each kind the options support."""
+
+    out: str  # where to write
+    seed: int = 0  # the seed
+    # Share of the scenes, in % of all,
+    # over two lines.
+    rate: float = 0.5
+    limit: int | None = None  # no limit when None
+    steps: int | None = 10
+    env_ids: tuple[str, ...] = ("a", "b")
+    size: tuple[int, int] = (4, 5)
+    render: bool = True  # draw frames
+    mode: Literal["reject", "replan"] = "reject"
+
+    split: str = field(default="val", metadata={"help": "the split", "choices": ("val", "test")})  # not this
+    folder: Path = Path("runs")
+    tags: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+@dataclass
+class BiggerToy(Toy):
+    extra: int = 1  # one more
+
+
+@dataclass
+class Nested:
+    model: Toy
+    items: list[int] = field(default_factory=list)
+    name: str = "n"
+
+
+def toy_parser(config=Toy, **kwargs) -> argparse.ArgumentParser:
+    p = make_parser(None)
+    add_config_options(p, config, **kwargs)
+    return p
 
 
 def help_text(**options) -> str:
@@ -106,3 +157,79 @@ def test_tmsp_names_still_import_from_the_package():
     assert tmsp.TMSPDataset.__module__ == "tmsp.data" and set(tmsp.__all__) <= set(dir(tmsp))
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         tmsp.nope  # noqa: B018
+
+
+def test_config_options_default_to_the_fields_defaults():
+    assert config_from_args(Toy, toy_parser().parse_args(["--out", "x"])) == Toy(out="x")
+    assert config_from_args(TrainConfig, toy_parser(TrainConfig, skip=("model",)).parse_args(["--data", "d", "--out", "o"]),
+                            model=ModelConfig()) == TrainConfig(data="d", out="o")
+    assert config_from_args(ModelConfig, toy_parser(ModelConfig).parse_args([])) == ModelConfig()
+
+
+def test_config_options_parse_every_kind_of_field():
+    args = toy_parser().parse_args([
+        "--out", "x", "--seed", "3", "--rate", "0.25", "--limit", "7", "--steps", "None", "--env-ids", "c", "d", "e",
+        "--size", "1", "2", "--no-render", "--mode", "replan", "--split", "test", "--folder", "a/b", "--tags", "t",
+    ])
+    config = config_from_args(Toy, args)
+    assert config == Toy(out="x", seed=3, rate=0.25, limit=7, steps=None, env_ids=("c", "d", "e"), size=(1, 2),
+                         render=False, mode="replan", split="test", folder=Path("a/b"), tags=("t",))
+    assert type(config.env_ids) is tuple and type(config.size) is tuple and isinstance(config.folder, Path)
+    assert config_from_args(Toy, toy_parser().parse_args(["--out", "x", "--render"])).render is True
+
+
+def test_config_options_help_is_the_metadata_or_the_comment_with_the_default():
+    text = " ".join(toy_parser(BiggerToy).format_help().split())  # one line: wrapping aside
+    assert "--out OUT where to write" in text and "(default: None)" not in text
+    assert "--seed SEED the seed (default: 0)" in text
+    assert "Share of the scenes, in % of all, over two lines. (default: 0.5)" in text  # lines above, % kept
+    assert "--limit LIMIT no limit when None" in text and "--steps STEPS (default: 10)" in text
+    assert "--env-ids ENV_IDS [ENV_IDS ...] (default: a b)" in text and "--size SIZE SIZE (default: 4 5)" in text
+    assert "--render, --no-render draw frames (default: True)" in text
+    assert "--mode {reject,replan} (default: reject)" in text
+    assert "--split {val,test} the split (default: val)" in text and "not this" not in text
+    assert "--tags TAGS [TAGS ...] --" in text  # an empty default shows none
+    assert "--extra EXTRA one more (default: 1)" in text and "BiggerToy:" in text
+    assert field_comments(Toy)["mode"] == "" and field_comments(BiggerToy)["seed"] == "the seed"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--out", "x", "--seed", "one"], "argument --seed: invalid int value: 'one'"),
+    (["--out", "x", "--limit", "many"], "argument --limit: invalid int value: 'many'"),
+    (["--out", "x", "--mode", "skip"], "argument --mode: invalid choice: 'skip'"),
+    (["--out", "x", "--size", "1"], "argument --size: expected 2 arguments"),
+    ([], "the following arguments are required: --out"),
+])
+def test_bad_config_options_are_argparse_errors(capsys, args, message):
+    with pytest.raises(SystemExit) as exit_:
+        toy_parser().parse_args(args)
+    assert exit_.value.code == EXIT_BAD_INPUT and message in capsys.readouterr().err
+
+
+def test_a_value_the_config_refuses_is_one_error_line_and_status_2(capsys):
+    def main(argv):
+        a = toy_parser().parse_args(argv)
+        assert a.verbose  # -v beside the config's options
+        config_from_args(Toy, a)
+        return 0
+
+    assert run_main(main, ["-v", "--out", "x", "--seed", "-1"]) == EXIT_BAD_INPUT
+    assert capsys.readouterr().err == "error: seed must be >= 0, got -1\n"
+
+
+def test_skipped_fields_come_from_the_caller_or_their_default():
+    p = toy_parser(skip=("seed", "render"))
+    assert "--seed" not in p.format_help() and "--render" not in p.format_help()
+    config = config_from_args(Toy, p.parse_args(["--out", "x"]), seed=4)
+    assert (config.seed, config.render) == (4, True)
+
+
+def test_a_field_with_no_option_type_must_be_skipped():
+    with pytest.raises(TypeError, match=r"Nested.model: no option for"):
+        toy_parser(Nested)
+    with pytest.raises(TypeError, match=r"Nested.items: no option for"):
+        toy_parser(Nested, skip=("model",))
+    p = toy_parser(Nested, skip=("model", "items"))
+    assert config_from_args(Nested, p.parse_args([]), model=Toy(out="x")) == Nested(model=Toy(out="x"))
+    with pytest.raises(TypeError, match="needs a dataclass"):
+        toy_parser(dict)

@@ -18,6 +18,13 @@ writes to the terminal. Importing this module is cheap (no torch), so ``--help``
     if __name__ == "__main__":
         sys.exit(run_main(main))
 
+Options from a config dataclass, so its defaults and the comments on its fields live once:
+
+    p = make_parser(__doc__)
+    add_config_options(p, CollectConfig, skip=("progress",))
+    a = p.parse_args(argv)
+    config = config_from_args(CollectConfig, a, progress=not a.quiet)   # __post_init__ checks it
+
 Exit status: 0 done, 1 the work failed (an uncaught exception, or a check the script makes), 2 bad
 arguments or inputs (argparse's status for a bad option; here also a missing path or a bad value),
 130 interrupted (Ctrl-C).
@@ -26,10 +33,19 @@ arguments or inputs (argparse's status for a bad option; here also a missing pat
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
+import inspect
+import io
 import logging
 import sys
+import textwrap
+import tokenize
+import types
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any, TypeVar
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # the shell's status for Ctrl-C (128 + SIGINT)
@@ -40,24 +56,35 @@ KNOWN_ERRORS: tuple[type[BaseException], ...] = (
 )
 
 log = logging.getLogger(__name__)
+ConfigT = TypeVar("ConfigT")
+SCALARS = (int, float, str, Path)  # the field types an option converts with ``type=``
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Each option's default appended to its help; the description (the script's docstring, with its
     example commands) kept as written.
 
-    Flags (``store_true``) and options whose default is None (required ones, or "the shipped one"
-    resolved later, which their help text describes) get no "(default: ...)"; a list default is
+    Flags (``store_true``; a ``--flag/--no-flag`` pair does show its default), options whose default
+    is None or empty (required ones, or "the shipped one" resolved later, which their help text
+    describes) and a help that already names its default get no "(default: ...)"; a list default is
     shown as it would be typed (``a b c``).
     """
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default is None or action.nargs == 0 or action.help is None or "%(default)" in action.help:
+        flag = action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)
+        empty = isinstance(action.default, (list, tuple)) and not action.default
+        if action.default is None or empty or flag or action.help is None or "%(default)" in action.help \
+                or "(default:" in action.help:
             return action.help
         if isinstance(action.default, (list, tuple)):
-            shown = " ".join(str(v) for v in action.default).replace("%", "%%")
-            return f"{action.help} (default: {shown})"
+            return f"{action.help} (default: {shown_default(action.default)})"
         return super()._get_help_string(action)
+
+
+def shown_default(value: Any) -> str:
+    """A default as it would be typed (a list as ``a b c``), escaped for argparse's %-formatting."""
+    shown = " ".join(str(v) for v in value) if isinstance(value, (list, tuple)) else str(value)
+    return shown.replace("%", "%%")
 
 
 def make_parser(description: str | None, **kwargs) -> argparse.ArgumentParser:
@@ -102,3 +129,126 @@ def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | 
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return EXIT_INTERRUPTED
+
+
+# ----- options from a config dataclass -------------------------------------------------------------
+def add_config_options(parser: argparse.ArgumentParser, config_class: type, skip: Sequence[str] = (),
+                       title: str | None = None) -> argparse._ArgumentGroup:
+    """Add one option per field of the dataclass ``config_class``, in a group (``title``, default the
+    class name): ``--field-name``, its default the field's (a field without one: a required option).
+
+    Types: int, float, str, Path; ``X | None`` (the word ``None`` sets None); ``bool`` as
+    ``--flag/--no-flag``; ``tuple[X, ...]`` as one or more values, ``tuple[X, X]`` as exactly two;
+    ``Literal[...]`` or ``metadata={"choices": ...}`` as choices. The help is
+    ``metadata={"help": ...}``, else the field's comment as tyro reads it (on its line, else the comment
+    lines right above it). A field of another type raises TypeError unless it is in ``skip``.
+    """
+    if not dataclasses.is_dataclass(config_class):
+        raise TypeError(f"add_config_options needs a dataclass, got {config_class!r}")
+    hints = typing.get_type_hints(config_class)
+    comments = field_comments(config_class)
+    group = parser.add_argument_group(title or config_class.__name__)
+    for field in dataclasses.fields(config_class):
+        if field.init and field.name not in skip:
+            option = _option(field, hints[field.name], comments.get(field.name, ""), config_class.__name__)
+            group.add_argument("--" + field.name.replace("_", "-"), dest=field.name, **option)
+    return group
+
+
+def config_from_args(config_class: Callable[..., ConfigT], namespace: argparse.Namespace, **values: Any) -> ConfigT:
+    """``config_class(**values)``, each field not in ``values`` taken from the namespace attribute of
+    its name (the options ``add_config_options`` added), else left to its default. Lists of
+    ``nargs`` options become tuples; ``__post_init__`` checks the values (a ValueError ends a script
+    run by ``run_main`` with status 2)."""
+    hints = typing.get_type_hints(config_class)
+    for field in dataclasses.fields(config_class):  # type: ignore[arg-type]
+        if field.init and field.name not in values and hasattr(namespace, field.name):
+            value = getattr(namespace, field.name)
+            is_tuple = typing.get_origin(_without_none(hints[field.name])[0]) is tuple
+            values[field.name] = tuple(value) if is_tuple and isinstance(value, list) else value
+    return config_class(**values)
+
+
+def field_comments(config_class: type) -> dict[str, str]:
+    """Each field's comment in the class source (and its dataclass bases'): the one on the field's
+    lines, else the comment lines right above it, joined; {} where the source cannot be read."""
+    comments: dict[str, str] = {}
+    for cls in reversed(config_class.__mro__):
+        if dataclasses.is_dataclass(cls):
+            comments.update(_class_comments(cls))
+    return comments
+
+
+def _class_comments(cls: type) -> dict[str, str]:
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    lines = source.splitlines()
+    tokens = tokenize.generate_tokens(io.StringIO(source).readline)
+    by_line = {t.start[0]: t.string.lstrip("#").strip() for t in tokens if t.type == tokenize.COMMENT}
+    own_line = {n for n in by_line if lines[n - 1].lstrip().startswith("#")}
+    found = {}
+    for node in typing.cast(ast.ClassDef, ast.parse(source).body[0]).body:
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            end = node.end_lineno or node.lineno
+            trailing = [by_line[n] for n in range(node.lineno, end + 1) if n in by_line and n not in own_line]
+            above: list[str] = []
+            n = node.lineno - 1
+            while n in own_line:
+                above.insert(0, by_line[n])
+                n -= 1
+            found[node.target.id] = " ".join(trailing or above)
+    return found
+
+
+def _without_none(annotation: Any) -> tuple[Any, bool]:
+    """(``X``, True) for ``X | None`` or ``Optional[X]``; (annotation, False) otherwise."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if len(rest) == 1 and len(typing.get_args(annotation)) == 2:
+            return rest[0], True
+    return annotation, False
+
+
+def _option(field: dataclasses.Field, annotation: Any, comment: str, owner: str) -> dict[str, Any]:
+    """The ``add_argument`` keywords of one field."""
+    option: dict[str, Any] = {"help": str(field.metadata.get("help", comment)).replace("%", "%%") or None}
+    if field.default is not dataclasses.MISSING:
+        option["default"] = field.default
+    elif field.default_factory is not dataclasses.MISSING:
+        option["default"] = field.default_factory()
+    else:
+        option["required"] = True
+    if option["help"] is None and option.get("default") not in (None, ()):  # undocumented: the default alone
+        option["help"] = f"(default: {shown_default(option['default'])})"
+    kind, optional = _without_none(annotation)
+    if kind is bool:
+        return {**option, "action": argparse.BooleanOptionalAction}
+    if typing.get_origin(kind) is tuple:
+        items = typing.get_args(kind)
+        if len(items) == 2 and items[1] is Ellipsis:
+            option["nargs"], kind = "+", items[0]
+        elif items and all(item == items[0] for item in items):
+            option["nargs"], kind = len(items), items[0]
+        else:
+            raise TypeError(f"{owner}.{field.name}: no option for {annotation!r} (tuples of one type only)")
+    choices = field.metadata.get("choices")
+    if typing.get_origin(kind) is typing.Literal:
+        choices = typing.get_args(kind)
+        kind = type(choices[0])
+    if kind not in SCALARS:
+        raise TypeError(f"{owner}.{field.name}: no option for {annotation!r}; skip it and set it in the script")
+    option["type"] = _none_or(kind) if optional else kind
+    if choices is not None:
+        option["choices"] = (*choices, None) if optional else tuple(choices)
+    return option
+
+
+def _none_or(convert: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``convert``, with the word ``None`` read as None (an optional field set back to None)."""
+    def parse(text: str) -> Any:
+        return None if text == "None" else convert(text)
+
+    parse.__name__ = getattr(convert, "__name__", "value")  # argparse names it in "invalid int value"
+    return parse
