@@ -2,7 +2,8 @@
 # Fetch a software Vulkan driver (Mesa lavapipe from the bookworm-backports suite) into a project
 # folder, without touching the system's apt sources. SAPIEN 3 rejects Debian 12's stock lavapipe
 # (no descriptorBindingPartiallyBound); Mesa 25 from backports works.
-# Usage: tools/fetch_vulkan.sh [DEST]   (default: .vulkan)   Idempotent.
+# Usage: tmsp_gym/fetch_vulkan.sh [DEST]   (default: .vulkan; tmsp-setup-vulkan runs it into the
+# per-user folder tmsp_gym.vulkan looks in)   Idempotent.
 set -euo pipefail
 dest=$(realpath -m "${1:-.vulkan}")
 icd="$dest/lvp_icd.json"
