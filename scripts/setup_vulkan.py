@@ -3,10 +3,11 @@
     tmsp-setup-vulkan                  # into $XDG_CACHE_HOME/tmsp-gym/vulkan (~/.cache when unset)
     python scripts/setup_vulkan.py --dest .vulkan
 
-Debian/Ubuntu only (it downloads the driver package with apt-get, without touching the system's apt
-sources); it names any system library the driver still needs. ``import tmsp_gym`` finds the per-user
-folder by itself; a driver elsewhere is used through VK_ICD_FILENAMES. In a repository checkout,
-``make setup`` does the same into .vulkan/. Exit status: the fetch's (0 also when already present).
+Debian 12 only: it downloads Mesa from bookworm-backports with apt-get, without touching the
+system's apt sources, and names any system library the driver still needs. ``import tmsp_gym`` finds
+the per-user folder by itself; a driver elsewhere is used through VK_ICD_FILENAMES. In a repository
+checkout, ``make setup`` does the same into .vulkan/. Exit status: the fetch's (0 also when the
+driver is already there).
 """
 
 from __future__ import annotations

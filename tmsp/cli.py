@@ -21,9 +21,8 @@ writes to the terminal. Importing this module is cheap (no torch), so ``--help``
 Options from a config dataclass, so its defaults and the comments on its fields live once:
 
     p = make_parser(__doc__)
-    add_config_options(p, CollectConfig, skip=("progress",))
-    a = p.parse_args(argv)
-    config = config_from_args(CollectConfig, a, progress=not a.quiet)   # __post_init__ checks it
+    add_config_options(p, TrainConfig, skip=("model",))     # --data, --out, --extra-data, ...
+    config = config_from_args(TrainConfig, p.parse_args(argv), model=ModelConfig())  # checked by it
 
 Exit status: 0 done, 1 the work failed (an uncaught exception, or a check the script makes), 2 bad
 arguments or inputs (argparse's status for a bad option; here also a missing path or a bad value),
