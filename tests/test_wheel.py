@@ -9,6 +9,7 @@ the others were imported from the venv.
 
 from __future__ import annotations
 
+import json
 import os
 import site
 import subprocess
@@ -163,3 +164,12 @@ def test_the_installed_commands_run_and_keep_their_exit_status(venv, outside):
                               str(cwd / "e.json")], cwd=cwd, env=env, stdin=subprocess.DEVNULL,
                              capture_output=True, text=True, timeout=TIMEOUT_S)
     assert missing.returncode == 2 and missing.stderr.startswith("error: ") and "manifest.json not found" in missing.stderr
+
+
+def test_the_installed_vulkan_setup_runs_the_shipped_fetch_script(venv, outside):
+    cwd, env = outside
+    dest = cwd / "vulkan"
+    dest.mkdir()
+    (dest / "lvp_icd.json").write_text(json.dumps({"ICD": {"library_path": sys.executable}}))  # "already there"
+    out = run([str(venv / "bin" / "tmsp-setup-vulkan"), "--dest", str(dest)], cwd=cwd, env=env)
+    assert out.stdout.strip() == f"vulkan: {dest / 'lvp_icd.json'} already present"
