@@ -1,0 +1,99 @@
+"""The README and docs/ stand alone: every relative link resolves, the pages keep their size, and
+they describe the product, not how it was made."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+MAX_LINES = {"README.md": 260, "docs/RESULTS.md": 420}
+# [text](target) and ![alt](target); the target ends at whitespace or the closing parenthesis.
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+FENCE = re.compile(r"^(```|~~~).*?^\1", re.MULTILINE | re.DOTALL)
+INLINE_CODE = re.compile(r"`[^`\n]*`")
+
+
+def prose(text: str) -> str:
+    """The page without code blocks and inline code, where brackets are not links."""
+    return INLINE_CODE.sub("", FENCE.sub("", text))
+
+
+def relative_links(text: str) -> list[str]:
+    """Link targets that point into the repository or the page itself (no scheme such as https: or mailto:)."""
+    return [t for t in LINK.findall(prose(text)) if not re.match(r"^[a-z][a-z0-9+.-]*:", t)]
+
+
+def anchors(markdown: str) -> set[str]:
+    """GitHub's anchors of a page's headings: lower case, punctuation dropped, spaces to hyphens."""
+    out = set()
+    for heading in re.findall(r"^#{1,6}\s+(.+?)\s*#*\s*$", FENCE.sub("", markdown), re.MULTILINE):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower().replace("`", "")).replace(" ", "-")
+        out.add(slug)
+    return out
+
+
+def page_id(page: Path) -> str:
+    return page.relative_to(ROOT).as_posix()
+
+
+def test_the_link_parser_finds_links_outside_code_only():
+    text = "See [a](docs/A.md#x) and ![b](fig.png \"t\") and [web](https://example.org).\n" \
+           "`[not](code.md)`\n```\n[nor](block.md)\n```\n[top](#intro)\n"
+    assert relative_links(text) == ["docs/A.md#x", "fig.png", "#intro"]
+    assert anchors("# Intro\n## The `paper` preset: 5 seeds\n```\n# not a heading\n```\n") == {
+        "intro", "the-paper-preset-5-seeds"}
+
+
+@pytest.mark.parametrize("page", PAGES, ids=page_id)
+def test_every_relative_link_resolves(page: Path):
+    text = page.read_text(encoding="utf-8")
+    broken = []
+    for target in relative_links(text):
+        path, _, anchor = target.partition("#")
+        resolved = (page.parent / path).resolve() if path else page
+        if not resolved.exists():
+            broken.append(f"{target}: no file {resolved.relative_to(ROOT) if resolved.is_relative_to(ROOT) else resolved}")
+        elif anchor and resolved.suffix == ".md" and anchor not in anchors(resolved.read_text(encoding="utf-8")):
+            broken.append(f"{target}: no heading #{anchor} in {resolved.name}")
+    assert not broken, f"{page_id(page)}: broken links:\n" + "\n".join(broken)
+
+
+@pytest.mark.parametrize("name, limit", sorted(MAX_LINES.items()))
+def test_pages_keep_their_size(name: str, limit: int):
+    lines = len((ROOT / name).read_text(encoding="utf-8").splitlines())
+    assert lines <= limit, f"{name} has {lines} lines, expected at most {limit}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=page_id)
+def test_pages_tell_no_development_history(page: Path):
+    text = page.read_text(encoding="utf-8")
+    found = [
+        f"line {n}: {line.strip()}"
+        for n, line in enumerate(text.splitlines(), 1)
+        if re.search(r"\bsessions?\b|\bpreviously\b|\buntil now\b|\bno longer\b", line, re.IGNORECASE)
+    ]
+    assert not found, f"{page_id(page)} tells history (the git log holds it):\n" + "\n".join(found)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=page_id)
+def test_every_cited_result_file_exists(page: Path):
+    """Paths under docs/bench/ named anywhere on a page, commands included (a * matches as a glob)."""
+    text = page.read_text(encoding="utf-8")
+    base = ROOT / "docs"  # README and docs/ name them as docs/bench/... or, from docs/, bench/...
+    cited = set(re.findall(r"docs/(bench/[\w.*/{},-]+\.json)", text))
+    cited |= {m for m in re.findall(r"(?<![\w/])(bench/[\w.*/{},-]+\.json)", text)}
+    missing = [c for c in sorted(cited) if not list(base.glob(c))]
+    assert not missing, f"{page_id(page)} cites result files that do not exist: {missing}"
+
+
+def test_every_result_file_is_cited_by_a_page():
+    cited = "\n".join(p.read_text(encoding="utf-8") for p in PAGES)
+    files = [p for p in (ROOT / "docs" / "bench").rglob("*") if p.is_file()]
+    uncited = [p.relative_to(ROOT / "docs").as_posix() for p in files
+               if p.relative_to(ROOT / "docs").as_posix() not in cited]
+    assert len(files) <= 25, f"docs/bench holds {len(files)} files, expected at most 25"
+    assert not uncited, f"docs/bench files no page cites: {uncited}"
