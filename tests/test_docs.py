@@ -3,7 +3,10 @@ they describe the product, not how it was made."""
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -97,3 +100,31 @@ def test_every_result_file_is_cited_by_a_page():
                if p.relative_to(ROOT / "docs").as_posix() not in cited]
     assert len(files) <= 25, f"docs/bench holds {len(files)} files, expected at most 25"
     assert not uncited, f"docs/bench files no page cites: {uncited}"
+
+
+def section_code(markdown: str, heading: str, language: str = "python") -> str:
+    """The first fenced block of ``language`` under the heading ``## heading``."""
+    section = ("\n" + markdown).split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    match = re.search(rf"^```{language}\n(.*?)^```", section, re.MULTILINE | re.DOTALL)
+    assert match, f"no {language} block under '## {heading}'"
+    return match.group(1)
+
+
+def test_section_code_takes_the_block_of_its_section():
+    text = "## A\n```python\nx = 1\n```\n## B\ntext\n```bash\nls\n```\n```python\ny = 2\n```\n"
+    assert section_code(text, "B") == "y = 2\n"
+    assert section_code(text, "A") == "x = 1\n"
+
+
+@pytest.mark.sim
+def test_the_readme_quick_start_runs_as_written(tmp_path: Path):
+    """The "Wrap your own policy" example, run from outside the repository: the filter rejects its
+    chunk (TCP straight down, no grasp) and says why."""
+    script = tmp_path / "quick_start.py"
+    script.write_text(section_code((ROOT / "README.md").read_text(encoding="utf-8"), "Wrap your own policy"))
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    p_success, reason, executed = run.stdout.split()[-3:]
+    assert float(p_success) < 0.22 and reason == "replans_exhausted" and executed == "False", run.stdout
