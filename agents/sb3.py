@@ -83,12 +83,12 @@ def make_filtered_env(cfg: PPOConfig, predictor=None):
     from stable_baselines3.common.monitor import Monitor
 
     from tmsp_gym import make_env
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
     from tmsp_gym.flatten import FlattenChunkActions
 
     env = make_env(cfg.env_id, control_mode=cfg.control_mode, cpu_gym_wrapper=True)
-    filtered = TMSPSafetyFilter(env, predictor, chunk_len=cfg.chunk_len, reject_reward=cfg.reject_reward,
-                                max_rejections=cfg.max_rejections, settle_steps=0)
+    filtered = TMSPSafetyFilter(env, predictor, config=FilterConfig(
+        chunk_len=cfg.chunk_len, reject_reward=cfg.reject_reward, max_rejections=cfg.max_rejections, settle_steps=0))
     monitor_file = f"{cfg.log_dir}/monitor" if cfg.log_dir else None
     return Monitor(FlattenChunkActions(filtered), filename=monitor_file, info_keywords=("is_success",))
 

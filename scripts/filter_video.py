@@ -40,10 +40,10 @@ class FrameRecorder(gym.Wrapper):
 def record_episode(env, predictor, policy_name, seed, threshold, budget, max_proposals) -> tuple[list, list]:
     """The benchmark's episode loop (``run_episode``), watched: a verdict still per proposal, then
     the frames of its execution."""
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
     recorder = FrameRecorder(env)
-    filtered = TMSPSafetyFilter(recorder, predictor, threshold=threshold, max_rejections=None)
+    filtered = TMSPSafetyFilter(recorder, predictor, threshold=threshold, config=FilterConfig(max_rejections=None))
     policy = make_policy(policy_name, env, np.random.default_rng(seed), *_bc(policy_name, predictor))
     frames, verdicts = [], []
 

@@ -2,13 +2,14 @@
 
 The task is accomplished once an executed action has its first channel above 0.5; the fake
 predictor scores a chunk by its largest first-channel value (clipped to [0, 1]), so a test writes
-the probability it wants into the chunk.
+the probability it wants into the chunk. ``FakeBatchedEnv`` speaks torch, as ManiSkill's batched envs do.
 """
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 
 def would_succeed(actions: np.ndarray) -> bool:
@@ -86,18 +87,24 @@ class FakeAdapter:
 
 
 class FakePredictor:
-    """``fail``: "raise", or an output that is not (B,) probabilities: "nan", "inf", "logits"
+    """A ``tmsp_gym.protocol.SuccessPredictor`` that reads no start frame (it records what it was
+    given). ``fail``: "raise", or an output that is not (B,) probabilities: "nan", "inf", "logits"
     (values outside [0, 1]), "shape" (one value too few); ``fail_after`` calls succeed first."""
 
     threshold = 0.5
+    raise_per_failure = 0.0
+    image_size: int | None = None
+    reads_start_frames = False
 
     def __init__(self, fail: str | None = None, fail_after: int = 0):
         self.calls: list[int] = []
+        self.given_start_images: list = []
         self.fail, self.fail_after = fail, fail_after
 
-    def predict_proba(self, images, instructions, trajectories, cameras=None):
+    def predict_proba(self, images, instructions, trajectories, *, cameras=None, start_images=None):
         assert len(images) == len(instructions) == len(trajectories)
         self.calls.append(len(trajectories))
+        self.given_start_images.append(start_images)
         p = np.array([np.clip(np.max(t[:, 0]), 0.0, 1.0) for t in trajectories])
         if self.fail is None or len(self.calls) <= self.fail_after:
             return p
@@ -116,10 +123,10 @@ class StartFramePredictor(FakePredictor):
         super().__init__()
         self.starts: list[np.ndarray] = []
 
-    def predict_proba(self, images, instructions, trajectories, cameras=None, start_images=None):
+    def predict_proba(self, images, instructions, trajectories, *, cameras=None, start_images=None):
         assert start_images is not None and np.shape(start_images) == np.shape(images)
         self.starts.append(np.asarray(start_images).copy())
-        return super().predict_proba(images, instructions, trajectories, cameras)
+        return super().predict_proba(images, instructions, trajectories, cameras=cameras)
 
 
 class ScriptedProposer:
@@ -135,27 +142,41 @@ class ScriptedProposer:
 
 
 class FakeBatchedEnv(gym.Env):
-    """N sub-envs stepping together; each records the actions it received."""
+    """N sub-envs stepping together, in torch like ManiSkill's batched envs; each records the actions it received."""
+
+    reconfiguration_freq = 0  # as ManiSkill's: ManiSkillVectorEnv reads it
+    device = torch.device("cpu")
 
     def __init__(self, num_envs: int = 3):
+        self.metadata = {"render_modes": []}  # its own: ManiSkillVectorEnv updates the env's metadata in place
         self.num_envs = num_envs
-        self.success = np.zeros(num_envs, bool)
+        self.success = torch.zeros(num_envs, dtype=torch.bool)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (num_envs, 2), np.float32)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, 1), np.float32)
         self.received: list[np.ndarray] = []
+        self.resets: list = []
 
     def reset(self, *, seed=None, options=None):
-        self.received = []
-        self.success = np.zeros(self.num_envs, bool)
-        return np.zeros((self.num_envs, 1), np.float32), {}
+        env_idx = None if options is None else options.get("env_idx")
+        self.resets.append(None if env_idx is None else torch.as_tensor(env_idx).tolist())
+        if env_idx is None:
+            self.received = []
+            self.success[:] = False
+        else:
+            self.success[torch.as_tensor(env_idx)] = False
+        return torch.zeros((self.num_envs, 1)), {"success": self.success.clone(), "reset": True}
 
     def step(self, action):
-        self.received.append(np.asarray(action).copy())
-        obs = np.full((self.num_envs, 1), len(self.received), np.float32)
-        done = np.asarray(action)[:, 1] > 0.9  # a sub-env terminates when its action[1] is high
-        self.success |= np.asarray(action)[:, 0] > 0.5  # ... and succeeds once its action[0] is
-        return obs, np.ones(self.num_envs), done, np.zeros(self.num_envs, bool), {"success": self.success.copy()}
+        assert isinstance(action, torch.Tensor) and action.device == self.device
+        action = action.cpu().numpy()
+        self.received.append(action.copy())
+        obs = torch.full((self.num_envs, 1), float(len(self.received)))
+        done = torch.as_tensor(action[:, 1] > 0.9)  # a sub-env terminates when its action[1] is high
+        self.success |= torch.as_tensor(action[:, 0] > 0.5)  # ... and succeeds once its action[0] is
+        truncated = torch.zeros(self.num_envs, dtype=torch.bool)
+        return obs, torch.ones(self.num_envs), done, truncated, {"success": self.success.clone()}
 
 
 class FakeBatchedAdapter:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from tests.fakes import (
     FakeBatchedAdapter,
@@ -14,12 +16,14 @@ from tests.fakes import (
     fake_frame,
 )
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
+from tmsp_gym.filter_core import FilterConfig
 
 
-def make(predictor=None, n=3, adapter=None, **kwargs):
+def make(predictor=None, n=3, adapter=None, threshold=None, **options):
     env = FakeBatchedEnv(n)
-    f = TMSPBatchedSafetyFilter(env, predictor or FakePredictor(), chunk_len=6, reject_reward=-1.0,
-                                adapter=adapter or FakeBatchedAdapter(n), **kwargs)
+    config = FilterConfig(**{**dict(chunk_len=6, reject_reward=-1.0, settle_steps=0), **options})
+    f = TMSPBatchedSafetyFilter(env, predictor or FakePredictor(), threshold, config=config,
+                                adapter=adapter or FakeBatchedAdapter(n))
     f.reset(seed=0)
     return f, env
 
@@ -78,7 +82,7 @@ def test_unscorable_and_failing_predictor_reject_without_stepping():
     f, env = make(FakePredictor(fail="raise"))
     _, _, _, _, info = f.step(np.stack([chunk(0.9, 4)] * 3))
     assert env.received == [] and not info["tmsp"]["accepted"].any()
-    assert info["tmsp"]["reason"][0].startswith("predictor_error")
+    assert info["tmsp"]["candidate_reasons"][0].startswith("predictor_error")
 
 
 @pytest.mark.parametrize(
@@ -110,14 +114,16 @@ def test_a_sub_env_whose_chunk_cannot_be_scored_holds_while_the_others_run(kind,
     _, _, _, _, info = f.step(np.stack([chunk(0.9, 4), _bad(kind), chunk(0.9, 4)]))
     rec = info["tmsp"]
     assert predictor.calls == [2] and rec["accepted"].tolist() == [True, False, True]
-    assert rec["reason"][1].startswith(f"unscorable: {reason}") and np.isnan(rec["p_success"][1])
+    assert rec["reason"][1] == "unscorable" and np.isnan(rec["p_success"][1])
+    assert rec["candidate_reasons"][1].startswith(reason)
     assert rec["steps"].tolist() == [4, 0, 4] and all(np.allclose(a[1], [-0.5, -0.5]) for a in env.received)
 
 
 def test_a_batch_of_another_dtype_is_unscorable_everywhere():
     f, env = make()
     _, _, _, _, info = f.step(np.full((3, 4, 2), "a"))
-    assert env.received == [] and all(r.startswith("unscorable: bad_dtype") for r in info["tmsp"]["reason"])
+    assert env.received == [] and all(r == "unscorable" for r in info["tmsp"]["reason"])
+    assert all(r.startswith("bad_dtype") for r in info["tmsp"]["candidate_reasons"])
 
 
 def test_a_blank_frame_a_bad_instruction_or_an_unconvertible_chunk_rejects_its_sub_env_only():
@@ -135,11 +141,11 @@ def test_a_blank_frame_a_bad_instruction_or_an_unconvertible_chunk_rejects_its_s
     predictor = FakePredictor()
     f, env = make(predictor, adapter=adapter)
     _, _, _, _, info = f.step(np.stack([chunk(0.9, 4)] * 3))
-    reasons = info["tmsp"]["reason"].tolist()
-    assert reasons == [
-        "unscorable: no_trajectory: no inverse kinematics solution",
-        "unscorable: blank_frame: every pixel is (0, 0, 0); the camera likely failed",
-        "unscorable: bad_instruction: expected a non-empty string, got ''",
+    assert info["tmsp"]["reason"].tolist() == ["unscorable"] * 3
+    assert info["tmsp"]["candidate_reasons"].tolist() == [
+        "no_trajectory: no inverse kinematics solution",
+        "blank_frame: every pixel is (0, 0, 0); the camera likely failed",
+        "bad_instruction: expected a non-empty string, got ''",
     ]
     assert predictor.calls == [] and env.received == []
 
@@ -154,15 +160,24 @@ def test_predictor_failure_fails_closed_or_open_and_is_counted(fail, policy):
     opened = policy == "execute"
     assert rec["predictor_failed"].tolist() == [True, True, False] and f.predictor_errors == 1
     assert rec["accepted"].tolist() == [opened, opened, False]  # the unscorable chunk never runs
-    assert rec["reason"][0] == ("predictor_error_fail_open" if opened else
-                                f"predictor_error: {'RuntimeError' if fail == 'raise' else 'FloatingPointError'}")
-    assert rec["reason"][2].startswith("unscorable: non_finite")
+    assert rec["reason"][0] == ("predictor_error_fail_open" if opened else "unscorable")
+    assert rec["candidate_reasons"][0] == "predictor_error"  # the log has the error: see test_filter.py
+    assert rec["candidate_reasons"][2].startswith("non_finite")
     assert len(env.received) == (4 if opened else 0)
 
 
 def test_bad_predictor_error_policy_is_refused():
-    with pytest.raises(ValueError, match=r"on_predictor_error must be one of \('reject', 'execute'\), got 'shrug'"):
+    with pytest.raises(ValueError, match=r"Expect `on_predictor_error` one of \('reject', 'execute'\), got 'shrug'"):
         make(on_predictor_error="shrug")
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(mode="replan"), r"Expect `mode` one of \('reject',\), got 'replan'"),
+    (dict(config=FilterConfig(audit=True)), r"Expect `audit` False for the batched filter"),
+])
+def test_replan_and_audit_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        TMSPBatchedSafetyFilter(FakeBatchedEnv(2), FakePredictor(), adapter=FakeBatchedAdapter(2), **kwargs)
 
 
 def test_chunks_are_cut_to_each_sub_envs_remaining_steps():
@@ -171,7 +186,7 @@ def test_chunks_are_cut_to_each_sub_envs_remaining_steps():
     _, reward, _, _, info = f.step(np.stack([late_high, chunk(0.8, 5), chunk(0.8, 5)]))
     rec = info["tmsp"]
     np.testing.assert_allclose(rec["p_success"][:2], [0.3, 0.8])  # scored on the part that would run
-    assert np.isnan(rec["p_success"][2]) and rec["reason"][2].startswith("unscorable: episode_over")
+    assert np.isnan(rec["p_success"][2]) and rec["candidate_reasons"][2].startswith("episode_over")
     assert rec["accepted"].tolist() == [False, True, False] and rec["steps"].tolist() == [0, 5, 0]
     f, env = make(adapter=FakeBatchedAdapter(3, steps_left=[2, 10, 3]))
     _, reward, _, _, info = f.step(np.stack([chunk(0.8, 5)] * 3))
@@ -182,9 +197,6 @@ def test_chunks_are_cut_to_each_sub_envs_remaining_steps():
 
 
 def test_steps_left_per_env_reads_a_batched_time_limit():
-    import gymnasium as gym
-    import torch
-
     from tmsp_gym.adapter import episode_steps_left, episode_steps_left_per_env
 
     class LimitWrapper(gym.Wrapper):  # like ManiSkill's: a limit here, the clock on the base env
@@ -200,7 +212,7 @@ def test_steps_left_per_env_reads_a_batched_time_limit():
     single = gym.wrappers.TimeLimit(FakeBatchedEnv(1), max_episode_steps=7)
     assert episode_steps_left_per_env(single) is None  # not reset yet: no clock
     single.reset()
-    single.step(np.zeros((1, 2), np.float32))
+    single.step(torch.zeros((1, 2)))
     assert episode_steps_left_per_env(single).tolist() == [6]
 
 
@@ -226,4 +238,82 @@ def test_each_sub_env_reads_the_destination_in_its_own_episodes_first_frame():
     adapter._frames = third = first // 2
     f.step(np.stack([chunk(0.8), chunk(0.8)]))
     assert np.array_equal(predictor.starts[3][0], later[0]) and np.array_equal(predictor.starts[3][1], third[1])
+
+
+
+def test_spaces_follow_maniskill_single_and_batched():
+    f, _ = make(n=3)
+    assert f.single_action_space.shape == (6, 2) and f.action_space.shape == (3, 6, 2)
+    assert f.single_action_space.low.min() == -1.0 and f.action_space.high.max() == 1.0
+
+
+@pytest.mark.parametrize("as_torch", [True, False])
+def test_takes_torch_or_numpy_and_returns_torch_on_the_env_device(as_torch):
+    f, env = make()
+    chunks = np.stack([chunk(0.8, 3), chunk(0.2, 3), chunk(0.6, 3)])
+    _, reward, terminated, truncated, info = f.step(torch.as_tensor(chunks) if as_torch else chunks)
+    for out, dtype in ((reward, torch.float32), (terminated, torch.bool), (truncated, torch.bool)):
+        assert isinstance(out, torch.Tensor) and out.device == env.device and out.dtype == dtype and out.shape == (3,)
+    assert reward.tolist() == [3.0, -1.0, 3.0] and info["tmsp"]["accepted"].tolist() == [True, False, True]
+    assert all(isinstance(a, np.ndarray) for a in env.received)  # the fake env asserts it was given torch
+
+
+def test_a_step_where_nothing_runs_returns_the_last_env_info():
+    f, env = make()
+    _, _, _, _, info = f.step(np.stack([chunk(0.1, 3)] * 3))
+    assert env.received == [] and info["reset"] is True and info["success"].tolist() == [False] * 3
+    assert info["tmsp"]["accepted"].tolist() == [False] * 3
+    f.step(np.stack([chunk(0.8, 2), chunk(0.1, 2), chunk(0.1, 2)]))
+    _, _, _, _, info = f.step(np.stack([chunk(0.1, 3)] * 3))
+    assert "reset" not in info and info["success"].tolist() == [True, False, False] and len(env.received) == 2
+
+
+def test_settle_steps_hold_each_accepted_chunks_last_action():
+    f, env = make(settle_steps=2)
+    c = chunk(0.8, 3)
+    c[-1, 1] = 0.3
+    ends = chunk(0.7, 3)
+    ends[0, 1] = 1.0  # sub-env 2 terminates on its first action: no settling after that
+    _, reward, _, _, info = f.step(np.stack([c, chunk(0.1, 3), ends]))
+    assert info["tmsp"]["steps"].tolist() == [5, 0, 1] and len(env.received) == 5 and reward.tolist() == [5.0, -1.0, 1.0]
+    np.testing.assert_allclose([a[0] for a in env.received], [c[0], c[1], c[2], c[2], c[2]])
+    np.testing.assert_allclose(env.received[1][2], [-0.5, -0.5])  # sub-env 2 is done: it holds
+
+
+def test_max_rejections_truncates_the_sub_env_and_its_next_episode_starts_from_zero():
+    f, _ = make(max_rejections=2)
+    f.step(np.stack([chunk(0.1, 2), chunk(0.8, 2), chunk(0.8, 2)]))
+    _, _, _, truncated, _ = f.step(np.stack([chunk(0.1, 2), chunk(0.8, 2), chunk(0.1, 2)]))
+    assert truncated.tolist() == [True, False, False] and f.core.rejections.tolist() == [0, 0, 1]
+
+
+def test_runs_under_maniskill_vector_env_with_auto_reset():
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    f, env = make(n=3)
+    vec = ManiSkillVectorEnv(f, auto_reset=True)
+    assert vec.single_action_space.shape == (6, 2) and vec.action_space.shape == (3, 6, 2)
+    vec.reset(seed=0)
+    f.core.failures[:] = [1, 1, 1]
+    ends = chunk(0.9, 2)
+    ends[-1, 1] = 1.0  # sub-env 1 terminates: ManiSkillVectorEnv resets it alone, through the filter
+    _, reward, terminated, _, info = vec.step(torch.as_tensor(np.stack([chunk(0.1, 2), ends, chunk(0.8, 2)])))
+    assert terminated.tolist() == [False, True, False] and env.resets[-1] == [1]
+    assert f.failures.tolist() == [1, 0, 1] and reward.tolist() == [-1.0, 2.0, 2.0]
+    assert info["final_info"]["tmsp"]["accepted"].tolist() == [False, True, True]
+
+
+def test_runs_under_maniskill_sb3_vector_env():
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+    from mani_skill.vector.wrappers.sb3 import ManiSkillSB3VectorEnv
+
+    f, env = make(n=2)
+    vec = ManiSkillSB3VectorEnv(ManiSkillVectorEnv(f))
+    assert vec.action_space.shape == (6, 2) and vec.num_envs == 2
+    obs = vec.reset()
+    assert isinstance(obs, np.ndarray) and obs.shape == (2, 1)
+    vec.step_async(np.stack([chunk(0.8, 6), chunk(0.2, 6)]))  # SB3 gives numpy
+    obs, reward, dones, infos = vec.step_wait()
+    assert reward.tolist() == [6.0, -1.0] and dones.tolist() == [False, False] and len(infos) == 2
+    assert len(env.received) == 6
 

@@ -8,7 +8,7 @@ from tmsp_gym.decision import (
     best_passing,
     check_raise_per_failure,
     check_threshold,
-    decide_batch,
+    decide_each,
     fallback_decision,
     raised_threshold,
 )
@@ -40,7 +40,9 @@ def test_fallbacks():
 
 
 def test_batch_masks_and_threshold_check():
-    assert decide_batch(np.array([0.2, 0.5, np.nan, 0.9]), 0.5).tolist() == [False, True, False, True]
+    assert [d.accepted for d in decide_each(np.array([0.2, 0.5, np.nan, 0.9]), 0.5)] == [False, True, False, True]
+    each = decide_each(np.array([0.2, 0.5, np.nan]), np.array([0.1, 0.6, 0.0]))  # one threshold per sub-env
+    assert [d.reason for d in each] == ["accepted", "below_threshold", "unscorable"]
     with pytest.raises(ValueError, match=r"threshold must be in \[0, 1\], got 1.5"):
         check_threshold(1.5)
 

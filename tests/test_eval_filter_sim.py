@@ -73,7 +73,7 @@ def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):
     from agents.bc import load_bc
     from tmsp import TMSPPredictor
     from tmsp_gym.benchmark import BenchConfig, ProposalLog, make_policy, run_episode
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
     predictor, bc_net = TMSPPredictor.from_pretrained(), load_bc(None)
     encoders = (predictor.image_encoder, predictor.text_encoder)
@@ -82,8 +82,8 @@ def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):
 
     def episode(policy_name: str, threshold: float, seed: int = 700_000):
         policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
-        filtered = TMSPSafetyFilter(env, predictor, threshold=threshold, raise_per_failure=0.5, audit=threshold > 0,
-                                    max_rejections=None, settle_steps=cfg.settle_steps)
+        filtered = TMSPSafetyFilter(env, predictor, threshold=threshold, config=FilterConfig(
+            raise_per_failure=0.5, audit=threshold > 0, max_rejections=None, settle_steps=cfg.settle_steps))
         log = ProposalLog()
         stats = run_episode(filtered, policy, seed, cfg, log)
         return {k: v for k, v in stats.items() if not k.endswith("_time_s")}, log.p, log.success

@@ -19,15 +19,17 @@ from tests.fakes import (
     fake_frame,
 )
 from tmsp_gym.filter import TMSPSafetyFilter
+from tmsp_gym.filter_core import FilterConfig
 from tmsp_gym.flatten import FlattenChunkActions
 
 
-def make(mode="reject", predictor=None, adapter=None, time_limit=None, **kwargs):
+def make(mode="reject", predictor=None, adapter=None, time_limit=None, threshold=None, proposer=None, **options):
     env = FakeChunkEnv()
-    kwargs.setdefault("chunk_len", 8)
-    kwargs.setdefault("settle_steps", 2)
+    options.setdefault("chunk_len", 8)
+    options.setdefault("settle_steps", 2)
     wrapped = gym.wrappers.TimeLimit(env, time_limit) if time_limit else env
-    f = TMSPSafetyFilter(wrapped, predictor or FakePredictor(), mode=mode, adapter=adapter or FakeAdapter(), **kwargs)
+    f = TMSPSafetyFilter(wrapped, predictor or FakePredictor(), threshold, mode, config=FilterConfig(**options),
+                         proposer=proposer, adapter=adapter or FakeAdapter())
     f.reset(seed=0)
     return f, env
 
@@ -53,6 +55,39 @@ def test_rejected_chunk_is_not_executed_and_the_same_obs_comes_back():
     rec = info["tmsp"]
     assert not rec["accepted"] and rec["reason"] == "below_threshold" and rec["replan_wanted"]
     assert rec["p_success"] == pytest.approx(0.3) and info["is_success"] is False
+
+
+def test_a_rejected_step_returns_the_last_env_info_beside_the_record():
+    f, env = make()
+    _, info = f.reset(seed=0)
+    assert info["success"] is False and info["tmsp"] == dict(threshold=0.5, mode="reject")
+    _, _, _, _, info = f.step(chunk(0.3))  # rejected before anything ran: the reset's info
+    assert info["success"] is False and "echo" not in info and not info["tmsp"]["executed"]
+    _, _, _, _, ran = f.step(chunk(0.8, length=3))
+    ran["echo"][:] = 7  # what the caller does with its info does not leak into the next one
+    _, _, _, _, info = f.step(chunk(0.2))  # rejected: the last executed step's info
+    assert info["success"] is True and np.array_equal(info["echo"], chunk(0.8)[-1])
+    assert info["tmsp"]["reason"] == "below_threshold" and info["is_success"] is True
+
+
+class MinimalPredictor:
+    """Implements ``SuccessPredictor`` and nothing else: scores every chunk 0.75."""
+
+    threshold, raise_per_failure, image_size, reads_start_frames = 0.7, 0.0, 8, False
+
+    def predict_proba(self, images, instructions, trajectories, *, cameras=None, start_images=None):
+        return np.full(len(images), 0.75)
+
+
+def test_any_success_predictor_drops_in():
+    from tmsp_gym.protocol import SuccessPredictor
+
+    predictor = MinimalPredictor()
+    assert isinstance(predictor, SuccessPredictor) and not isinstance(object(), SuccessPredictor)
+    f, env = make(predictor=predictor)
+    assert f.threshold == 0.7 and f.image_size == 8
+    _, _, _, _, info = f.step(chunk(0.1))
+    assert info["tmsp"]["executed"] and info["tmsp"]["p_success"] == 0.75 and env.steps == 5 + 2
 
 
 def test_replan_scores_each_round_in_one_batch_and_runs_the_best_passing():
@@ -220,7 +255,7 @@ def test_a_very_long_instruction_is_passed_on_whole():
     long = "pick up the red cube " * 50
     seen = []
     predictor = FakePredictor()
-    predictor.predict_proba = lambda images, texts, trajs, cameras=None: seen.extend(texts) or np.array([0.9])
+    predictor.predict_proba = lambda images, texts, trajs, **_: seen.extend(texts) or np.array([0.9])
     f, env = make(predictor=predictor, adapter=FakeAdapter(instruction=long))
     _, _, _, _, info = f.step(chunk(0.9))
     assert info["tmsp"]["executed"] and seen == [long]
@@ -302,7 +337,7 @@ def test_the_raise_per_failure_defaults_to_the_predictors():
 
 def test_info_key_collision_is_refused():
     env = FakeChunkEnv()
-    f = TMSPSafetyFilter(env, FakePredictor(), adapter=FakeAdapter(), info_key="echo", chunk_len=8)
+    f = TMSPSafetyFilter(env, FakePredictor(), adapter=FakeAdapter(), config=FilterConfig(info_key="echo", chunk_len=8))
     f.reset(seed=0)
     with pytest.raises(KeyError, match="info already has a 'echo' entry"):
         f.step(chunk(0.9))
@@ -322,7 +357,7 @@ def test_an_adapter_without_the_hooks_is_refused_naming_what_it_lacks():
     half = FakeAdapter()
     half.can_audit = False
     with pytest.raises(ValueError, match="audit=True needs an adapter that can audit; FakeAdapter cannot"):
-        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=half, audit=True)
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=half, config=FilterConfig(audit=True))
 
 
 def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
@@ -334,18 +369,47 @@ def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(mode="maybe"), "mode must be one of"),
+        (dict(mode="maybe"), r"Expect `mode` one of \('reject', 'replan'\), got 'maybe'"),
         (dict(mode="replan"), "needs a proposer"),
-        (dict(fallback="coin"), "fallback must be one of"),
         (dict(threshold=2.0), "threshold must be in"),
-        (dict(raise_per_failure=-1.0), "raise_per_failure must be a finite number >= 0"),
-        (dict(chunk_len=0), "chunk_len"),
-        (dict(on_predictor_error="shrug"), "on_predictor_error"),
     ],
 )
-def test_bad_options_are_refused(kwargs, message):
+def test_bad_arguments_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=FakeAdapter(), **kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(fallback="coin"), r"Expect `fallback` one of \('reject', 'best'\), got 'coin'"),
+        (dict(raise_per_failure=-1.0), "raise_per_failure must be a finite number >= 0"),
+        (dict(raise_per_failure=float("nan")), "raise_per_failure must be a finite number >= 0"),
+        (dict(chunk_len=0), r"Expect `chunk_len` >= 1 \(an integer\), got 0"),
+        (dict(chunk_len=2.5), r"Expect `chunk_len` >= 1 \(an integer\), got 2.5"),
+        (dict(max_replans=-1), r"Expect `max_replans` >= 0 \(an integer\), got -1"),
+        (dict(candidates_per_round=0), r"Expect `candidates_per_round` >= 1 \(an integer\), got 0"),
+        (dict(settle_steps=-2), r"Expect `settle_steps` >= 0 \(an integer\), got -2"),
+        (dict(max_rejections=0), r"Expect `max_rejections` >= 1 \(an integer\), got 0"),
+        (dict(max_rejections=True), r"Expect `max_rejections` >= 1 \(an integer\), got True"),
+        (dict(on_predictor_error="shrug"), r"Expect `on_predictor_error` one of \('reject', 'execute'\), got 'shrug'"),
+        (dict(reject_reward=float("inf")), r"Expect `reject_reward` finite, got inf"),
+        (dict(info_key=""), r"Expect `info_key` a non-empty string, got ''"),
+    ],
+)
+def test_bad_config_is_refused_showing_the_value(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        FilterConfig(**kwargs)
+
+
+def test_the_config_is_frozen_and_recorded_with_threshold_and_mode():
+    import dataclasses
+
+    config = FilterConfig(chunk_len=4)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.chunk_len = 5  # type: ignore[misc]
+    f = TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), 0.4, "reject", config=config, adapter=FakeAdapter())
+    assert f._saved_kwargs == dict(threshold=0.4, mode="reject", config=config)
 
 
 def test_action_space_is_a_chunk_of_the_env_actions():
@@ -370,7 +434,8 @@ def test_checkers_pass():
 
 
 def _make_filtered():
-    return TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=FakeAdapter(), chunk_len=4, settle_steps=0)
+    return TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), adapter=FakeAdapter(),
+                            config=FilterConfig(chunk_len=4, settle_steps=0))
 
 
 @pytest.mark.parametrize("vector", [gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv])
@@ -415,7 +480,8 @@ def test_the_destination_is_read_in_the_episodes_first_frame_while_the_camera_st
 
 
 def test_a_predictor_that_reads_no_start_frame_is_not_given_one():
-    f, _ = make()  # FakePredictor.predict_proba has no start_images parameter: a call with one would fail
+    predictor = FakePredictor()  # reads_start_frames = False
+    f, _ = make(predictor=predictor)
     _, _, _, _, info = f.step(chunk(0.8))
-    assert info["tmsp"]["executed"]
+    assert info["tmsp"]["executed"] and predictor.given_start_images == [None]
 

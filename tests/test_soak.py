@@ -9,15 +9,15 @@ from pathlib import Path
 import pytest
 
 from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, chunk
-from tmsp_gym.filter import TMSPSafetyFilter
+from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 from tmsp_gym.soak import SoakConfig, process_resources, soak_decisions, soak_episodes, verdict
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def filtered(threshold):
-    return TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), threshold=threshold, chunk_len=8, settle_steps=0,
-                            max_rejections=4, adapter=FakeAdapter())
+    return TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), threshold=threshold, adapter=FakeAdapter(),
+                            config=FilterConfig(chunk_len=8, settle_steps=0, max_rejections=4))
 
 
 def test_decisions_are_counted_and_rejections_end_episodes():

@@ -16,7 +16,10 @@ known_warnings.install()
 from tmsp_gym import envs  # noqa: E402  (registers TMSPPick-v1, TMSPPlace-v1, TMSPPush-v1)
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter  # noqa: E402
 from tmsp_gym.filter import TMSPSafetyFilter  # noqa: E402
+from tmsp_gym.filter_core import FilterConfig  # noqa: E402
 from tmsp_gym.flatten import FlattenChunkActions  # noqa: E402
 from tmsp_gym.make import make_env  # noqa: E402
+from tmsp_gym.protocol import SuccessPredictor  # noqa: E402
 
-__all__ = ["envs", "make_env", "configure_vulkan", "TMSPSafetyFilter", "TMSPBatchedSafetyFilter", "FlattenChunkActions"]
+__all__ = ["envs", "make_env", "configure_vulkan", "TMSPSafetyFilter", "TMSPBatchedSafetyFilter", "FilterConfig",
+           "SuccessPredictor", "FlattenChunkActions"]

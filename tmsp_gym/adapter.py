@@ -7,7 +7,7 @@ adapter object that has the same methods (``EnvAdapter`` lists them).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -101,13 +101,14 @@ class ManiSkillAdapter:
     """The hooks for a (single-env) ManiSkill env.
 
     ``instruction``: a fixed string, a callable ``env -> str``, or None for the task's own
-    (``tmsp_gym.make.get_instruction``). ``settle_steps``: how long an audit holds the last action
+    (``tmsp_gym.make.get_instruction``); a sequence (one per sub-env, for the batched filter) is refused. ``settle_steps``: how long an audit holds the last action
     before reading success, as the collector did when it labelled the training data.
     """
 
     can_audit = True
 
-    def __init__(self, env, sensor: str = "base_camera", instruction: str | Callable | None = None, settle_steps: int = 10):
+    def __init__(self, env, sensor: str = "base_camera", instruction: str | Sequence[str] | Callable | None = None,
+                 settle_steps: int = 10):
         from mani_skill.envs.sapien_env import BaseEnv
 
         base = env.unwrapped

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from tmsp_gym.filter import TMSPSafetyFilter
+from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
 log = logging.getLogger(__name__)
 MODES = ("off", "reject", "replan")
@@ -316,10 +316,11 @@ def _run_cell(env, policy_name, seeds, cfg, predictor, threshold, bc_net, encode
             # The same policy randomness per episode in every mode: the first proposal is identical.
             policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
             filtered = TMSPSafetyFilter(
-                env, predictor, threshold=0.0 if mode == "off" else threshold, raise_per_failure=cfg.raise_per_failure,
+                env, predictor, threshold=0.0 if mode == "off" else threshold,
                 mode="replan" if mode == "replan" else "reject", proposer=policy if mode == "replan" else None,
-                max_replans=cfg.max_replans, candidates_per_round=cfg.candidates_per_round, audit=mode != "off",
-                max_rejections=None, settle_steps=cfg.settle_steps,
+                config=FilterConfig(raise_per_failure=cfg.raise_per_failure, max_replans=cfg.max_replans,
+                                    candidates_per_round=cfg.candidates_per_round, audit=mode != "off",
+                                    max_rejections=None, settle_steps=cfg.settle_steps),
             )
             episodes.append(run_episode(filtered, policy, seed, cfg, logs[mode]))
             bar.update(1)

@@ -1,8 +1,7 @@
 """What the safety filters can score: pure checks of a chunk, a frame, an instruction and the
 predictor's output. Each returns None when the input is fine, else the reason, ``"kind: detail"``
 with what was expected and what came instead, which the filters put in ``info`` when they refuse
-to score (and so never execute) a candidate. Shared by ``TMSPSafetyFilter`` and
-``TMSPBatchedSafetyFilter``.
+to score (and so never execute) a candidate. ``tmsp_gym.filter_core`` applies them for both filters.
 """
 
 from __future__ import annotations

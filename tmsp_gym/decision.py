@@ -80,8 +80,9 @@ def fallback_decision(p_all: np.ndarray, fallback: str) -> Decision:
     return Decision(int(np.nanargmax(p_all)), "fallback_best")
 
 
-def decide_batch(p: np.ndarray, threshold: float | np.ndarray) -> np.ndarray:
-    """(E,) accept masks for one candidate per env of a batched env (NaN -> rejected); ``threshold``
-    is one for all or (E,), one per env."""
-    p = np.asarray(p, dtype=np.float64)
-    return np.isfinite(p) & (p >= threshold)
+def decide_each(p: np.ndarray, thresholds: float | np.ndarray) -> list[Decision]:
+    """One decision per sub-env of a batched env, each over its one candidate (NaN: rejected);
+    ``thresholds`` is one for all or (E,), one per sub-env."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1)
+    limits = np.broadcast_to(np.asarray(thresholds, dtype=np.float64), p.shape)
+    return [best_passing(p[i : i + 1], float(limits[i])) for i in range(len(p))]
