@@ -148,3 +148,17 @@ def test_a_checkpoint_raise_per_failure_that_is_not_a_number_at_least_zero_is_re
         TMSPPredictor(model, dict(threshold=0.5, raise_per_failure=bad), image_encoder=object(), text_encoder=object())
     ok = TMSPPredictor(model, dict(threshold=0.5, raise_per_failure=1), image_encoder=object(), text_encoder=object())
     assert ok.raise_per_failure == 1.0
+
+
+def test_runs_on_the_device_it_is_given_and_refuses_an_unknown_one(tmp_path):
+    default, on_cpu = TMSPPredictor.from_pretrained(), TMSPPredictor.from_pretrained(device="cpu")  # with its head
+    assert default.device == on_cpu.device == torch.device("cpu")
+    assert {p.device.type for p in on_cpu.model.parameters()} == {"cpu"}
+    images, texts, trajs = inputs()
+    cameras = default._training_cameras(len(images))
+    np.testing.assert_array_equal(on_cpu.predict_proba(images, texts, trajs, cameras=cameras, start_images=images),
+                                  default.predict_proba(images, texts, trajs, cameras=cameras, start_images=images))
+    folder = save_checkpoint(tmp_path, TMSPModel(ModelConfig()), dict(threshold=0.6))
+    for bad in ("gpu0", "banana:3") + (() if torch.cuda.is_available() else ("cuda",)):  # not on this machine
+        with pytest.raises(ValueError, match=f"device must be a torch device this machine has .*, got '{bad}'"):
+            TMSPPredictor.from_pretrained(folder, device=bad)

@@ -55,7 +55,7 @@ class TextEncoder(nn.Module):
         self._warn_if_truncated(texts)
         batch = self.tokenizer(
             list(texts), padding="max_length", truncation=True, max_length=self.max_tokens, return_tensors="pt"
-        )
+        ).to(self.model.device)
         out = self.model(**batch).last_hidden_state
         return out, batch["attention_mask"].bool()
 

@@ -162,7 +162,8 @@ class GroundingHead:
         if start_inputs is not None:
             start_uv, start_mass = map_positions(self.locator(start_inputs)[0])
             uv[:, 1], mass[:, 1] = start_uv[:, 1], start_mass[:, 1]
-        family_p = torch.softmax(family, -1).numpy()
+        family_p = torch.softmax(family, -1).cpu().numpy()
+        uv, mass = uv.cpu(), mass.cpu()  # read as numpy below
         rows = []
         for i, traj in enumerate(trajectories):
             size = cameras[i][2]

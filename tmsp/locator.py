@@ -71,8 +71,8 @@ def map_positions(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     p = torch.softmax(logits.flatten(2), dim=-1).view(b, k, h, w)
     peak = p.flatten(2).argmax(-1)  # (B, K)
     row, col = peak // w, peak % w
-    rows = torch.arange(h)[None, None, :, None]
-    cols = torch.arange(w)[None, None, None, :]
+    rows = torch.arange(h, device=logits.device)[None, None, :, None]
+    cols = torch.arange(w, device=logits.device)[None, None, None, :]
     near = ((rows - row[..., None, None]).abs() <= 1) & ((cols - col[..., None, None]).abs() <= 1)
     q = p * near
     mass = q.sum((-2, -1)).clamp_min(1e-12)  # (B, K)

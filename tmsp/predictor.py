@@ -35,15 +35,19 @@ ENSEMBLE_VERSION = 1
 
 class TMSPPredictor:
     """p(success) of proposed end-effector trajectories, from the frame before manipulation and the
-    instruction. ``threshold`` is the decision threshold calibrated on the validation split."""
+    instruction. ``threshold`` is the decision threshold calibrated on the validation split.
+    ``device``: where the models, encoders, head and inputs live (a torch device string); outputs
+    are numpy either way."""
 
-    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None, head=None):
+    def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None, head=None,
+                 device: str | torch.device = "cpu"):
         from tmsp.encoders import ImageEncoder, TextEncoder
 
-        self.model = model.eval()
+        self.device = _check_device(device)
+        self.model = model.eval().to(self.device)
         # (model, temperature) pairs whose scaled logits are averaged; one model: itself, unscaled
         # here (``temperature`` below scales it, as before ensembles existed).
-        self.members = [(self.model, 1.0)] if members is None else [(m.eval(), float(t)) for m, t in members]
+        self.members = [(self.model, 1.0)] if members is None else [(m.eval().to(self.device), float(t)) for m, t in members]
         _check_members_agree([m for m, _ in self.members])
         self.metadata = metadata
         self.threshold = float(metadata.get("threshold", 0.5))
@@ -53,16 +57,20 @@ class TMSPPredictor:
         # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
         self.temperature = float(metadata.get("temperature", 1.0))
         self.image_size = int(metadata.get("image_size", 128))
-        self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
-        self.text_encoder = text_encoder if text_encoder is not None else TextEncoder()
+        self.image_encoder = _on(image_encoder if image_encoder is not None else ImageEncoder(), self.device)
+        self.text_encoder = _on(text_encoder if text_encoder is not None else TextEncoder(), self.device)
         self._image_cache: OrderedDict[str, dict[str, torch.Tensor]] = OrderedDict()
         # Corrects the logit with the trajectory's distances to where the words point (tmsp.head).
         self.head = head
+        if head is not None:
+            head.locator.to(self.device)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path | None = None, **kwargs) -> TMSPPredictor:
+    def from_pretrained(cls, path: str | Path | None = None, device: str | torch.device = "cpu", **kwargs) -> TMSPPredictor:
         """Load a checkpoint folder (``model.safetensors`` + ``config.json``), or an ensemble folder
-        (``ensemble.json`` naming member checkpoint folders inside it); None: the shipped one."""
+        (``ensemble.json`` naming member checkpoint folders inside it); None: the shipped one.
+        ``device``: where it runs ("cpu", "cuda", "cuda:1", ...)."""
+        kwargs["device"] = device
         folder = Path(DEFAULT_CHECKPOINT if path is None else path)
         if (folder / ENSEMBLE_FILE).is_file():
             meta = read_ensemble(folder)
@@ -113,7 +121,7 @@ class TMSPPredictor:
         keys = [hashlib.blake2b(img.tobytes(), digest_size=16).hexdigest() for img in images]
         new = {k: i for i, k in enumerate(keys) if k not in self._image_cache}
         if new:
-            out = self.image_encoder(images[list(new.values())])
+            out = self.image_encoder(torch.from_numpy(images[list(new.values())]).to(self.device))
             for j, k in enumerate(new):
                 self._image_cache[k] = {name: v[j] for name, v in out.items()}
         for k in keys:
@@ -133,7 +141,7 @@ class TMSPPredictor:
                 cam = (np.asarray(k), np.asarray(e), self.image_size)
             feats.append(trajectory_features(traj, cfg.traj_resample, cam))
             lengths.append(len(traj))
-        return torch.from_numpy(np.stack(feats)), torch.tensor(lengths)
+        return torch.from_numpy(np.stack(feats)).to(self.device), torch.tensor(lengths, device=self.device)
 
     @torch.no_grad()
     def predict_proba(
@@ -185,6 +193,7 @@ class TMSPPredictor:
                 raise ValueError(f"expected {batch} cameras (intrinsics, extrinsics), one per image, got {len(cameras)}")
         img = self._encode_images(images)
         text, text_mask = self.text_encoder.encode(instructions)
+        text, text_mask = text.to(self.device), text_mask.to(self.device)
         width = max(1, int(text_mask.sum(1).max()))
         text, text_mask = text[:, :width], text_mask[:, :width]
         checked = [validate_trajectory(t) for t in trajectories]
@@ -192,7 +201,7 @@ class TMSPPredictor:
         inputs = dict(img_global=img["global"], img_high=img["high"], img_mid=img["mid"], img_fine=img["fine"],
                       img_rgb=img["rgb"], text=text, text_mask=text_mask, traj=traj, traj_len=lengths)
         mean_logit = torch.stack([model(inputs).double() / t for model, t in self.members]).mean(0)
-        logits: np.ndarray = (mean_logit / self.temperature).numpy()
+        logits: np.ndarray = (mean_logit / self.temperature).cpu().numpy()
         if self.head is None:
             return logits, None
         assert cameras is not None  # set above whenever there is a head
@@ -202,6 +211,22 @@ class TMSPPredictor:
             start_img = self._encode_images(start_images)
             start_inputs = {**inputs, **{f"img_{k}": v for k, v in start_img.items()}}
         return logits, self.head.features(logits, inputs, checked, cams, start_inputs)
+
+
+def _on(encoder, device: torch.device):
+    """``encoder`` moved to ``device`` (a module; a wrapper around one, as tests pass, stays as given)."""
+    return encoder.to(device) if isinstance(encoder, torch.nn.Module) else encoder
+
+
+def _check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a torch device that this machine has; a clear ValueError otherwise."""
+    try:
+        checked = torch.device(device)
+        torch.empty(0, device=checked)  # "cuda" on a machine without one fails here
+    except (RuntimeError, AssertionError, TypeError) as error:
+        raise ValueError(f"device must be a torch device this machine has (e.g. 'cpu', 'cuda'), got {device!r}: "
+                         f"{error}") from None
+    return checked
 
 
 def _raise_per_failure(metadata: dict) -> float:
