@@ -7,6 +7,7 @@ to SB3's own episode statistics.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -26,7 +27,7 @@ class PPOConfig:
     reject_reward: float = -0.05
     max_rejections: int = 8
     seed: int = 0
-    log_dir: str | None = None  # Monitor CSV and SB3 CSV logs go here
+    log_dir: str | None = None  # Monitor CSV, SB3 CSV and (if tensorboard is installed) TensorBoard logs go here
 
     def __post_init__(self) -> None:
         if self.total_timesteps < 1 or self.n_steps < 2 or self.chunk_len < 1:
@@ -78,6 +79,10 @@ class TqdmCallback(BaseCallback):
         self.bar.close()
 
 
+def _has_tensorboard() -> bool:
+    return importlib.util.find_spec("tensorboard") is not None
+
+
 def make_filtered_env(cfg: PPOConfig, predictor=None):
     """The env wrapped for SB3: safety filter, flattened chunk actions, then a ``Monitor``."""
     from stable_baselines3.common.monitor import Monitor
@@ -100,9 +105,10 @@ def train_ppo(cfg: PPOConfig, predictor=None, progress: bool = False) -> dict[st
 
     env = make_filtered_env(cfg, predictor)
     try:
-        model = PPO("MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, seed=cfg.seed, verbose=0, device="cpu")
-        if cfg.log_dir:
-            model.set_logger(configure(cfg.log_dir, ["csv"]))
+        model = PPO("MlpPolicy", env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, seed=cfg.seed, verbose=0,
+                    device="cpu", tensorboard_log=cfg.log_dir if cfg.log_dir and _has_tensorboard() else None)
+        if cfg.log_dir:  # a custom logger replaces the one tensorboard_log= would make: give it both formats
+            model.set_logger(configure(cfg.log_dir, ["csv", "tensorboard"] if model.tensorboard_log else ["csv"]))
         callback = FilterStatsCallback()
         model.learn(total_timesteps=cfg.total_timesteps, callback=[callback, TqdmCallback()] if progress else callback)
         return dict(config=asdict(cfg), timesteps=int(model.num_timesteps), episodes=len(env.get_episode_rewards()),

@@ -1,5 +1,6 @@
-"""PPO (stable-baselines3) trained briefly through the TMSP safety filter, with Monitor logs and a
-callback that logs the filter's accept rate: the wrapper in an SB3 training loop.
+"""PPO (stable-baselines3) trained briefly through the TMSP safety filter, with Monitor logs, SB3's
+CSV and TensorBoard logs and a callback that logs the filter's accept rate: the wrapper in an SB3
+training loop.
 
     python scripts/train_ppo_filter.py --timesteps 256 --log-dir runs/ppo
 """
@@ -26,7 +27,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-steps", type=int, default=d.n_steps, help="PPO rollout length")
     p.add_argument("--chunk-len", type=int, default=d.chunk_len, help="actions per chunk")
     p.add_argument("--seed", type=int, default=d.seed, help="training seed")
-    p.add_argument("--log-dir", default="runs/ppo", help="Monitor and SB3 CSV logs, the model, results.json")
+    p.add_argument("--log-dir", default="runs/ppo", help="Monitor, SB3 CSV and TensorBoard logs, the model, results.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     if a.env_id not in gym.registry:

@@ -91,10 +91,10 @@ def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, p
 def test_filtered_env_passes_gymnasium_check_env(env, predictor):
     from gymnasium.utils.env_checker import check_env
 
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
     # Close check skipped: ManiSkill's TimeLimit lacks RecordConstructorArgs (FACTS.md), not the filter.
-    f = TMSPSafetyFilter(env, predictor, record_times=False, chunk_len=16)
+    f = TMSPSafetyFilter(env, predictor, config=FilterConfig(record_times=False, chunk_len=16))
     check_env(f, skip_render_check=True, skip_close_check=True)
 
 
@@ -113,12 +113,12 @@ def test_filtered_envs_run_in_a_sync_vector_env(tmsp_gym_module, predictor):
     import gymnasium as gym
 
     from agents.expert import ScriptedExpert
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
     from tmsp_gym.flatten import pad_chunk
 
     def make():
         return TMSPSafetyFilter(tmsp_gym_module.make_env("TMSPPick-v1", cpu_gym_wrapper=True), predictor,
-                                threshold=0.0, chunk_len=128)
+                                threshold=0.0, config=FilterConfig(chunk_len=128))
 
     envs = gym.vector.SyncVectorEnv([make, make])
     try:
@@ -134,12 +134,12 @@ def test_filtered_envs_run_in_a_sync_vector_env(tmsp_gym_module, predictor):
 def test_bad_sensor_or_instruction_is_refused_naming_the_real_cameras(env, predictor):
     from tmsp_gym.adapter import ManiSkillAdapter
     from tmsp_gym.checks import frame_problem
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
     with pytest.raises(ValueError, match=r"env has no camera 'hand_camera'; its cameras: \['base_camera'\] \(pass sensor="):
-        TMSPSafetyFilter(env, predictor, sensor="hand_camera")
+        TMSPSafetyFilter(env, predictor, config=FilterConfig(sensor="hand_camera"))
     with pytest.raises(ValueError, match=r"instruction= must be a non-empty string.*got ' '"):
-        TMSPSafetyFilter(env, predictor, instruction=" ")
+        TMSPSafetyFilter(env, predictor, config=FilterConfig(instruction=" "))
     adapter = ManiSkillAdapter(env)
     env.reset(seed=5)
     # The real camera passes the checks the filter makes at construction and at every step.
@@ -184,3 +184,13 @@ def test_a_chunk_longer_than_the_episode_has_left_runs_only_what_fits(env, predi
     assert rec["p_success"] == pytest.approx(expected, abs=1e-6)  # the part that runs is what was scored
     _, _, _, _, info = f.step(proposal)
     assert not info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"][0].startswith("episode_over")
+
+
+def test_a_rejected_step_keeps_maniskills_info(env, predictor):
+    from tmsp_gym.filter import TMSPSafetyFilter
+
+    f = TMSPSafetyFilter(env, predictor, threshold=1.0)  # rejects everything
+    _, reset_info = f.reset(seed=5)
+    _, _, _, _, info = f.step(np.zeros((4, env.action_space.shape[0]), np.float32))
+    assert not info["tmsp"]["executed"] and info["is_success"] is False
+    assert set(reset_info) - {"tmsp"} <= set(info) and "tmsp" in info

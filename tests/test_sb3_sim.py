@@ -26,3 +26,4 @@ def test_sb3_check_env_and_a_brief_ppo_run(tmp_path):
     progress = (tmp_path / "progress.csv").read_text().splitlines()
     assert "tmsp/accept_rate" in progress[0] and len(progress) >= 3  # the callback logged each rollout
     assert (tmp_path / "monitor.monitor.csv").is_file()
+    assert len(list(tmp_path.glob("events.out.tfevents.*"))) == 1  # TensorBoard, next to the CSV
