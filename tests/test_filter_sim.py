@@ -29,9 +29,9 @@ def state_of(env):
 def test_audit_restores_the_state_and_knows_the_outcome(env, predictor):
     from agents.expert import ScriptedExpert
     from agents.failures import FailureInjector
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
-    f = TMSPSafetyFilter(env, predictor, threshold=1.0, audit=True)  # rejects everything
+    f = TMSPSafetyFilter(env, predictor, threshold=1.0, config=FilterConfig(audit=True))  # rejects everything
     obs0, _ = f.reset(seed=5)
     before = state_of(env)
     _, _, _, _, info = f.step(ScriptedExpert(env).propose())
@@ -187,10 +187,14 @@ def test_a_chunk_longer_than_the_episode_has_left_runs_only_what_fits(env, predi
 
 
 def test_a_rejected_step_keeps_maniskills_info(env, predictor):
+    from agents.expert import ScriptedExpert
     from tmsp_gym.filter import TMSPSafetyFilter
 
-    f = TMSPSafetyFilter(env, predictor, threshold=1.0)  # rejects everything
-    _, reset_info = f.reset(seed=5)
-    _, _, _, _, info = f.step(np.zeros((4, env.action_space.shape[0]), np.float32))
-    assert not info["tmsp"]["executed"] and info["is_success"] is False
-    assert set(reset_info) - {"tmsp"} <= set(info) and "tmsp" in info
+    f = TMSPSafetyFilter(env, predictor, threshold=0.0)
+    f.reset(seed=5)
+    _, _, _, _, ran = f.step(ScriptedExpert(env).propose())
+    assert ran["tmsp"]["executed"] and "elapsed_steps" in ran and "success" in ran
+    _, _, _, _, info = f.step(np.full((4, env.action_space.shape[0]), np.nan, np.float32))  # not scored: nothing runs
+    assert not info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"][0].startswith("non_finite")
+    assert set(ran) == set(info) and int(info["elapsed_steps"]) == int(ran["elapsed_steps"])
+    assert bool(info["success"]) == bool(ran["success"]) and info["is_success"] == ran["is_success"]
