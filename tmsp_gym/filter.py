@@ -63,7 +63,8 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     inputs. A chunk longer than the episode has left (``tmsp_gym.adapter.episode_steps_left``) is
     cut to the part that can run, and that part is scored, audited and executed; ``dropped_steps``
     counts what was cut. Exceptions raised by the env or the adapter propagate (nothing is executed).
-    Args:
+    Instructions longer than the text encoder's window are truncated by it, with a warning; unknown
+    words are scored (the tokenizer splits them into word pieces). Args:
         env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
         predictor: a ``tmsp_gym.protocol.SuccessPredictor``; None loads the shipped checkpoint
             (``tmsp.TMSPPredictor.from_pretrained()``).
