@@ -317,3 +317,9 @@ def test_runs_under_maniskill_sb3_vector_env():
     assert reward.tolist() == [6.0, -1.0] and dones.tolist() == [False, False] and len(infos) == 2
     assert len(env.received) == 6
 
+
+def test_a_camera_of_another_size_than_the_predictor_reads_is_refused_at_construction():
+    adapter, predictor = FakeBatchedAdapter(2), FakePredictor()
+    adapter.frame_size, predictor.image_size = (64, 64), 128
+    with pytest.raises(ValueError, match=r"camera renders 64x64 frames but the predictor reads 128x128"):
+        TMSPBatchedSafetyFilter(FakeBatchedEnv(2), predictor, adapter=adapter)

@@ -30,7 +30,7 @@ from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.chunks import ChunkConverter
 from tmsp_gym.decision import decide_each
 from tmsp_gym.filter import chunk_space
-from tmsp_gym.filter_core import FilterConfig, FilterCore, Scene, check_mode
+from tmsp_gym.filter_core import FilterConfig, FilterCore, Scene, check_frame_size, check_mode
 from tmsp_gym.protocol import SuccessPredictor
 from tmsp_gym.sim import sensor_cameras, sensor_frames
 
@@ -44,6 +44,12 @@ class ManiSkillBatchedAdapter:
         self.env, self.sensor, self.num_envs = env, sensor, int(base.num_envs)
         self._instruction = instruction
         self.converter = ChunkConverter(env)
+
+    @property
+    def frame_size(self) -> tuple[int, int]:
+        """(H, W) of the camera's frames."""
+        config = self.env.unwrapped._sensors[self.sensor].config
+        return int(config.height), int(config.width)
 
     def frames(self) -> np.ndarray:
         """(N, H, W, 3) uint8 frames, one per sub-env."""
@@ -111,6 +117,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.core = FilterCore(predictor, threshold, config, self.num_envs, low, high)
         self.predictor, self.threshold, self.raise_per_failure = self.core.predictor, self.core.threshold, \
             self.core.raise_per_failure
+        check_frame_size(self.adapter, self.core.image_size)
         self.device = torch.device(getattr(env.unwrapped, "device", "cpu"))
         self._last_obs: Any = None
         self._last_info: dict = {}

@@ -24,7 +24,15 @@ import numpy as np
 from tmsp_gym.accounting import EpisodeStats
 from tmsp_gym.adapter import HOOKS_NOTE, ManiSkillAdapter, episode_steps_left, missing_adapter_methods
 from tmsp_gym.decision import Decision, best_passing, fallback_decision
-from tmsp_gym.filter_core import FilterConfig, FilterCore, Scene, Scored, check_mode, chunk_actions
+from tmsp_gym.filter_core import (
+    FilterConfig,
+    FilterCore,
+    Scene,
+    Scored,
+    check_frame_size,
+    check_mode,
+    chunk_actions,
+)
 from tmsp_gym.protocol import SuccessPredictor
 
 __all__ = ["TMSPSafetyFilter", "FilterConfig", "chunk_actions"]
@@ -104,7 +112,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.core = FilterCore(predictor, threshold, config, 1, self.action_space.low, self.action_space.high)
         self.predictor, self.threshold = self.core.predictor, self.core.threshold
         self.raise_per_failure, self.image_size = self.core.raise_per_failure, self.core.image_size
-        self._check_frame_size(adapter, self.image_size)
+        check_frame_size(adapter, self.image_size)
         self.info_key = config.info_key
         self.stats = EpisodeStats()
         self._last_obs: Any = None
@@ -125,15 +133,6 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         if audit and not (getattr(adapter, "can_audit", False) and callable(getattr(adapter, "audit", None))):
             raise ValueError(f"audit=True needs an adapter that can audit; {type(adapter).__name__} cannot")
-
-    @staticmethod
-    def _check_frame_size(adapter, image_size: int | None) -> None:
-        size = getattr(adapter, "frame_size", None)  # optional in EnvAdapter
-        if image_size is not None and size is not None and tuple(size) != (image_size, image_size):
-            raise ValueError(
-                f"the camera renders {size[0]}x{size[1]} frames but the predictor reads {image_size}x{image_size}; "
-                f"make the env with a {image_size}x{image_size} camera (TMSP* tasks: camera_size={image_size})"
-            )
 
     @property
     def episode_threshold(self) -> float:

@@ -82,6 +82,16 @@ def check_mode(mode: str, proposer: Any, modes: tuple[str, ...] = MODES) -> None
         raise ValueError("mode='replan' needs a proposer (a ChunkPolicy or a callable (obs, feedback) -> chunk)")
 
 
+def check_frame_size(adapter: Any, image_size: int | None) -> None:
+    """Refuse an adapter whose camera (its optional ``frame_size``, (H, W)) is not the predictor's size."""
+    size = getattr(adapter, "frame_size", None)
+    if image_size is not None and size is not None and tuple(size) != (image_size, image_size):
+        raise ValueError(
+            f"the camera renders {size[0]}x{size[1]} frames but the predictor reads {image_size}x{image_size}; "
+            f"make the env with a {image_size}x{image_size} camera (TMSP* tasks: camera_size={image_size})"
+        )
+
+
 def chunk_actions(proposal: Any) -> np.ndarray:
     """Actions of a proposal: anything with ``.actions`` (a ``Chunk``) or anything array-like."""
     return np.asarray(getattr(proposal, "actions", proposal))
