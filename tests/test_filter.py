@@ -397,7 +397,7 @@ def test_bad_arguments_are_refused(kwargs, message):
         (dict(info_key=""), r"Expect `info_key` a non-empty string, got ''"),
     ],
 )
-def test_bad_config_is_refused_showing_the_value(kwargs, message):
+def test_bad_options_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
         FilterConfig(**kwargs)
 
