@@ -7,10 +7,10 @@ Every dataset's train and val chunks are scored through the product path (``TMSP
 members' logit and the trajectory's distances to where the locator finds the target and destination.
 A dataset named in --val-only gives its val chunks only: the members were trained on its train
 split, so their logit there is over-confident and would get too much weight. The L2 penalty is
-chosen by 5-fold cross-validated AUROC, then the head is fitted on all the chunks. The rest pose
-that tells a first attempt from one after an execution is the median start of the chunks of the
-datasets collected without a lead-in (scenes straight after a reset); --one-state fits one set of
-weights for both (session 10's head, for fit data with few chunks after a failure).
+chosen by 5-fold stratified cross-validated AUROC, then the head is fitted on all the chunks. The
+rest pose that tells a first attempt from one after an execution (each clipped to the range of its
+own start state's fit chunks) is the median start of the chunks of the datasets collected without a
+lead-in (scenes straight after a reset).
 
 OUT (must not exist; written whole or not at all) is a copy of --checkpoint with the locator in
 OUT/locator, the head in OUT/head.json and ensemble.json naming it. The test split of each dataset
@@ -29,8 +29,6 @@ from pathlib import Path
 
 from tmsp.cli import make_parser, run_main, setup_logging
 
-MIN_PER_STATE = 200  # fit chunks per start state the head needs to weigh the two states apart
-
 
 def main(argv=None) -> int:
     p = make_parser(__doc__)
@@ -40,8 +38,6 @@ def main(argv=None) -> int:
                    help="datasets of --data whose train split the members saw: only their val split is used")
     p.add_argument("--checkpoint", default=None, help="ensemble folder to extend (default: the shipped one)")
     p.add_argument("--out", required=True, help="predictor folder to write (must not exist)")
-    p.add_argument("--one-state", action="store_true",
-                   help="one set of weights for chunks from the rest pose and from a displaced start (default: one each)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
@@ -53,12 +49,12 @@ def main(argv=None) -> int:
 
     from tmsp.data import TMSPDataset, load_manifest
     from tmsp.head import (
+        START_STATES,
         GroundingHead,
         choose_l2,
-        chunk_measurements,
+        clip_ranges,
         feature_names,
         fit_logistic,
-        one_state_head,
         rest_position,
         split_features,
     )
@@ -85,23 +81,15 @@ def main(argv=None) -> int:
                           for i, j in splits[k].index])
     n = len(feature_names())
     scorer = TMSPPredictor.from_pretrained(source)
-    unbounded = np.full(n, np.inf)
-    scorer.head = GroundingHead(locator, np.zeros(n), 0.0, np.zeros(n), np.ones(n), rest, -unbounded, unbounded)  # inputs only
+    unbounded = np.full((len(START_STATES), n), np.inf)
+    scorer.head = GroundingHead(locator, np.zeros(n), 0.0, -unbounded, unbounded, rest)  # inputs only
     feats = {k: split_features(scorer, ds) for k, ds in splits.items()}
     x = np.concatenate([feats[k][0] for k in fit])
     y = np.concatenate([feats[k][1] for k in fit])
     displaced = int(x[:, -1].sum())
-    if not a.one_state and min(displaced, len(y) - displaced) < MIN_PER_STATE:
-        raise ValueError(f"{len(y) - displaced} fit chunks start at the rest pose and {displaced} displaced from it (after "
-                         f"an execution); each state's weights need {MIN_PER_STATE}: add data of the missing state "
-                         f"(collect_dataset.py, with or without --lead-in) or pass --one-state")
-    if a.one_state:
-        l2, l2_scores = choose_l2(chunk_measurements(x), y)
-        w, b, mean, std = one_state_head(x, y, l2)
-    else:
-        l2, l2_scores = choose_l2(x, y)
-        w, b, mean, std = fit_logistic(x, y, l2=l2)
-    head = GroundingHead(locator, w, b, mean, std, rest, x.min(0), x.max(0))
+    l2, l2_scores = choose_l2(x[:, :-1], y)
+    w, b = fit_logistic(x[:, :-1], y, l2=l2)
+    head = GroundingHead(locator, w, b, *clip_ranges(x), rest)
     report = {}
     for d in a.data:
         x_test, y_test, z_test = feats[(d, "test")]
@@ -114,7 +102,7 @@ def main(argv=None) -> int:
     shutil.copytree(a.locator, tmp / "locator")
     write_json_atomic(tmp / "head.json", dict(head.to_json(), l2=l2, l2_val_auroc={str(k): v for k, v in l2_scores.items()},
                                               fit_splits=[f"{d}:{s}" for d, s in fit], fit_chunks=len(y),
-                                              displaced_fit_chunks=displaced, one_state=a.one_state, rest_from=from_reset, locator_metrics=locator_meta.get("metrics")))
+                                              displaced_fit_chunks=displaced, rest_from=from_reset, locator_metrics=locator_meta.get("metrics")))
     for key in ("metrics", "threshold_validation"):  # of the source's scores without the head
         if key in meta:
             meta[f"{key}_before_head"] = meta.pop(key)

@@ -16,19 +16,18 @@ from tmsp.features import project_to_camera
 from tmsp.head import (
     DISPLACED_M,
     GEOMETRY,
+    HEAD_VERSION,
     PATH_POINTS,
+    START_STATES,
     GroundingHead,
     choose_l2,
-    chunk_feature_names,
-    chunk_measurements,
+    clip_ranges,
     feature_names,
     fit_logistic,
     geometry_features,
     grasp_release_steps,
     head_features,
-    one_state_head,
     rest_position,
-    split_by_state,
     start_displaced,
     trajectory_points,
 )
@@ -39,11 +38,11 @@ K, E = np.asarray(CAMERA["intrinsics"]), np.asarray(CAMERA["extrinsics"])
 REST = np.array([0.0, -0.1, 0.05])  # where place_like starts
 
 
-def make_head(weights, bias, mean, std, low=None, high=None, locator=None):
-    n = len(feature_names())
-    low = np.full(n, -1e9) if low is None else low
-    high = np.full(n, 1e9) if high is None else high
-    return GroundingHead(locator or GroundingLocator(LocatorConfig(8)), weights, bias, mean, std, REST, low, high)
+def make_head(weights, bias, low=None, high=None, locator=None):
+    shape = (len(START_STATES), len(feature_names()))
+    low = np.full(shape, -1e9) if low is None else low
+    high = np.full(shape, 1e9) if high is None else high
+    return GroundingHead(locator or GroundingLocator(LocatorConfig(8)), weights, bias, low, high, REST)
 
 
 def place_like(t=20, grasp=5, release=12):
@@ -90,55 +89,45 @@ def test_geometry_features_values_and_missing_points():
 
 def test_head_features_weigh_the_geometry_by_family():
     x = head_features(1.5, np.array([0.2, 0.8, 0.0]), 0.9, 0.4, np.arange(len(GEOMETRY), dtype=float))
-    names = chunk_feature_names()
+    names = feature_names()
     assert len(x) == len(names)
     assert x[names.index("tmsp_logit")] == 1.5 and x[names.index("dest_mass")] == 0.4
     assert x[names.index("place:final_dest")] == pytest.approx(0.8 * 4) and x[names.index("push:final_dest")] == 0.0
     assert x[names.index("pick:tmsp_logit")] == pytest.approx(0.2 * 1.5)
 
 
-def test_the_start_state_puts_the_measurements_in_its_own_slot():
+def test_the_start_state_and_the_rest_pose():
     traj = place_like()
     assert not start_displaced(traj, REST)
     assert start_displaced(traj, REST + [0.0, 0.0, DISPLACED_M * 1.01])
     assert not start_displaced(traj, REST + [0.0, DISPLACED_M * 0.99, 0.0])
-    m = np.arange(1.0, len(chunk_feature_names()) + 1)
-    names = feature_names()
-    rest, displaced = split_by_state(m, False), split_by_state(m, True)
-    assert len(rest) == len(names) == 2 * len(m) + 1
-    assert rest[names.index("rest:dest_mass")] == m[chunk_feature_names().index("dest_mass")]
-    assert rest[names.index("displaced:dest_mass")] == 0.0 and rest[-1] == 0.0
-    np.testing.assert_array_equal(displaced[len(m):-1], m)
-    assert not displaced[: len(m)].any() and displaced[names.index("displaced")] == 1.0
     starts = [place_like() + [dx, 0, 0, 0, 0, 0, 0, 0] for dx in (0.0, 0.01, 0.5)]
     np.testing.assert_allclose(rest_position(starts), REST + [0.01, 0.0, 0.0], atol=1e-7)
     with pytest.raises(ValueError, match="rest pose"):
         rest_position([])
 
 
-def test_the_head_clips_its_inputs_to_the_fitted_range():
+def test_the_head_clips_its_inputs_to_the_fitted_range_of_their_start_state():
     n = len(feature_names())
-    head = make_head(np.ones(n), 0.0, np.zeros(n), np.ones(n), low=np.full(n, -1.0), high=np.full(n, 2.0))
-    x = np.zeros((3, n))
+    low, high = np.array([np.full(n, -1.0), np.full(n, -3.0)]), np.array([np.full(n, 2.0), np.full(n, 0.5)])
+    head = make_head(np.ones(n), 0.0, low=low, high=high)
+    x = np.zeros((5, n + 1))
     x[1, 0], x[2, 0] = 1.5, 1e6
-    np.testing.assert_allclose(head.logits(x), [0.0, 1.5, 2.0])  # far outside: no more sure than the range's edge
+    x[3:, -1] = 1.0  # displaced: the second range
+    x[3, 0], x[4, 0] = 1.5, -1e6
+    np.testing.assert_allclose(head.logits(x), [0.0, 1.5, 2.0, 0.5, -3.0])  # far outside: no more sure than the range's edge
     with pytest.raises(ValueError, match="low must be <= high"):
-        make_head(np.ones(n), 0.0, np.zeros(n), np.ones(n), low=np.full(n, 3.0), high=np.full(n, 2.0))
+        make_head(np.ones(n), 0.0, low=np.full((2, n), 3.0), high=np.full((2, n), 2.0))
 
 
-def test_a_one_state_head_scores_a_chunk_the_same_from_either_start():
-    rng = np.random.default_rng(2)
-    k = len(chunk_feature_names())
-    m = rng.normal(size=(400, k)) * rng.uniform(0.5, 3.0, k) + rng.normal(size=k)
-    y = (rng.random(400) < 1 / (1 + np.exp(-(m[:, 0] - m[:, 3])))).astype(float)
-    displaced = rng.random(400) < 0.4
-    x = np.stack([split_by_state(row, bool(d)) for row, d in zip(m, displaced)])
-    np.testing.assert_array_equal(chunk_measurements(x), m)
-    w, b, mean, std = one_state_head(x, y, l2=1.0)
-    head = make_head(w, b, mean, std)
-    w1, b1, mean1, std1 = fit_logistic(m, y, l2=1.0)  # the same fit without the state split
-    np.testing.assert_allclose(head.logits(x), ((m - mean1) / std1) @ w1 + b1, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(head.logits(x[:1]), head.logits(split_by_state(m[0], not displaced[0])[None]), rtol=1e-12)
+def test_clip_ranges_are_each_start_states_own():
+    x = np.array([[1.0, 5.0, 0.0], [3.0, -1.0, 0.0], [-2.0, 2.0, 1.0]])
+    low, high = clip_ranges(x)
+    np.testing.assert_array_equal(low, [[1.0, -1.0], [-2.0, 2.0]])
+    np.testing.assert_array_equal(high, [[3.0, 5.0], [-2.0, 2.0]])
+    low, high = clip_ranges(x[:2])  # no displaced chunk: the range of all of them
+    np.testing.assert_array_equal(low, [[1.0, -1.0], [1.0, -1.0]])
+    np.testing.assert_array_equal(high, [[3.0, 5.0], [3.0, 5.0]])
 
 
 def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
@@ -146,11 +135,11 @@ def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
     x = rng.normal(size=(20000, 3)) * [1.0, 2.0, 0.5] + [0.0, 1.0, -1.0]
     true_w = np.array([1.5, -0.5, 0.0])
     y = (rng.random(20000) < 1 / (1 + np.exp(-(x @ true_w + 0.3)))).astype(float)
-    w, b, mean, std = fit_logistic(x, y, l2=1e-6)
-    np.testing.assert_allclose(w / std, true_w, atol=0.06)  # back to raw units
-    assert b - (w / std) @ mean == pytest.approx(0.3, abs=0.06)
-    w_big, *_ = fit_logistic(x, y, l2=1e6)
-    assert np.abs(w_big).max() < 0.01
+    w, b = fit_logistic(x, y, l2=1e-6)
+    np.testing.assert_allclose(w, true_w, atol=0.06)  # raw units
+    assert b == pytest.approx(0.3, abs=0.06)
+    w_big, _ = fit_logistic(x, y, l2=1e6)
+    assert np.abs(w_big * x.std(0)).max() < 0.01  # standardised weights shrink to 0
     best, scores = choose_l2(x, y, candidates=(0.1, 1e6))
     assert best == 0.1 and scores[1e6] <= scores[0.1]
     assert best in scores and max(scores.values()) > 0.7
@@ -158,23 +147,76 @@ def test_logistic_fit_recovers_the_weights_and_the_penalty_shrinks_them():
         fit_logistic(x[:, 0], y)
 
 
+def test_logistic_fit_solves_the_penalised_likelihood_on_a_non_separable_set():
+    """At the optimum the gradient of sum(log-loss) + l2 * |w_std|^2 / 2 is zero: checked by hand."""
+    x = np.array([[0.0], [1.0], [2.0], [3.0], [1.5], [0.5]])
+    y = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 1.0])
+    l2 = 0.5
+    w, b = fit_logistic(x, y, l2=l2)
+    p = 1 / (1 + np.exp(-(x @ w + b)))
+    z = (x - x.mean(0)) / x.std(0)
+    w_std = w * x.std(0)
+    assert np.sum(p - y) == pytest.approx(0.0, abs=1e-6)  # the bias is not penalised
+    np.testing.assert_allclose(z.T @ (p - y) + l2 * w_std, 0.0, atol=1e-6)
+    assert 0 < w[0] < 5  # finite: the classes overlap
+
+
+def test_logistic_fit_on_a_separable_set_is_bounded_by_the_penalty():
+    x = np.array([[-2.0], [-1.0], [-0.5], [0.5], [1.0], [2.0]])
+    y = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    weak, _ = fit_logistic(x, y, l2=1e-3)
+    strong, _ = fit_logistic(x, y, l2=10.0)
+    assert weak[0] > strong[0] > 0 and np.isfinite(weak).all()  # no MLE: the penalty alone keeps it finite
+    p = 1 / (1 + np.exp(-(x @ weak + fit_logistic(x, y, l2=1e-3)[1])))
+    assert (p[y == 1] > 0.9).all() and (p[y == 0] < 0.1).all()
+
+
+def test_choose_l2_folds_keep_both_classes():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(40, 2))
+    y = np.zeros(40)
+    y[:5] = 1.0  # rare successes: an unstratified fold of 8 may hold none, a stratified one holds 1
+    x[:5] += 2.0
+    best, scores = choose_l2(x, y, candidates=(0.1, 1.0), folds=5)
+    assert set(scores) == {0.1, 1.0} and all(np.isfinite(v) for v in scores.values()) and best in scores
+
+
 def test_head_json_round_trip_and_refusals():
     n = len(feature_names())
-    head = make_head(np.arange(n) / n, 0.5, np.zeros(n), np.ones(n), low=-np.arange(n), high=np.arange(n))
+    low, high = -np.arange(2 * n).reshape(2, n), np.arange(2 * n).reshape(2, n)
+    head = make_head(np.arange(n) / n, 0.5, low=low, high=high)
     meta = head.to_json()
+    assert meta["format_version"] == HEAD_VERSION and set(meta["low"]) == set(START_STATES)
     again = GroundingHead.from_json(head.locator, json.loads(json.dumps(meta, allow_nan=False)))
-    for name in ("weights", "mean", "std", "low", "high", "rest"):
+    for name in ("weights", "low", "high", "rest"):
         np.testing.assert_array_equal(getattr(again, name), getattr(head, name))
+    assert again.bias == head.bias
     with pytest.raises(ValueError, match="differ from this code"):
         GroundingHead.from_json(head.locator, dict(meta, features=meta["features"][:-1]))
     with pytest.raises(ValueError, match="differ from this code"):
         GroundingHead.from_json(head.locator, dict(meta, displaced_m=0.1))
-    with pytest.raises(ValueError, match="entries each"):
-        make_head([0.0], 0.0, [0.0], [1.0])
-    with pytest.raises(ValueError, match="std entries must be > 0"):
-        make_head(np.zeros(n), 0.0, np.zeros(n), np.zeros(n))
+    with pytest.raises(ValueError, match="format 2 is not supported .* fit the head again"):
+        GroundingHead.from_json(head.locator, dict(meta, format_version=2))
+    with pytest.raises(ValueError, match="weights must have"):
+        make_head([0.0], 0.0)
+    with pytest.raises(ValueError, match="low and high must be"):
+        make_head(np.zeros(n), 0.0, low=np.zeros(n), high=np.ones(n))
     with pytest.raises(ValueError, match="rest must be a finite TCP position"):
-        GroundingHead(head.locator, np.zeros(n), 0.0, np.zeros(n), np.ones(n), [0.0, 0.0], head.low, head.high)
+        GroundingHead(head.locator, np.zeros(n), 0.0, head.low, head.high, [0.0, 0.0])
+
+
+def test_the_shipped_head_file_is_read_and_an_earlier_format_refused(tmp_path):
+    from tmsp.predictor import DEFAULT_CHECKPOINT, read_head
+
+    shutil.copytree(DEFAULT_CHECKPOINT, tmp_path / "c")
+    assert read_head(tmp_path / "c", "head.json").weights.shape == (n := len(feature_names()),)
+    meta = json.loads((tmp_path / "c" / "head.json").read_text())
+    flat = [*meta["low"]["rest"], *meta["low"]["displaced"], 0.0]
+    older = dict(meta, format_version=2, features=[f"{s}:{f}" for s in START_STATES for f in meta["features"]] + ["displaced"],
+                 weights=flat, low=flat, high=flat, mean=[0.0] * (2 * n + 1), std=[1.0] * (2 * n + 1))
+    (tmp_path / "c" / "head.json").write_text(json.dumps(older))
+    with pytest.raises(ValueError, match="format 2 is not supported"):
+        read_head(tmp_path / "c", "head.json")
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +227,7 @@ def head_folder(tmp_path_factory):
     save_locator(folder / "locator", GroundingLocator(LocatorConfig(8)), {})
     n = len(feature_names())
     rng = np.random.default_rng(1)
-    head = make_head(rng.normal(size=n), -0.2, rng.normal(size=n), np.ones(n) * 2)
+    head = make_head(rng.normal(size=n), -0.2)
     (folder / "head.json").write_text(json.dumps(head.to_json()))
     meta = json.loads((folder / "ensemble.json").read_text())
     (folder / "ensemble.json").write_text(json.dumps(dict(meta, head="head.json")))
@@ -197,11 +239,11 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
     images, texts, trajs = inputs(b=3)
     trajs = [place_like(), place_like(t=30, release=25), place_like(t=25, release=25)]
     base, feats = pred.score_parts(images, texts, trajs)
-    assert feats.shape == (3, len(feature_names()))
-    np.testing.assert_allclose(feats[:, 0], base)  # the members' logit is the head's first input (at rest)
+    assert feats.shape == (3, len(feature_names()) + 1)
+    np.testing.assert_allclose(feats[:, 0], base)  # the members' logit is the head's first input
     moved = [t + [0, 0, 0.2, 0, 0, 0, 0, 0] for t in trajs]  # the same chunks from a displaced start
     base_moved, feats_moved = pred.score_parts(images, texts, moved)
-    np.testing.assert_allclose(feats_moved[:, len(chunk_feature_names())], base_moved)
+    np.testing.assert_allclose(feats_moved[:, 0], base_moved)
     assert not feats[:, -1].any() and feats_moved[:, -1].all()
     p = pred.predict_proba(images, texts, trajs)
     np.testing.assert_allclose(p, 1 / (1 + np.exp(-pred.head.logits(feats))), rtol=1e-12)
@@ -212,7 +254,7 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
     start = inputs(b=3, seed=5)[0]  # another frame
     _, from_start = pred.score_parts(start, texts, trajs)
     _, mixed = pred.score_parts(images, texts, trajs, start_images=start)
-    names = chunk_feature_names()
+    names = feature_names()
     dest, target = names.index("dest_mass"), names.index("target_mass")
     assert not np.allclose(from_start[:, dest], feats[:, dest])
     np.testing.assert_allclose(mixed[:, dest], from_start[:, dest])
@@ -240,8 +282,7 @@ def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
         TMSPPredictor.from_pretrained(tmp_path / "h")
 
 
-def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path, monkeypatch):
-    import scripts.fit_head
+def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):
     from scripts.fit_head import main as fit_head
     from tests.test_data import make_dataset
     from tmsp.cli import run_main
@@ -252,18 +293,12 @@ def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(
     save_locator(tmp_path / "loc", GroundingLocator(LocatorConfig(8)), dict(metrics=dict(note="m")))
     args = ["--locator", str(tmp_path / "loc"), "--data", str(tmp_path / "ds"), "--checkpoint", str(source)]
     assert run_main(fit_head, [*args, "--out", str(tmp_path / "h"), "--val-only", "elsewhere"]) == 2
-    # 16 chunks cannot weigh two start states apart: refused unless one set of weights is asked for
-    assert run_main(fit_head, [*args, "--out", str(tmp_path / "h")]) == 2
     assert not (tmp_path / "h").exists()
-    assert fit_head([*args, "--out", str(tmp_path / "one"), "--one-state"]) == 0
-    one = json.loads((tmp_path / "one" / "head.json").read_text())
-    k = len(chunk_feature_names())
-    assert one["one_state"] and one["weights"][:k] == one["weights"][k : 2 * k] and one["weights"][-1] == 0.0
-    monkeypatch.setattr(scripts.fit_head, "MIN_PER_STATE", 0)
     assert fit_head([*args, "--out", str(tmp_path / "h")]) == 0
     head = json.loads((tmp_path / "h" / "head.json").read_text())
     assert head["fit_chunks"] == 16 and head["locator_metrics"] == dict(note="m")  # train 12 + val 4
-    assert head["rest_from"] == [str(tmp_path / "ds")] and len(head["rest"]) == 3 and not head["one_state"]
+    assert head["rest_from"] == [str(tmp_path / "ds")] and len(head["rest"]) == 3
+    assert len(head["weights"]) == len(feature_names()) and head["format_version"] == HEAD_VERSION
     pred = TMSPPredictor.from_pretrained(tmp_path / "h")
     assert pred.head is not None and pred.threshold == 0.4  # the source's threshold, until chosen again
     assert run_main(fit_head, [*args, "--out", str(tmp_path / "h")]) == 2  # it exists: refused

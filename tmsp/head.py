@@ -9,11 +9,10 @@ and the points where the trajectory closes the gripper, opens it again, passes a
 the task family the locator reads from the instruction. A logistic regression over those distances
 and the TMSP logit, fitted on labelled chunks (``scripts/fit_head.py``), gives the final logit.
 
-The same chunk is worth less after a failed execution (the object knocked aside, the arm mid-way):
-the head keeps two sets of weights, one for chunks that start at the arm's rest pose (the first
-attempt after a reset) and one for chunks that start displaced from it (after an execution). Inputs
-are clipped to the range the head was fitted on, so a scene unlike any seen cannot drive it to a
-certainty it never learned.
+A chunk that starts displaced from the arm's rest pose (after a failed execution, the object knocked
+aside) is measured the same way and weighed by the same weights; its inputs are clipped to the range
+the chunks of its own start state spanned in the fit (the rest pose and after an execution give
+different ranges), so a scene unlike any seen cannot drive the head to a certainty it never learned.
 """
 
 from __future__ import annotations
@@ -23,29 +22,29 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.linear_model import LogisticRegression
+from sklearn.model_selection import GridSearchCV, StratifiedKFold
+from sklearn.pipeline import Pipeline, make_pipeline
+from sklearn.preprocessing import StandardScaler
 
 from tmsp.features import project_to_camera, resample_trajectory
 from tmsp.locator import FAMILIES, GroundingLocator, map_positions
 
 GEOMETRY = ("grasp_target", "no_grasp", "release_dest", "no_release", "final_dest", "path_target", "final_target")
 PATH_POINTS = 32  # the path is resampled to this many points for its closest approach to the target
-# A chunk starting farther than this from the rest pose uses the displaced weights. From a reset the
-# start lies within 6 cm of it (99th percentile 5.5-5.9 cm); after a failed execution 95 % lie beyond.
+# A chunk starting farther than this from the rest pose is clipped to the displaced range. From a reset
+# the start lies within 6 cm of it (99th percentile 5.5-5.9 cm); after a failed execution 95 % beyond.
 DISPLACED_M = 0.06
-STATES = ("rest", "displaced")
-HEAD_VERSION = 2
+START_STATES = ("rest", "displaced")  # row 0 and row 1 of the head's clip ranges
+HEAD_VERSION = 3
 Vector = Sequence[float] | np.ndarray
 
 
-def chunk_feature_names() -> list[str]:
-    """Names of one chunk's measurements (``head_features``), before the state split."""
+def feature_names() -> list[str]:
+    """Names of one chunk's measurements (``head_features``): the head's weighted inputs, in order.
+    The head's input rows (``GroundingHead.features``) carry the start state (0 rest, 1 displaced) after them."""
     names = ["tmsp_logit", *(f"p_{f}" for f in FAMILIES), "target_mass", "dest_mass"]
     return names + [f"{f}:{g}" for f in FAMILIES for g in ("tmsp_logit", *GEOMETRY)]
-
-
-def feature_names() -> list[str]:
-    """Names of the head's inputs, in order: every measurement once per start state, and the state."""
-    return [f"{state}:{name}" for state in STATES for name in chunk_feature_names()] + ["displaced"]
 
 
 def start_displaced(traj: np.ndarray, rest: np.ndarray) -> bool:
@@ -58,13 +57,6 @@ def rest_position(trajectories: Sequence[np.ndarray]) -> np.ndarray:
     if not len(trajectories):
         raise ValueError("need at least one trajectory proposed after a reset to find the rest pose")
     return np.median(np.stack([np.asarray(t[0, :3], np.float64) for t in trajectories]), axis=0)
-
-
-def split_by_state(measurements: np.ndarray, displaced: bool) -> np.ndarray:
-    """A chunk's head input (``feature_names``): its measurements in the slot of its start state."""
-    zeros = np.zeros_like(measurements)
-    pair = (zeros, measurements) if displaced else (measurements, zeros)
-    return np.concatenate([*pair, [float(displaced)]])
 
 
 def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple[int | None, int | None]:
@@ -120,32 +112,31 @@ def geometry_features(points: dict[str, np.ndarray], target: np.ndarray, dest: n
 
 def head_features(tmsp_logit: float, family_p: np.ndarray, target_mass: float, dest_mass: float,
                   geometry: np.ndarray) -> np.ndarray:
-    """One chunk's measurements (``chunk_feature_names``): the TMSP logit and the geometry counted once
+    """One chunk's measurements (``feature_names``): the TMSP logit and the geometry counted once
     per family, weighted by that family's probability, so each family gets its own weights."""
     per_family = np.outer(family_p, np.concatenate([[tmsp_logit], geometry])).ravel()
     return np.concatenate([[tmsp_logit], family_p, [target_mass, dest_mass], per_family])
 
 
 class GroundingHead:
-    """A locator plus a logistic regression over ``feature_names`` (standardised inputs, clipped to
-    [low, high], the range it was fitted on). ``rest`` is the TCP position (3,) chunks start from
-    after a reset."""
+    """A locator plus a logistic regression over ``feature_names`` in raw units (``weights`` (F,),
+    ``bias``). ``low`` and ``high`` (2, F): the range each input is clipped to, row 0 for chunks that
+    start at the rest pose, row 1 for chunks displaced from it (``START_STATES``). ``rest`` is the TCP
+    position (3,) chunks start from after a reset."""
 
-    def __init__(self, locator: GroundingLocator, weights: Vector, bias: float, mean: Vector, std: Vector,
-                 rest: Vector, low: Vector, high: Vector):
+    def __init__(self, locator: GroundingLocator, weights: Vector, bias: float, low: np.ndarray, high: np.ndarray,
+                 rest: Vector):
         n = len(feature_names())
-        lengths = [len(v) for v in (weights, mean, std, low, high)]
-        if set(lengths) != {n}:
-            raise ValueError(f"head weights, mean, std, low and high must have {n} entries each, got {lengths}")
-        if min(std) <= 0:
-            raise ValueError(f"head std entries must be > 0, got min {min(std)}")
+        if np.shape(weights) != (n,):
+            raise ValueError(f"head weights must have {n} entries, got shape {np.shape(weights)}")
+        if np.shape(low) != (len(START_STATES), n) or np.shape(high) != (len(START_STATES), n):
+            raise ValueError(f"head low and high must be ({len(START_STATES)}, {n}), got {np.shape(low)} and {np.shape(high)}")
         if np.any(np.asarray(low) > np.asarray(high)):
             raise ValueError("head low must be <= high everywhere")
         if np.shape(rest) != (3,) or not np.isfinite(rest).all():
             raise ValueError(f"head rest must be a finite TCP position (x, y, z), got {rest!r}")
         self.locator = locator.eval()
         self.weights, self.bias = np.asarray(weights, np.float64), float(bias)
-        self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
         self.low, self.high = np.asarray(low, np.float64), np.asarray(high, np.float64)
         self.rest = np.asarray(rest, np.float64)
 
@@ -153,10 +144,12 @@ class GroundingHead:
     def features(self, tmsp_logits: np.ndarray, inputs: dict[str, torch.Tensor], trajectories: list[np.ndarray],
                  cameras: list[tuple[np.ndarray, np.ndarray, int]],
                  start_inputs: dict[str, torch.Tensor] | None = None) -> np.ndarray:
-        """(B, n_features) for a batch: the TMSP logits (B,), the model inputs (frozen image and text
-        features), the validated trajectories and the (K, E, image size) cameras. ``start_inputs``:
-        the same inputs of each episode's first frame, seen by the same camera, where the destination
-        is read instead (it does not move, and the arm may hide it later); None: the frame's own."""
+        """(B, F + 1) for a batch: each chunk's measurements (``feature_names``) and its start state
+        (1: displaced from the rest pose), from the TMSP logits (B,), the model inputs (frozen image
+        and text features), the validated trajectories and the (K, E, image size) cameras.
+        ``start_inputs``: the same inputs of each episode's first frame, seen by the same camera, where
+        the destination is read instead (it does not move, and the arm may hide it later); None: the
+        frame's own."""
         maps, family = self.locator(inputs)
         uv, mass = map_positions(maps)  # (B, 2, 2), (B, 2)
         if start_inputs is not None:
@@ -169,67 +162,68 @@ class GroundingHead:
             target, dest = uv[i, 0].numpy() * size, uv[i, 1].numpy() * size
             geometry = geometry_features(trajectory_points(traj, cameras[i]), target, dest)
             measured = head_features(float(tmsp_logits[i]), family_p[i], float(mass[i, 0]), float(mass[i, 1]), geometry)
-            rows.append(split_by_state(measured, start_displaced(traj, self.rest)))
+            rows.append(np.append(measured, float(start_displaced(traj, self.rest))))
         return np.stack(rows)
 
     def logits(self, features: np.ndarray) -> np.ndarray:
-        """(B,) final logits of (B, n_features) inputs."""
-        clipped = np.clip(features, self.low, self.high)
-        return ((clipped - self.mean) / self.std) @ self.weights + self.bias
+        """(B,) final logits of (B, F + 1) inputs (``features``)."""
+        state = features[:, -1].astype(np.int64)
+        clipped = np.clip(features[:, :-1], self.low[state], self.high[state])
+        return clipped @ self.weights + self.bias
 
     def to_json(self) -> dict[str, Any]:
         """The linear part as plain JSON (the locator is saved beside it)."""
         return dict(format_version=HEAD_VERSION, format="tmsp-grounding-head", locator="locator", features=feature_names(),
-                    weights=self.weights.tolist(), bias=self.bias, mean=self.mean.tolist(), std=self.std.tolist(),
-                    low=self.low.tolist(), high=self.high.tolist(), rest=self.rest.tolist(), displaced_m=DISPLACED_M)
+                    weights=self.weights.tolist(), bias=self.bias,
+                    low={s: self.low[i].tolist() for i, s in enumerate(START_STATES)},
+                    high={s: self.high[i].tolist() for i, s in enumerate(START_STATES)},
+                    rest=self.rest.tolist(), displaced_m=DISPLACED_M)
 
     @classmethod
     def from_json(cls, locator: GroundingLocator, meta: dict[str, Any]) -> GroundingHead:
-        """Inverse of ``to_json``; refuses a head fitted on other inputs than this code computes."""
+        """Inverse of ``to_json``; refuses another format version and a head fitted on other inputs
+        than this code computes."""
+        if meta.get("format_version") != HEAD_VERSION:
+            raise ValueError(f"grounding head format {meta.get('format_version')!r} is not supported (this code reads "
+                             f"{HEAD_VERSION}): fit the head again with scripts/fit_head.py")
         if meta.get("features") != feature_names() or meta.get("displaced_m") != DISPLACED_M:
             raise ValueError(f"head features {meta.get('features')} (displaced beyond {meta.get('displaced_m')} m) differ "
                              f"from this code's {feature_names()} (beyond {DISPLACED_M} m)")
-        return cls(locator, meta["weights"], meta["bias"], meta["mean"], meta["std"], meta["rest"], meta["low"], meta["high"])
+        low = np.array([meta["low"][s] for s in START_STATES])
+        high = np.array([meta["high"][s] for s in START_STATES])
+        return cls(locator, meta["weights"], meta["bias"], low, high, meta["rest"])
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int = 50) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """L2-regularised logistic regression by Newton's method on standardised inputs:
-    (weights, bias, mean, std). ``l2`` is the penalty on the weights (not the bias)."""
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1.0) -> tuple[np.ndarray, float]:
+    """L2-regularised logistic regression on standardised inputs, ``l2`` the penalty on the
+    standardised weights (not the bias): (weights, bias) in the raw units of ``x``."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if x.ndim != 2 or len(x) != len(y) or len(x) < 2:
         raise ValueError(f"expected x (N, F) and y (N,) with N >= 2, got {x.shape} and {y.shape}")
-    mean, std = x.mean(0), x.std(0)
-    std[std < 1e-8] = 1.0  # a constant input keeps weight 0 under the penalty
-    z = np.hstack([(x - mean) / std, np.ones((len(x), 1))])
-    w = np.zeros(z.shape[1])
-    penalty = np.full(z.shape[1], l2)
-    penalty[-1] = 0.0
-    for _ in range(iterations):
-        p = 1.0 / (1.0 + np.exp(-(z @ w)))
-        grad = z.T @ (p - y) + penalty * w
-        hess = (z * (p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
-        step = np.linalg.solve(hess, grad)
-        w -= step
-        if np.abs(step).max() < 1e-10:
-            break
-    return w[:-1], float(w[-1]), mean, std
+    return _raw_units(_logistic_pipeline(l2).fit(x, y))
 
 
-def chunk_measurements(x: np.ndarray) -> np.ndarray:
-    """(N, ``chunk_feature_names``) from head inputs (N, ``feature_names``): each chunk's measurements,
-    whichever state slot holds them (the other is zero)."""
-    k = len(chunk_feature_names())
-    return x[:, :k] + x[:, k : 2 * k]
+def _logistic_pipeline(l2: float) -> Pipeline:
+    # sklearn minimises C * sum(log-loss) + ||w||^2 / 2, i.e. sum(log-loss) + l2 * ||w||^2 / 2 at C = 1 / l2.
+    return make_pipeline(StandardScaler(), LogisticRegression(C=1.0 / l2, max_iter=10_000, tol=1e-10))
 
 
-def one_state_head(x: np.ndarray, y: np.ndarray, l2: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Fit one set of weights for both start states on head inputs ``x`` (N, ``feature_names``):
-    (weights, bias, mean, std) in that layout, each state's slot with the same weights. For fit data
-    with too few chunks after an execution to weigh them apart."""
-    w, b, mean, std = fit_logistic(chunk_measurements(x), y, l2=l2)
-    per_unit = w / std
-    n = len(feature_names())
-    return np.concatenate([per_unit, per_unit, [0.0]]), float(b - per_unit @ mean), np.zeros(n), np.ones(n)
+def _raw_units(pipeline: Pipeline) -> tuple[np.ndarray, float]:
+    """(weights, bias) of a fitted ``_logistic_pipeline`` on unstandardised inputs."""
+    scaler, model = pipeline[0], pipeline[-1]
+    w = model.coef_[0] / scaler.scale_
+    return w, float(model.intercept_[0] - w @ scaler.mean_)
+
+
+def clip_ranges(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) (2, F) of head input rows ``x`` (N, F + 1): the range of each start state's chunks;
+    a state without chunks gets the range of all of them."""
+    m, state = x[:, :-1], x[:, -1].astype(np.int64)
+    low, high = np.tile(m.min(0), (len(START_STATES), 1)), np.tile(m.max(0), (len(START_STATES), 1))
+    for i in range(len(START_STATES)):
+        if (state == i).any():
+            low[i], high[i] = m[state == i].min(0), m[state == i].max(0)
+    return low, high
 
 
 def split_features(predictor, ds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -246,21 +240,16 @@ def split_features(predictor, ds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         xs.append(x)
         zs.append(z)
         ys.extend(float(s.label) for s in scene.samples)
-    n = len(feature_names())
+    n = len(feature_names()) + 1
     return (np.concatenate(xs) if xs else np.zeros((0, n)), np.array(ys), np.concatenate(zs) if zs else np.zeros(0))
 
 
 def choose_l2(x: np.ndarray, y: np.ndarray, candidates: Sequence[float] = (0.1, 1.0, 10.0, 100.0), folds: int = 5,
               seed: int = 0) -> tuple[float, dict[float, float]]:
-    """The penalty with the best mean held-out AUROC over ``folds`` random folds, and each one's."""
-    from tmsp.metrics import auroc
-
-    fold = np.random.default_rng(seed).permutation(len(y)) % folds
-    scores = {}
-    for l2 in candidates:
-        held_out = []
-        for k in range(folds):
-            w, b, mean, std = fit_logistic(x[fold != k], y[fold != k], l2=l2)
-            held_out.append(auroc(((x[fold == k] - mean) / std) @ w + b, y[fold == k]))
-        scores[l2] = float(np.mean(held_out))
+    """The penalty with the best mean held-out AUROC over ``folds`` stratified folds (each keeps the
+    success rate, so none lacks a class), and each one's."""
+    search = GridSearchCV(_logistic_pipeline(1.0), {"logisticregression__C": [1.0 / l2 for l2 in candidates]},
+                          scoring="roc_auc", cv=StratifiedKFold(folds, shuffle=True, random_state=seed), refit=False)
+    search.fit(np.asarray(x, np.float64), np.asarray(y, np.float64))
+    scores = {float(l2): float(s) for l2, s in zip(candidates, search.cv_results_["mean_test_score"])}
     return max(scores, key=lambda k: scores[k]), scores
