@@ -21,7 +21,7 @@ from tmsp.storage import write_json_atomic
 
 
 def parse_overrides(pairs: list[str]) -> dict:
-    """["dropout=0.2", "glimpse_text_gate=true"] -> {"dropout": 0.2, "glimpse_text_gate": True}."""
+    """["dropout=0.2", "camera_traj=true"] -> {"dropout": 0.2, "camera_traj": True}."""
     out = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")

@@ -63,9 +63,6 @@ def test_gradients_reach_the_trajectory_encoder():
         (dict(use_image=False, use_traj=False), "at least one"),
         (dict(mid_grid=5), "mid_grid"),
         (dict(traj_pool=100), "traj_pool"),
-        (dict(grounding_maps=True), "grounding_maps needs traj_glimpses"),
-        (dict(camera_traj=True, traj_glimpses=True, grounding_maps=True, use_text=False), "grounding_maps needs"),
-        (dict(grounding_loss_weight=-0.5), "grounding_loss_weight"),
     ],
 )
 def test_config_errors_show_the_value(kwargs, message):

@@ -23,7 +23,7 @@ TIMEOUT_S = 120  # per process; far above what any takes, so only a hang fails o
 # Scripts whose --help must stay fast: their work imports torch or ManiSkill, their parser does not.
 FAST_HELP = {
     "bench_collect.py", "bench_predictor.py", "calibrate_checkpoint.py", "dataset_report.py", "evaluate_tmsp.py",
-    "measure_object_pixels.py", "results_figures.py", "results_table.py",
+    "results_figures.py", "results_table.py",
 }
 HEAVY_MODULES = ("torch", "mani_skill", "sapien")
 
@@ -115,7 +115,6 @@ def test_eval_json_that_is_not_json(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["scripts/evaluate_tmsp.py"], "the following arguments are required: --data, --json"),
-    (["scripts/measure_object_pixels.py", "--scenes", "0", "--json", "x.json"], "--scenes must be >= 1, got 0"),
     (["scripts/results_table.py", "--runs", "r", "--json", "t.json", "--bogus"], "unrecognized arguments: --bogus"),
 ])
 def test_bad_arguments_are_argparse_errors(args, message):

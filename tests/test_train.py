@@ -107,55 +107,21 @@ def test_extra_data_joins_training_and_is_tested_apart(dataset, other_dataset, t
         TrainConfig(data=str(dataset), out=str(tmp_path), extra_data=(str(dataset),))
 
 
-def test_grounded_variant_trains_and_its_checkpoint_scores(dataset, tmp_path, monkeypatch):
-    from tests.test_grounding import make_grounding
-    from tmsp import model as model_module
+def test_the_batch_loss_is_the_mean_bce_and_rank_parts_sum_to_it(dataset):
+    from tmsp.model import TMSPModel
 
-    make_grounding(dataset)
-    calls = []
-    real_loss = model_module.grounding_loss
-
-    def counting_loss(logits, uv, reduction="mean"):
-        calls.append(torch.isfinite(uv).all(-1).sum().item())
-        return real_loss(logits, uv, reduction)
-
-    monkeypatch.setattr(tmsp.train, "grounding_loss", counting_loss)
-    result = run(dataset, tmp_path / "g", variant="grounded")
-    assert len(calls) == 2 * 2 and sum(calls) > 0  # 12 training samples in batches of 8, 2 epochs
-    assert all(np.isfinite(float(r["train_loss"])) for r in csv.DictReader(open(result["log"])))
-    predictor = TMSPPredictor.from_pretrained(result["checkpoint"])
-    assert predictor.model.cfg.grounding_maps and predictor.model.grounding is not None
-    frame = np.zeros((2, 128, 128, 3), np.uint8)
-    p = predictor.predict_proba(frame, ["pick up the cube", "put the red cube on the blue pad"],
-                                [np.zeros((3, 8), np.float32)] * 2, cameras=[(np.eye(3), np.eye(3, 4))] * 2)
-    assert p.shape == (2,) and np.isfinite(p).all()
-
-
-def test_grounded_training_without_labels_says_how_to_make_them(other_dataset, tmp_path):
-    with pytest.raises(FileNotFoundError, match="scripts/grounding_labels.py --data"):
-        run(other_dataset, tmp_path / "n", variant="grounded")
-
-
-def test_the_grounding_loss_joins_the_weighted_loss(dataset):
-    from tests.test_grounding import make_grounding
-    from tmsp.features import with_grounding
-    from tmsp.model import TMSPModel, grounding_loss
-
-    make_grounding(dataset)
-    feats = with_grounding(load_or_extract(dataset, "train"), dataset, "train")
-    cfg = TrainConfig(data=str(dataset), out="o", model=ModelConfig.for_variant("grounded", dropout=0.0))
+    feats = load_or_extract(dataset, "train")
+    cfg = TrainConfig(data=str(dataset), out="o", model=ModelConfig.for_variant("traj_in_image", dropout=0.0))
     torch.manual_seed(0)
     model = TMSPModel(cfg.model)
     idx = torch.arange(8)
     batch = batch_from_features(feats, idx, True)
-    loss = tmsp.train._batch_loss(model, batch, torch.nn.BCEWithLogitsLoss(), cfg.model, 8, feats, idx)
-    logits, ground = model.forward_with_grounding(batch)
-    want = torch.nn.functional.binary_cross_entropy_with_logits(logits, batch["label"]) + 0.5 * grounding_loss(
-        ground, batch["ground_uv"])
+    loss = tmsp.train._batch_loss(model, batch, torch.nn.BCEWithLogitsLoss(), 8)
+    want = torch.nn.functional.binary_cross_entropy_with_logits(model(batch), batch["label"])
     torch.testing.assert_close(loss, want)
     # Two halves (two ranks' parts) sum to the whole batch's loss.
-    halves = [tmsp.train._batch_loss(model, batch_from_features(feats, part, True), torch.nn.BCEWithLogitsLoss(),
-                                     cfg.model, 8, feats, idx) for part in (idx[:4], idx[4:])]
+    halves = [tmsp.train._batch_loss(model, batch_from_features(feats, part, True), torch.nn.BCEWithLogitsLoss(), 8)
+              for part in (idx[:4], idx[4:])]
     torch.testing.assert_close(halves[0] + halves[1], want)
 
 

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 TRAJ_ENCODERS = ("conv", "linear")
-VARIANTS = ("full", "no_traj_enc", "no_traj", "no_image", "no_text", "camera_traj", "traj_in_image", "grounded")
+VARIANTS = ("full", "no_traj_enc", "no_traj", "no_image", "no_text", "camera_traj", "traj_in_image")
 
 
 @dataclass
@@ -18,9 +18,6 @@ class ModelConfig:
     into the camera (pixel u, v and depth) as three more trajectory channels; ``traj_glimpses``
     (beyond the paper, after its future work on the trajectory as a visual prompt) reads the image
     where the trajectory goes: features sampled at each projected TCP position become extra tokens.
-    ``grounding_maps`` (with glimpses) adds two text-conditioned maps over the image, where the words
-    point to the target object and to the destination; the glimpses read them at the trajectory, and
-    training supervises them with the simulator's positions (weight ``grounding_loss_weight``).
     """
 
     # Compact by default: training 30 runs (6 variants x 5 seeds) must fit a 2-core CPU.
@@ -40,10 +37,6 @@ class ModelConfig:
     use_traj: bool = True
     camera_traj: bool = False
     traj_glimpses: bool = False
-    glimpse_text_gate: bool = False
-    grounding_maps: bool = False
-    grounding_dim: int = 32  # channels of the map features and the word queries
-    grounding_loss_weight: float = 0.5
     # Dimensions of the frozen features (fixed by the encoders).
     text_dim: int = 384
     image_global_dim: int = 1280
@@ -63,11 +56,6 @@ class ModelConfig:
             raise ValueError(f"mid_grid must be 4 or 8, got {self.mid_grid}")
         if self.traj_glimpses and not (self.camera_traj and self.use_image and self.use_traj):
             raise ValueError("traj_glimpses needs camera_traj, use_image and use_traj on")
-        if self.grounding_maps and not (self.traj_glimpses and self.use_text):
-            raise ValueError("grounding_maps needs traj_glimpses and use_text on")
-        if self.grounding_loss_weight < 0 or self.grounding_dim < 1:
-            raise ValueError(f"grounding_loss_weight must be >= 0 and grounding_dim >= 1, got "
-                             f"{self.grounding_loss_weight}, {self.grounding_dim}")
         if self.traj_pool > self.traj_resample or self.traj_pool < 1:
             raise ValueError(f"traj_pool must be in [1, traj_resample={self.traj_resample}], got {self.traj_pool}")
         if not 0.0 <= self.dropout < 1.0:
@@ -91,7 +79,6 @@ class ModelConfig:
             no_text=dict(use_text=False),
             camera_traj=dict(camera_traj=True),
             traj_in_image=dict(camera_traj=True, traj_glimpses=True),
-            grounded=dict(camera_traj=True, traj_glimpses=True, grounding_maps=True),
         )
         return cls(**{**switches[variant], **overrides})
 

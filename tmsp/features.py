@@ -20,9 +20,6 @@ from tmsp.storage import TRAJ_DIM, shard_scene_seeds
 
 log = logging.getLogger(__name__)
 FEATURE_VERSION = 2  # 2: adds the fine and colour maps
-# Where the words point, per scene (target object and destination in the frame): a sidecar beside the
-# feature cache, written by scripts/grounding_labels.py from the simulator, so the cache stays as it is.
-GROUNDING_FILE = "grounding.npz"
 # Instructions naming another object or destination than each scene's, with their text features:
 # written by scripts/counterfactual_instructions.py, read by training with counterfactual negatives.
 COUNTERFACTUAL_FILE = "counterfactual.npz"
@@ -173,41 +170,6 @@ def _load_sidecar(root: str | Path, name: str, script: str, needed_by: str) -> t
     return arrays, path, hint
 
 
-def save_grounding(root: str | Path, seeds: np.ndarray, target_uv: np.ndarray, dest_uv: np.ndarray) -> Path:
-    """Write ``root/features/grounding.npz`` atomically: per scene seed (S,), the target's and the
-    destination's (u, v) in [0, 1] of the frame (S, 2) each (NaN where there is none), and the
-    manifest's SHA-256, so labels of a changed dataset are refused."""
-    seeds = np.asarray(seeds, dtype=np.int64)
-    target_uv, dest_uv = np.asarray(target_uv, np.float32), np.asarray(dest_uv, np.float32)
-    if len(np.unique(seeds)) != len(seeds) or target_uv.shape != (len(seeds), 2) or dest_uv.shape != target_uv.shape:
-        raise ValueError(f"grounding labels need unique seeds and (S, 2) positions, got {len(np.unique(seeds))} "
-                         f"unique of {len(seeds)} seeds, {target_uv.shape}, {dest_uv.shape}")
-    return _save_sidecar(root, GROUNDING_FILE, seeds=seeds, target_uv=target_uv, dest_uv=dest_uv)
-
-
-def load_grounding(root: str | Path, split: str) -> torch.Tensor:
-    """(S, 2, 2) float32 grounding positions of ``split``'s scenes in feature order: [:, 0] the target's
-    (u, v), [:, 1] the destination's (NaN where none). Raises if the sidecar is missing, stale or
-    lacks a scene."""
-    z, path, hint = _load_sidecar(root, GROUNDING_FILE, "grounding_labels.py", "a model with grounding maps")
-    row = {int(s): i for i, s in enumerate(z["seeds"])}
-    uv = np.stack([z["target_uv"], z["dest_uv"]], axis=1)  # (S_all, 2, 2)
-    seeds = _split_seeds(root, split)
-    missing = [s for s in seeds if s not in row]
-    if missing:
-        raise ValueError(f"{path} has no labels for {len(missing)} {split} scenes (seeds {missing[:5]}); {hint}")
-    return torch.from_numpy(uv[[row[s] for s in seeds]].astype(np.float32))
-
-
-def with_grounding(feats: dict, root: str | Path, split: str) -> dict:
-    """``feats`` with per-scene ``ground_uv`` (S, 2, 2) added from the sidecar (see ``load_grounding``)."""
-    ground = load_grounding(root, split)
-    if len(ground) != len(feats["tensors"]["img_global"]):
-        raise ValueError(f"{root} {split}: {len(ground)} scenes labelled, the features hold "
-                         f"{len(feats['tensors']['img_global'])}")
-    return dict(tensors={**feats["tensors"], "ground_uv": ground}, strings=feats["strings"])
-
-
 def save_counterfactuals(root: str | Path, seeds: np.ndarray, kinds: np.ndarray, texts: np.ndarray,
                          text: np.ndarray, text_mask: np.ndarray) -> Path:
     """Write ``root/features/counterfactual.npz`` atomically: one row per alternative instruction,
@@ -315,9 +277,7 @@ def batch_from_features(feats: dict, idx: torch.Tensor, camera_traj: bool) -> di
         traj = torch.cat([traj, t["traj_cam"][idx]], dim=-1)
     text_mask = t["text_mask"][instr]
     width = max(1, int(text_mask.sum(1).max()))  # drop padding columns no sample in the batch uses
-    extra = dict(ground_uv=t["ground_uv"][scene]) if "ground_uv" in t else {}  # training labels, when loaded
     return dict(
-        **extra,
         img_global=t["img_global"][scene].float(),
         img_high=t["img_high"][scene].float(),
         img_mid=t["img_mid"][scene].float(),
@@ -337,9 +297,7 @@ def concat_features(parts: list[dict]) -> dict:
     if len(parts) == 1:
         return parts[0]
     width = max(p["tensors"]["text"].shape[1] for p in parts)
-    per_scene: tuple[str, ...] = ("img_global", "img_high", "img_mid", "img_fine", "img_rgb")
-    if all("ground_uv" in p["tensors"] for p in parts):
-        per_scene += ("ground_uv",)
+    per_scene = ("img_global", "img_high", "img_mid", "img_fine", "img_rgb")
     per_sample = ("traj", "traj_cam", "traj_len", "label")
     out: dict[str, list] = {k: [] for k in per_scene + per_sample + ("text", "text_mask", "scene", "instruction")}
     scenes = texts = 0

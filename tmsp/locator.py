@@ -22,8 +22,14 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from tmsp.checkpoint import read_versioned_json, save_weights_and_json
-from tmsp.config import ModelConfig
-from tmsp.model import GroundingMaps, _sentence, _usable_labels, grounding_label_count, grounding_loss
+from tmsp.grounding_maps import (
+    TEXT_DIM,
+    GroundingMaps,
+    grounding_label_count,
+    grounding_loss,
+    sentence_mean,
+    usable_labels,
+)
 
 FAMILIES = ("pick", "place", "push")
 LOCATOR_VERSION = 1
@@ -48,15 +54,14 @@ class GroundingLocator(nn.Module):
     def __init__(self, cfg: LocatorConfig):
         super().__init__()
         self.cfg = cfg
-        model_cfg = ModelConfig(grounding_dim=cfg.grounding_dim)
-        self.maps = GroundingMaps(model_cfg)
-        self.family = nn.Linear(model_cfg.text_dim, len(FAMILIES))
+        self.maps = GroundingMaps(cfg.grounding_dim)
+        self.family = nn.Linear(TEXT_DIM, len(FAMILIES))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``img_fine`` (B, 40, 16, 16), ``img_mid`` (B, 112, 8, 8), ``img_rgb`` (B, 3, 32, 32), ``text``
         (B, L, 384), ``text_mask`` (B, L) -> (map logits (B, 2, 16, 16), family logits (B, 3))."""
         maps = self.maps(batch["img_fine"], batch["img_mid"], batch["img_rgb"], batch["text"], batch["text_mask"])
-        return maps, self.family(_sentence(batch))
+        return maps, self.family(sentence_mean(batch["text"], batch["text_mask"]))
 
 
 # ----- reading positions off the maps ----------------------------------------------------------------
@@ -132,7 +137,7 @@ def locator_metrics(model: GroundingLocator, feats: dict[str, torch.Tensor], idx
     out: dict[str, Any] = dict(family_accuracy=float(torch.cat(family).float().mean()))
     w = logits.shape[-1]
     for k, name in enumerate(("target", "destination")):
-        ok = _usable_labels(uv)[:, k]
+        ok = usable_labels(uv)[:, k]
         if not ok.any():  # a pick has no destination
             out[name] = dict(labels=0)
             continue

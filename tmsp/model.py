@@ -15,8 +15,6 @@ from torch import nn
 
 from tmsp.config import ModelConfig
 
-GROUNDING_MAPS = 2  # 0: the target object, 1: the destination
-FINE_GRID = 16  # side of the fine map, on which the grounding maps live
 
 # ----- blocks ----------------------------------------------------------------------------------
 class AttentionPool(nn.Module):
@@ -106,104 +104,21 @@ class TrajectoryGlimpses(nn.Module):
         super().__init__()
         d = cfg.d_model
         width = cfg.image_fine_dim + cfg.image_mid_dim + 3 + cfg.traj_channels
-        width += GROUNDING_MAPS if cfg.grounding_maps else 0  # the maps of where the words point
         self.embed = nn.Sequential(nn.Linear(width, d), nn.GELU(), nn.Linear(d, d))
-        # What the words ask for gates each glimpse, so "the red cube" can be matched to what the
-        # gripper closes on before the transformer sees it (none without text).
-        self.text_gate = nn.Linear(cfg.text_dim, d) if cfg.glimpse_text_gate and cfg.use_text else None
         self.pool = nn.AdaptiveAvgPool1d(cfg.traj_pool)
         self.time_pos = nn.Parameter(torch.randn(1, cfg.traj_pool, d) * 0.02)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, uv: torch.Tensor, traj: torch.Tensor, maps: list[torch.Tensor], sentence: torch.Tensor | None = None) -> torch.Tensor:
-        """uv (B, R, 2) in [0, 1]; traj (B, R, C) normalised; maps: (B, C_i, H_i, W_i) each;
-        sentence (B, 384): mean instruction token features (for the text gate)."""
+    def forward(self, uv: torch.Tensor, traj: torch.Tensor, maps: list[torch.Tensor]) -> torch.Tensor:
+        """uv (B, R, 2) in [0, 1]; traj (B, R, C) normalised; maps: (B, C_i, H_i, W_i) each."""
         grid = (uv * 2.0 - 1.0)[:, :, None, :]  # (B, R, 1, 2), grid_sample's [-1, 1] convention
         sampled = [
             nn.functional.grid_sample(m, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0]
             for m in maps
         ]  # each (B, C_i, R); zeros where the point leaves the frame
         h = self.embed(torch.cat([*sampled, traj.transpose(1, 2)], dim=1).transpose(1, 2))  # (B, R, d)
-        if self.text_gate is not None and sentence is not None:
-            h = h * torch.sigmoid(self.text_gate(sentence))[:, None]  # (B, R, d)
         h = self.pool(h.transpose(1, 2)).transpose(1, 2)  # (B, traj_pool, d)
         return self.norm(h + self.time_pos)
-
-
-class GroundingMaps(nn.Module):
-    """Where the words point: (B, 2, G, G) logits over the fine grid, for the target object (0) and
-    the destination (1).
-
-    Each map's query attends over the instruction's tokens (so "the red cube on the blue pad" can
-    give the object's words to one query and the pad's to the other; a mean loses which is which)
-    and, with the sentence mean, becomes a ``grounding_dim`` vector; the cells are the fine, the
-    upsampled mid and the pooled colour maps, with a learned position, projected to the same width.
-    A cell's logit is its dot product with the query. Supervised by ``grounding_loss``.
-    """
-
-    def __init__(self, cfg: ModelConfig):
-        super().__init__()
-        d, g = cfg.grounding_dim, FINE_GRID
-        self.word_key = nn.Linear(cfg.text_dim, d)
-        self.word_query = nn.Parameter(torch.randn(1, GROUNDING_MAPS, d) * 0.02)
-        self.query = nn.Sequential(nn.Linear(2 * cfg.text_dim, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
-        width = cfg.image_fine_dim + cfg.image_mid_dim + 3
-        self.cells = nn.Sequential(nn.Conv2d(width, 2 * d, 1), nn.GELU(), nn.Conv2d(2 * d, d, 3, padding=1))
-        self.pos = nn.Parameter(torch.randn(1, d, g, g) * 0.02)
-        self.norm = nn.GroupNorm(1, d)  # colour averages and network features live on other scales
-
-    def forward(self, fine: torch.Tensor, mid: torch.Tensor, rgb: torch.Tensor, text: torch.Tensor,
-                text_mask: torch.Tensor) -> torch.Tensor:
-        """fine (B, 40, 16, 16), mid (B, 112, 8, 8), rgb (B, 3, 32, 32), text (B, L, 384), text_mask
-        (B, L) True at real tokens -> logits (B, 2, 16, 16)."""
-        g = fine.shape[-1]
-        mid = nn.functional.interpolate(mid, size=(g, g), mode="bilinear", align_corners=False)
-        rgb = nn.functional.adaptive_avg_pool2d(rgb, g)
-        cells = self.norm(self.cells(torch.cat([fine, mid, rgb], dim=1))) + self.pos  # (B, d, G, G)
-        scores = torch.einsum("bld,bkd->bkl", self.word_key(text), self.word_query.expand(len(text), -1, -1))
-        scores = scores.masked_fill(~text_mask[:, None], float("-inf"))
-        words = torch.softmax(scores, dim=-1) @ text  # (B, 2, 384)
-        sentence = _sentence(dict(text=text, text_mask=text_mask))[:, None].expand_as(words)
-        query = self.query(torch.cat([words, sentence], dim=-1))  # (B, 2, d)
-        return torch.einsum("bkd,bdhw->bkhw", query, cells) / cells.shape[1] ** 0.5
-
-
-def grounding_glimpse_maps(logits: torch.Tensor) -> torch.Tensor:
-    """(B, K, H, W) logits -> log1p(H * W * spatial softmax): 0 where a map puts no mass (as the
-    glimpses' zero padding outside the frame), log 2 where it is uniform, large at its peak."""
-    b, k, h, w = logits.shape
-    p = torch.softmax(logits.flatten(2), dim=-1).view(b, k, h, w)
-    return torch.log1p(p * (h * w))
-
-
-def grounding_loss(logits: torch.Tensor, uv: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
-    """Cross-entropy of each map's spatial softmax against the cell holding its label.
-
-    logits (B, K, H, W); uv (B, K, 2) label positions, u and v in [0, 1) of the frame; labels that are
-    NaN (no destination) or outside the frame are skipped. ``reduction`` "mean" over the labels used
-    (0 when there are none, still part of the graph) or "sum".
-    """
-    b, k, h, w = logits.shape
-    u, v = uv[..., 0], uv[..., 1]  # (B, K)
-    valid = _usable_labels(uv)
-    col = (u.nan_to_num(0.0) * w).long().clamp(0, w - 1)
-    row = (v.nan_to_num(0.0) * h).long().clamp(0, h - 1)
-    ce = nn.functional.cross_entropy(logits.flatten(2).transpose(1, 2), row * w + col, reduction="none")  # (B, K)
-    total = (ce * valid).sum()
-    if reduction == "sum":
-        return total
-    return total / valid.sum().clamp_min(1)
-
-
-def grounding_label_count(uv: torch.Tensor) -> int:
-    """How many labels of ``uv`` (B, K, 2) ``grounding_loss`` uses."""
-    return int(_usable_labels(uv).sum())
-
-
-def _usable_labels(uv: torch.Tensor) -> torch.Tensor:
-    """(B, K) True where a label (u, v) is finite and inside the frame."""
-    u, v = uv[..., 0], uv[..., 1]
-    return torch.isfinite(uv).all(-1) & (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
 
 
 class TextTokens(nn.Module):
@@ -234,7 +149,6 @@ class TMSPModel(nn.Module):
         self.visual = VisualTokens(cfg) if cfg.use_image else None
         self.trajectory = TrajectoryEncoder(cfg) if cfg.use_traj else None
         self.glimpses = TrajectoryGlimpses(cfg) if cfg.traj_glimpses else None
-        self.grounding = GroundingMaps(cfg) if cfg.grounding_maps else None
         self.text = TextTokens(cfg) if cfg.use_text else None
         self.no_text_query = None if cfg.use_text else nn.Parameter(torch.randn(1, 1, d) * 0.02)
         n_sources = 3 if cfg.traj_glimpses else 2  # 0: image, 1: trajectory, 2: glimpses
@@ -260,12 +174,6 @@ class TMSPModel(nn.Module):
         ``text`` (B, L, 384) and ``text_mask`` (B, L) True at real tokens; with glimpses also
         ``img_fine`` (B, 40, 16, 16) and ``img_rgb`` (B, 3, 32, 32) (``traj`` channels 8:10 are u, v).
         """
-        return self.forward_with_grounding(batch)[0]
-
-    def forward_with_grounding(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(logits (B,), grounding logits (B, 2, 16, 16) or None without grounding maps); inputs as
-        ``forward``. Training reads the maps for ``grounding_loss``; inference needs no labels."""
-        ground = None
         sources = []
         if self.visual is not None:
             sources.append(self.visual(batch["img_global"], batch["img_high"], batch["img_mid"]) + self.source_type[:, :1])
@@ -274,11 +182,7 @@ class TMSPModel(nn.Module):
             sources.append(self.trajectory(traj, batch["traj_len"]) + self.source_type[:, 1:2])
         if self.glimpses is not None:
             maps = [batch["img_fine"], batch["img_mid"], batch["img_rgb"]]
-            if self.grounding is not None:
-                ground = self.grounding(batch["img_fine"], batch["img_mid"], batch["img_rgb"], batch["text"],
-                                        batch["text_mask"])  # (B, 2, 16, 16)
-                maps.append(grounding_glimpse_maps(ground))
-            glimpses = self.glimpses(batch["traj"][..., 8:10], traj.transpose(1, 2), maps, _sentence(batch) if self.text else None)
+            glimpses = self.glimpses(batch["traj"][..., 8:10], traj.transpose(1, 2), maps)
             sources.append(glimpses + self.source_type[:, 2:])
         src = torch.cat(sources, dim=1)  # (B, S, d)
         if self.text is not None:
@@ -289,12 +193,7 @@ class TMSPModel(nn.Module):
             tgt = self.no_text_query.expand(len(src), -1, -1)
             tgt_pad = None
         out = self.transformer(src, tgt, tgt_key_padding_mask=tgt_pad)  # (B, L, d)
-        return self.head(self.pool(out, tgt_pad))[:, 0], ground
-
-
-def _sentence(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    m = batch["text_mask"][..., None].float()
-    return (batch["text"] * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, 384)
+        return self.head(self.pool(out, tgt_pad))[:, 0]
 
 
 def build_model(cfg: ModelConfig) -> TMSPModel:

@@ -47,7 +47,6 @@ from tmsp.features import (
     counterfactual_test,
     load_or_extract,
     with_counterfactuals,
-    with_grounding,
 )
 from tmsp.metrics import (
     best_accuracy_threshold,
@@ -56,7 +55,7 @@ from tmsp.metrics import (
     fit_temperature,
     grouped_metrics,
 )
-from tmsp.model import TMSPModel, grounding_label_count, grounding_loss
+from tmsp.model import TMSPModel
 from tmsp.train_state import (
     TrainState,
     has_train_state,
@@ -95,15 +94,12 @@ def _split_features(cfg: TrainConfig, split: str) -> dict:
 
 
 def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
-    """One dataset's cached features; the training split's with its grounding labels when the model
-    has grounding maps (the only split whose maps are supervised), and with counterfactual negatives
-    when asked (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
+    """One dataset's cached features; the training split's with counterfactual negatives when asked
+    (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
     feats = load_or_extract(root, split, cfg.model.traj_resample)
-    if split != "train":
+    if split != "train" or not cfg.counterfactual:
         return feats
-    if cfg.model.grounding_maps:
-        feats = with_grounding(feats, root, split)
-    return with_counterfactuals(feats, root, split) if cfg.counterfactual else feats
+    return with_counterfactuals(feats, root, split)
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -173,7 +169,7 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, c
         loss = torch.zeros((), device=ctx.device)
         if len(part):  # a small last batch may leave a rank nothing
             batch = _to_device(batch_from_features(feats, part, cfg.model.camera_traj), ctx.device)
-            loss = _batch_loss(model, batch, loss_fn, cfg.model, len(idx), feats, idx)
+            loss = _batch_loss(model, batch, loss_fn, len(idx))
             loss.backward()
         batch_loss = sum_gradients(ctx, params, loss)
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # on the summed gradient, as in one process
@@ -182,17 +178,9 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, c
     return total / n
 
 
-def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, cfg: ModelConfig, n_global: int, feats: dict,
-                idx: torch.Tensor) -> torch.Tensor:
-    """This rank's part of the global batch's loss: the ranks' sum is the global mean BCE (x 1.0 alone)
-    plus, with grounding maps, ``grounding_loss_weight`` x the mean grounding cross-entropy over the
-    global batch's labels (counted from ``feats`` for all of ``idx``, so no rank has to ask)."""
-    if not cfg.grounding_maps:
-        return loss_fn(model(batch), batch["label"]) * (len(batch["label"]) / n_global)
-    logits, ground = model.forward_with_grounding(batch)
-    loss = loss_fn(logits, batch["label"]) * (len(batch["label"]) / n_global)
-    labels = grounding_label_count(feats["tensors"]["ground_uv"][feats["tensors"]["scene"][idx]])
-    return loss + cfg.grounding_loss_weight * grounding_loss(ground, batch["ground_uv"], "sum") / max(1, labels)
+def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, n_global: int) -> torch.Tensor:
+    """This rank's part of the global batch's mean BCE: the ranks' sum is the global mean."""
+    return loss_fn(model(batch), batch["label"]) * (len(batch["label"]) / n_global)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
