@@ -9,6 +9,7 @@ from tmsp.metrics import (
     binary_metrics,
     expected_calibration_error,
     grouped_metrics,
+    reliability_curve,
 )
 
 
@@ -37,6 +38,20 @@ def test_binary_metrics_confusion_and_f1():
 def test_ece_zero_when_calibrated_and_large_when_not():
     assert expected_calibration_error(np.array([1.0, 1.0, 0.0, 0.0]), np.array([1, 1, 0, 0])) == pytest.approx(0.0)
     assert expected_calibration_error(np.array([0.95] * 10), np.zeros(10)) == pytest.approx(0.95)
+
+
+def test_ece_and_reliability_curve_on_a_hand_computed_case():
+    p, y = np.array([0.05, 0.15, 0.18, 0.95, 1.0]), np.array([0, 1, 0, 1, 1])
+    # bins of width 0.1: {0.05}, {0.15, 0.18}, {0.95, 1.0} (1.0 joins the last bin)
+    want = 1 / 5 * abs(0 - 0.05) + 2 / 5 * abs(0.5 - 0.165) + 2 / 5 * abs(1 - 0.975)
+    assert expected_calibration_error(p, y, bins=10) == pytest.approx(want) == pytest.approx(0.154)
+    curve = reliability_curve(p, y, bins=10)
+    assert curve["count"] == [1, 2, 0, 0, 0, 0, 0, 0, 0, 2]
+    np.testing.assert_allclose(np.array(curve["confidence"])[[0, 1, 9]], [0.05, 0.165, 0.975])
+    np.testing.assert_allclose(np.array(curve["accuracy"])[[0, 1, 9]], [0.0, 0.5, 1.0])
+    assert np.isnan(curve["accuracy"][2]) and np.isnan(curve["confidence"][5])
+    np.testing.assert_allclose(curve["edges"], np.linspace(0, 1, 11))
+    assert expected_calibration_error(np.zeros(0), np.zeros(0)) == 0.0
 
 
 def test_threshold_and_groups():

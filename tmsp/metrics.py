@@ -1,4 +1,4 @@
-"""Binary classification metrics on plain arrays (p_success, labels): no torch, no sklearn."""
+"""Binary classification metrics on plain arrays (p_success, labels); AUROC from scikit-learn."""
 
 from __future__ import annotations
 
@@ -6,52 +6,45 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from sklearn.metrics import roc_auc_score
 
 
 def auroc(p: np.ndarray, y: np.ndarray) -> float:
-    """Area under the ROC curve by the rank statistic (ties get average ranks); NaN if one class."""
-    p, y = np.asarray(p, dtype=np.float64), np.asarray(y).astype(bool)
-    n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
+    """Area under the ROC curve (ties count half); NaN if one class is absent."""
+    y = np.asarray(y).astype(bool)
+    if y.all() or not y.any():
         return float("nan")
-    order = np.argsort(p, kind="mergesort")
-    ranks = np.empty(len(p))
-    sorted_p = p[order]
-    i = 0
-    while i < len(p):
-        j = i
-        while j + 1 < len(p) and sorted_p[j + 1] == sorted_p[i]:
-            j += 1
-        ranks[order[i : j + 1]] = (i + j) / 2.0 + 1.0
-        i = j + 1
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    return float(roc_auc_score(y, np.asarray(p, dtype=np.float64)))
+
+
+def _bin_sums(p: np.ndarray, y: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(count, sum of p, sum of y) per equal-width bin of [0, 1] (a p of exactly 1 in the last bin).
+    Not sklearn's ``calibration_curve``: that drops empty bins and gives no counts, which the
+    reliability figure and ECE's weights need."""
+    which = np.clip(np.digitize(p, np.linspace(0.0, 1.0, bins + 1)[1:-1]), 0, bins - 1)
+    return (np.bincount(which, minlength=bins), np.bincount(which, p, minlength=bins),
+            np.bincount(which, y, minlength=bins))
 
 
 def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 15) -> float:
-    """Weighted mean |accuracy - confidence| over equal-width bins of p(success)."""
+    """Weighted mean |accuracy - confidence| over equal-width bins of p(success), each bin weighted
+    by its share of the samples."""
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
-    ece = 0.0
-    for b in range(bins):
-        sel = which == b
-        if sel.any():
-            ece += sel.mean() * abs(y[sel].mean() - p[sel].mean())
-    return float(ece)
+    if not len(p):
+        return 0.0
+    _, sum_p, sum_y = _bin_sums(p, y, bins)
+    return float(np.abs(sum_y - sum_p).sum() / len(p))  # = sum_b n_b / N * |mean y_b - mean p_b|
 
 
 def reliability_curve(p: np.ndarray, y: np.ndarray, bins: int = 10) -> dict[str, list[float]]:
-    """Per-bin mean confidence, accuracy and count over ``bins`` equal-width probability bins."""
+    """Per-bin mean confidence, accuracy (NaN for an empty bin) and count over ``bins`` equal-width
+    probability bins."""
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
-    conf, acc, count = [], [], []
-    for b in range(bins):
-        sel = which == b
-        conf.append(float(p[sel].mean()) if sel.any() else float("nan"))
-        acc.append(float(y[sel].mean()) if sel.any() else float("nan"))
-        count.append(int(sel.sum()))
-    return dict(confidence=conf, accuracy=acc, count=count, edges=edges.tolist())
+    count, sum_p, sum_y = _bin_sums(p, y, bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf, acc = sum_p / count, sum_y / count
+    return dict(confidence=conf.tolist(), accuracy=acc.tolist(), count=count.astype(int).tolist(),
+                edges=np.linspace(0.0, 1.0, bins + 1).tolist())
 
 
 def binary_metrics(p: np.ndarray, y: np.ndarray, threshold: float = 0.5) -> dict[str, Any]:
