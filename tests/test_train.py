@@ -58,6 +58,12 @@ def test_train_writes_a_loadable_checkpoint_and_log(dataset, tmp_path):
     assert result["test"]["overall"]["n"] == 4
     rows = list(csv.DictReader(open(result["log"])))
     assert len(rows) == 2 and float(rows[0]["train_loss"]) > 0
+    # TensorBoard events beside the CSV: one scalar per column per epoch, the same values.
+    scalars = event_scalars(tmp_path / "a")
+    assert set(scalars) == {"train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"}
+    for tag, points in scalars.items():
+        assert [step for step, _ in points] == [0, 1]
+        np.testing.assert_allclose([v for _, v in points], [float(r[tag]) for r in rows], atol=0.051 if tag == "seconds" else 1e-4)
     predictor = TMSPPredictor.from_pretrained(result["checkpoint"])
     assert predictor.threshold == result["threshold"]
     assert len(predictor.metadata["data_manifest_sha256"]) == 64
@@ -139,6 +145,15 @@ def uninterrupted(dataset, tmp_path_factory):
     return run(dataset, out, epochs=EPOCHS, patience=EPOCHS), out
 
 
+def event_scalars(out: Path) -> dict[str, list[tuple[int, float]]]:
+    """The TensorBoard scalars in ``out``, read back: tag -> [(epoch, value)]."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
 def log_rows(out: Path) -> list[dict[str, str]]:
     """log.csv without its timing column."""
     return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(open(out / "log.csv"))]
@@ -190,6 +205,7 @@ def test_killed_then_resumed_run_equals_an_uninterrupted_one(dataset, uninterrup
     reference, reference_out = uninterrupted
     assert_same_run(result, out, reference, reference_out)
     assert [int(r["epoch"]) for r in log_rows(out)] == list(range(EPOCHS))  # the re-run epoch logged once
+    assert [step for step, _ in event_scalars(out)["val_loss"]] == list(range(EPOCHS))  # in the events too
 
 
 def test_resume_checks_the_config(dataset, uninterrupted, tmp_path):

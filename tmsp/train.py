@@ -1,4 +1,5 @@
-"""Training on cached frozen features: seeded, early-stopped on validation, CSV-logged.
+"""Training on cached frozen features: seeded, early-stopped on validation, logged per epoch to
+CSV and TensorBoard (``tmsp.train_log``).
 
 ``train(cfg)`` returns a plain dict (best epoch, validation and test metrics, paths) and writes a
 checkpoint (safetensors + JSON) with the decision threshold calibrated on validation, and, every
@@ -15,9 +16,7 @@ Rank 0 alone writes files and shows progress; every rank returns the same result
 from __future__ import annotations
 
 import contextlib
-import csv
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -56,6 +55,7 @@ from tmsp.metrics import (
     grouped_metrics,
 )
 from tmsp.model import TMSPModel
+from tmsp.train_log import LOG, EpochLog
 from tmsp.train_state import (
     TrainState,
     has_train_state,
@@ -66,8 +66,6 @@ from tmsp.train_state import (
 
 log = logging.getLogger(__name__)
 LAST = "last"  # the resumable state's folder in out/
-LOG = "log.csv"
-LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"]
 
 
 def training_camera(root: str | Path, split: str = "train") -> dict[str, list] | None:
@@ -249,7 +247,7 @@ def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt,
     out = Path(cfg.out)
     loss_fn = nn.BCEWithLogitsLoss()
     bar = _progress(cfg, done=state.epoch + 1, enabled=ctx.is_main)
-    with _open_log(out / LOG, completed=state.epoch + 1) if ctx.is_main else contextlib.nullcontext() as f:
+    with EpochLog(out, completed=state.epoch + 1) if ctx.is_main else contextlib.nullcontext() as epoch_log:
         while (epoch := state.next_epoch(cfg.epochs)) is not None:
             t0 = time.perf_counter()
             seed_rank(ctx, cfg.seed, epoch)
@@ -261,10 +259,9 @@ def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt,
             m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
             # lower is better; rank 0's decides: all keep one best epoch, stop together
             score = broadcast_float(ctx, val_loss if cfg.select_by == "loss" else -m["auroc"])
-            if f is not None:
-                csv.writer(f).writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}",
-                                        f"{m['auroc']:.4f}", f"{time.perf_counter() - t0:.1f}"])
-                f.flush()
+            if epoch_log is not None:
+                epoch_log.write(epoch, train_loss=train_loss, val_loss=val_loss, val_accuracy=m["accuracy"],
+                                val_auroc=m["auroc"], seconds=time.perf_counter() - t0)
                 bar.update(1)
                 bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
             if score < state.best_loss:
@@ -335,20 +332,6 @@ def _start_or_resume(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, opt, 
         save_checkpoint(Path(cfg.out) / "best", best, dict(epoch=saved.best_epoch))
     log.info("resuming %s after epoch %d (best epoch %d)", cfg.out, saved.epoch, saved.best_epoch)
     return saved
-
-
-def _open_log(path: Path, completed: int):
-    """``log.csv`` opened for appending, holding its header and the rows of the first ``completed``
-    epochs only (a killed run may have logged an epoch whose state it did not save)."""
-    rows: list[list[str]] = []
-    if completed and path.is_file():
-        with open(path, newline="") as f:
-            rows = [r for r in list(csv.reader(f))[1:] if r and r[0].isdigit() and int(r[0]) < completed]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows([LOG_COLUMNS, *rows])
-    os.replace(tmp, path)
-    return open(path, "a", newline="")
 
 
 def _progress(cfg: TrainConfig, done: int = 0, enabled: bool = True):
