@@ -42,7 +42,7 @@ class TMSPPredictor:
 
         self.model = model.eval()
         # (model, temperature) pairs whose scaled logits are averaged; one model: itself, unscaled
-        # here (``temperature`` below scales it, as before ensembles existed).
+        # here (``temperature`` below scales it).
         self.members = [(self.model, 1.0)] if members is None else [(m.eval(), float(t)) for m, t in members]
         _check_members_agree([m for m, _ in self.members])
         self.metadata = metadata
@@ -50,7 +50,7 @@ class TMSPPredictor:
         # The safety filter's default raise of the threshold per failed execution (tmsp_gym.decision);
         # chosen with the threshold on closed-loop runs, so the two travel together. 0: none.
         self.raise_per_failure = _raise_per_failure(metadata)
-        # Temperature scaling fitted on validation (1.0 for checkpoints from before it existed).
+        # Temperature scaling fitted on validation (1.0: none).
         self.temperature = float(metadata.get("temperature", 1.0))
         self.image_size = int(metadata.get("image_size", 128))
         self.image_encoder = image_encoder if image_encoder is not None else ImageEncoder()
