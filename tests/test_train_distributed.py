@@ -106,7 +106,10 @@ def test_two_processes_train_as_one_and_only_rank_0_writes(tmp_path):
     assert (out / "log.csv").read_text().count("epoch,") == 1 and len(log_rows(out)) == EPOCHS
     assert [line for line in proc.stdout.splitlines() if "best epoch" in line] == [proc.stdout.strip()]
     files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
-    assert files == ["best/config.json", "best/model.safetensors", f"last/{STATE_FILE}", "log.csv", "results.json"]
+    events = [f for f in files if f.startswith("events.out.tfevents.")]
+    assert len(events) == 1  # TensorBoard's, beside log.csv, from rank 0 alone
+    assert sorted(set(files) - set(events)) == ["best/config.json", "best/model.safetensors", f"last/{STATE_FILE}",
+                                                "log.csv", "results.json"]
     features = sorted(p.name.split("-")[0] + p.suffix for p in (data / "features").iterdir())
     assert features == sorted(f"{s}{x}" for s in ("train", "val", "test") for x in (".json", ".safetensors"))
 
