@@ -164,10 +164,10 @@ def test_logistic_fit_solves_the_penalised_likelihood_on_a_non_separable_set():
 def test_logistic_fit_on_a_separable_set_is_bounded_by_the_penalty():
     x = np.array([[-2.0], [-1.0], [-0.5], [0.5], [1.0], [2.0]])
     y = np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-    weak, _ = fit_logistic(x, y, l2=1e-3)
+    weak, bias = fit_logistic(x, y, l2=1e-3)
     strong, _ = fit_logistic(x, y, l2=10.0)
     assert weak[0] > strong[0] > 0 and np.isfinite(weak).all()  # no MLE: the penalty alone keeps it finite
-    p = 1 / (1 + np.exp(-(x @ weak + fit_logistic(x, y, l2=1e-3)[1])))
+    p = 1 / (1 + np.exp(-(x @ weak + bias)))
     assert (p[y == 1] > 0.9).all() and (p[y == 0] < 0.1).all()
 
 
