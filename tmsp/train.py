@@ -1,4 +1,5 @@
-"""Training on cached frozen features: seeded, early-stopped on validation, CSV-logged.
+"""Training on cached frozen features: seeded, early-stopped on validation, logged per epoch to
+CSV and TensorBoard (``tmsp.train_log``).
 
 ``train(cfg)`` returns a plain dict (best epoch, validation and test metrics, paths) and writes a
 checkpoint (safetensors + JSON) with the decision threshold calibrated on validation, and, every
@@ -15,9 +16,7 @@ Rank 0 alone writes files and shows progress; every rank returns the same result
 from __future__ import annotations
 
 import contextlib
-import csv
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -47,7 +46,6 @@ from tmsp.features import (
     counterfactual_test,
     load_or_extract,
     with_counterfactuals,
-    with_grounding,
 )
 from tmsp.metrics import (
     best_accuracy_threshold,
@@ -56,7 +54,8 @@ from tmsp.metrics import (
     fit_temperature,
     grouped_metrics,
 )
-from tmsp.model import TMSPModel, grounding_label_count, grounding_loss
+from tmsp.model import TMSPModel
+from tmsp.train_log import LOG, EpochLog
 from tmsp.train_state import (
     TrainState,
     has_train_state,
@@ -67,8 +66,6 @@ from tmsp.train_state import (
 
 log = logging.getLogger(__name__)
 LAST = "last"  # the resumable state's folder in out/
-LOG = "log.csv"
-LOG_COLUMNS = ["epoch", "train_loss", "val_loss", "val_accuracy", "val_auroc", "seconds"]
 
 
 def training_camera(root: str | Path, split: str = "train") -> dict[str, list] | None:
@@ -95,15 +92,12 @@ def _split_features(cfg: TrainConfig, split: str) -> dict:
 
 
 def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
-    """One dataset's cached features; the training split's with its grounding labels when the model
-    has grounding maps (the only split whose maps are supervised), and with counterfactual negatives
-    when asked (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
+    """One dataset's cached features; the training split's with counterfactual negatives when asked
+    (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
     feats = load_or_extract(root, split, cfg.model.traj_resample)
-    if split != "train":
+    if split != "train" or not cfg.counterfactual:
         return feats
-    if cfg.model.grounding_maps:
-        feats = with_grounding(feats, root, split)
-    return with_counterfactuals(feats, root, split) if cfg.counterfactual else feats
+    return with_counterfactuals(feats, root, split)
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -173,7 +167,7 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, c
         loss = torch.zeros((), device=ctx.device)
         if len(part):  # a small last batch may leave a rank nothing
             batch = _to_device(batch_from_features(feats, part, cfg.model.camera_traj), ctx.device)
-            loss = _batch_loss(model, batch, loss_fn, cfg.model, len(idx), feats, idx)
+            loss = _batch_loss(model, batch, loss_fn, len(idx))
             loss.backward()
         batch_loss = sum_gradients(ctx, params, loss)
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # on the summed gradient, as in one process
@@ -182,17 +176,9 @@ def _epoch(model, feats, opt, loss_fn, cfg: TrainConfig, gen: torch.Generator, c
     return total / n
 
 
-def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, cfg: ModelConfig, n_global: int, feats: dict,
-                idx: torch.Tensor) -> torch.Tensor:
-    """This rank's part of the global batch's loss: the ranks' sum is the global mean BCE (x 1.0 alone)
-    plus, with grounding maps, ``grounding_loss_weight`` x the mean grounding cross-entropy over the
-    global batch's labels (counted from ``feats`` for all of ``idx``, so no rank has to ask)."""
-    if not cfg.grounding_maps:
-        return loss_fn(model(batch), batch["label"]) * (len(batch["label"]) / n_global)
-    logits, ground = model.forward_with_grounding(batch)
-    loss = loss_fn(logits, batch["label"]) * (len(batch["label"]) / n_global)
-    labels = grounding_label_count(feats["tensors"]["ground_uv"][feats["tensors"]["scene"][idx]])
-    return loss + cfg.grounding_loss_weight * grounding_loss(ground, batch["ground_uv"], "sum") / max(1, labels)
+def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, n_global: int) -> torch.Tensor:
+    """This rank's part of the global batch's mean BCE: the ranks' sum is the global mean."""
+    return loss_fn(model(batch), batch["label"]) * (len(batch["label"]) / n_global)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -261,7 +247,7 @@ def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt,
     out = Path(cfg.out)
     loss_fn = nn.BCEWithLogitsLoss()
     bar = _progress(cfg, done=state.epoch + 1, enabled=ctx.is_main)
-    with _open_log(out / LOG, completed=state.epoch + 1) if ctx.is_main else contextlib.nullcontext() as f:
+    with EpochLog(out, completed=state.epoch + 1) if ctx.is_main else contextlib.nullcontext() as epoch_log:
         while (epoch := state.next_epoch(cfg.epochs)) is not None:
             t0 = time.perf_counter()
             seed_rank(ctx, cfg.seed, epoch)
@@ -273,10 +259,9 @@ def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt,
             m = binary_metrics(1.0 / (1.0 + np.exp(-logits_val)), y_val > 0.5)
             # lower is better; rank 0's decides: all keep one best epoch, stop together
             score = broadcast_float(ctx, val_loss if cfg.select_by == "loss" else -m["auroc"])
-            if f is not None:
-                csv.writer(f).writerow([epoch, f"{train_loss:.5f}", f"{val_loss:.5f}", f"{m['accuracy']:.4f}",
-                                        f"{m['auroc']:.4f}", f"{time.perf_counter() - t0:.1f}"])
-                f.flush()
+            if epoch_log is not None:
+                epoch_log.write(epoch, train_loss=train_loss, val_loss=val_loss, val_accuracy=m["accuracy"],
+                                val_auroc=m["auroc"], seconds=time.perf_counter() - t0)
                 bar.update(1)
                 bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_loss:.3f}", acc=f"{m['accuracy']:.3f}")
             if score < state.best_loss:
@@ -347,20 +332,6 @@ def _start_or_resume(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, opt, 
         save_checkpoint(Path(cfg.out) / "best", best, dict(epoch=saved.best_epoch))
     log.info("resuming %s after epoch %d (best epoch %d)", cfg.out, saved.epoch, saved.best_epoch)
     return saved
-
-
-def _open_log(path: Path, completed: int):
-    """``log.csv`` opened for appending, holding its header and the rows of the first ``completed``
-    epochs only (a killed run may have logged an epoch whose state it did not save)."""
-    rows: list[list[str]] = []
-    if completed and path.is_file():
-        with open(path, newline="") as f:
-            rows = [r for r in list(csv.reader(f))[1:] if r and r[0].isdigit() and int(r[0]) < completed]
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows([LOG_COLUMNS, *rows])
-    os.replace(tmp, path)
-    return open(path, "a", newline="")
 
 
 def _progress(cfg: TrainConfig, done: int = 0, enabled: bool = True):
