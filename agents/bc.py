@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.base import Chunk
 from agents.expert import ScriptedExpert, grasp_yaw, keyframes_to_chunk, plan_keyframes
+from tmsp_gym.policy import Chunk
 
 GRID = 16  # heatmap side: the encoder's stride-8 map of a 128x128 frame
 OBJECT_CENTRE_Z = 0.02  # every object's centre rests this high above the table

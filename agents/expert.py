@@ -14,9 +14,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.base import Chunk
 from tmsp_gym.envs.base import ROBOT_BASE_XYZ, InstructedTabletopEnv
 from tmsp_gym.envs.objects import OBJECT_HALF_SIZE
+from tmsp_gym.policy import Chunk
 from tmsp_gym.trajectory import GRIPPER_CLOSED, GRIPPER_OPEN, pd_ee_pose_actions, pd_ee_pose_to_trajectory
 
 MAX_STEP = 0.02  # metres of TCP travel per control step (20 Hz): 0.4 m/s

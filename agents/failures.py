@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.base import Chunk
 from agents.expert import CLOSE_STEPS, Keyframe, ScriptedExpert, keyframes_to_chunk, shift
+from tmsp_gym.policy import Chunk
 from tmsp_gym.trajectory import GRIPPER_CLOSED, GRIPPER_OPEN
 
 FAILURE_MODES = (

@@ -14,8 +14,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.base import Chunk
 from tmsp_gym.kinematics import TCPKinematics, pd_joint_pos_to_trajectory
+from tmsp_gym.policy import Chunk
 from tmsp_gym.sim import Snapshot
 
 SOLUTIONS = {

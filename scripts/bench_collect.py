@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from agents.factories import CandidateSlotsFactory
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 
@@ -27,7 +28,7 @@ def run(workers: int, scenes: int, seed: int, progress: bool = False) -> dict:
             scenes_per_shard=max(1, scenes // (4 * workers)), progress=progress,
         )
         t0 = time.perf_counter()
-        summary = collect(cfg)
+        summary = collect(cfg, CandidateSlotsFactory(cfg.candidates))
         wall = time.perf_counter() - t0
     timing = summary["timing"]
     n_scenes = timing["scenes"]

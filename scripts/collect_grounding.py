@@ -16,7 +16,9 @@ import sys
 import time
 from collections.abc import Sequence
 
+from agents.factories import LEAD_INS, lead_in_factory
 from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp_gym.grounding import GROUNDING_SEED_BASE, collect_grounding_scenes, save_grounding_scenes
 
 DEFAULT_ENV_IDS = ["TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"]
 
@@ -28,20 +30,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed-offset", type=int, default=0, help="first seed, past GROUNDING_SEED_BASE")
     p.add_argument("--env-ids", nargs="+", default=DEFAULT_ENV_IDS, help="tasks, in turn")
     p.add_argument("--camera-size", type=int, default=128, help="frame width = height in pixels")
-    p.add_argument("--lead-in", default=None, metavar="POLICY",
+    p.add_argument("--lead-in", default=None, metavar="NAME|SPEC",
                    help="run this policy's chunks until one fails before the frame, the state after a failure "
-                        "(a name from tmsp_gym.collect.LEAD_INS: noisy_expert or bc)")
+                        f"(one of {', '.join(LEAD_INS)} or package.module:factory)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     if a.scenes < 1 or a.seed_offset < 0:
         raise ValueError(f"--scenes must be >= 1 and --seed-offset >= 0, got {a.scenes}, {a.seed_offset}")
-    from tmsp_gym.grounding import GROUNDING_SEED_BASE, collect_grounding_scenes, save_grounding_scenes
-
+    lead_in = lead_in_factory(a.lead_in) if a.lead_in is not None else None  # checked before any env is made
     t0 = time.perf_counter()
     seeds = [GROUNDING_SEED_BASE + a.seed_offset + i for i in range(a.scenes)]
-    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size, a.lead_in)
+    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size, lead_in)
     path = save_grounding_scenes(a.out, scenes)
-    print(json.dumps(dict(out=str(path), scenes=len(seeds), seconds=round(time.perf_counter() - t0, 1))))
+    print(json.dumps(dict(out=str(path), scenes=len(seeds), lead_in=a.lead_in, seconds=round(time.perf_counter() - t0, 1))))
     return 0
 
 

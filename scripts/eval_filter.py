@@ -2,6 +2,10 @@
 in reject mode and in replan mode; every rejection audited in the simulator.
 
     python scripts/eval_filter.py --json docs/bench/eval_filter.json --curve docs/figures/filter_tradeoff.png
+    python scripts/eval_filter.py --policies --policy mypkg.policies:make_policy --json runs/mine.json
+
+``--policies`` names the project's policies; ``--policy package.module:factory`` (repeatable) adds a
+user's: a callable (env, rng) -> ChunkPolicy (see tmsp_gym.policy), run beside them under its spec.
 
 Prints a markdown table; the JSON holds every count per task and policy, the pooled totals with
 ``wasted_execution_reduction`` and ``false_rejection_rate`` per filter-on mode, and the threshold sweep.
@@ -9,11 +13,15 @@ Prints a markdown table; the JSON holds every count per task and policy, the poo
 
 from __future__ import annotations
 
+import os
 import sys
 
+from agents.factories import PROJECT_POLICIES, policy_factory
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 from tmsp.storage import write_json_atomic
-from tmsp_gym.benchmark import MODES, POLICIES, BenchConfig, markdown_table, percent, raise_of, run_benchmark
+from tmsp_gym.bench_report import markdown_table, percent
+from tmsp_gym.benchmark import MODES, BenchConfig, run_benchmark
+from tmsp_gym.policy import load_policy_factory
 from tmsp_gym.provenance import provenance
 
 
@@ -36,14 +44,12 @@ def plot_curve(result: dict, path: str) -> None:
     ax.axhline(0.70, color="grey", lw=0.8, ls="--")
     ax.set_xlabel("false-rejection rate")
     ax.set_ylabel("wasted executions saved")
-    raised = raise_of(result)  # a pooled or older result may record none
+    raised = result["config"]["raise_per_failure"]
     ax.set_title(f"TMSP filter, threshold {result['threshold']:.2f}, raise {raised:g} per failure")
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     tmp = path + ".tmp.png"
     fig.savefig(tmp, dpi=120)
-    import os
-
     os.replace(tmp, path)
 
 
@@ -51,7 +57,10 @@ def main(argv=None) -> int:
     d = BenchConfig()
     p = make_parser(__doc__)
     p.add_argument("--env-ids", nargs="+", default=list(d.env_ids), help="tasks")
-    p.add_argument("--policies", nargs="+", choices=POLICIES, default=list(d.policies), help="proposing policies")
+    p.add_argument("--policies", nargs="*", choices=PROJECT_POLICIES, default=list(d.policies),
+                   help="the project's proposing policies (none: only --policy ones)")
+    p.add_argument("--policy", action="append", default=[], metavar="SPEC",
+                   help="a user's policy factory, package.module:factory (repeat for several)")
     p.add_argument("--modes", nargs="+", choices=MODES, default=list(d.modes), help="filter modes (off: no filter)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes per task and policy")
     p.add_argument("--budget", type=int, default=d.budget, help="executed chunks per episode")
@@ -60,19 +69,26 @@ def main(argv=None) -> int:
     p.add_argument("--raise-per-failure", type=float, default=None,
                    help="raise the threshold's logit by this per failed execution in an episode (default: the checkpoint's)")
     p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
-    p.add_argument("--bc-checkpoint", default=None, help="BC policy folder (default: checkpoints/bc-default)")
+    p.add_argument("--bc-checkpoint", default=None, help="the bc policy's folder (default: checkpoints/bc-default)")
     p.add_argument("--seed", type=int, default=d.seed, help="episode seed block")
     p.add_argument("--json", default=None, help="write everything here")
     p.add_argument("--curve", default=None, help="write the trade-off curve PNG here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
+    policies = {name: policy_factory(name, a.bc_checkpoint) for name in a.policies}
+    try:
+        policies |= {spec: load_policy_factory(spec) for spec in a.policy}
+    except ValueError as e:
+        p.error(str(e))
+    if not policies:
+        p.error("no policy: name some with --policies or give --policy package.module:factory")
     prepare_outputs(a.json, a.curve)
-    cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(a.policies), modes=tuple(a.modes), episodes=a.episodes,
+    cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(policies), modes=tuple(a.modes), episodes=a.episodes,
                       budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold,
-                      raise_per_failure=a.raise_per_failure, seed=a.seed,
-                      checkpoint=a.checkpoint, bc_checkpoint=a.bc_checkpoint, progress=not a.no_progress)
-    result = run_benchmark(cfg)
+                      raise_per_failure=a.raise_per_failure, seed=a.seed, checkpoint=a.checkpoint,
+                      policy_args=dict(bc_checkpoint=a.bc_checkpoint), progress=not a.no_progress)
+    result = run_benchmark(cfg, policies)
     print(markdown_table(result))
     if a.json:
         write_json_atomic(a.json, dict(**result, **provenance()))

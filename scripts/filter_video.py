@@ -12,8 +12,10 @@ import sys
 import gymnasium as gym
 import numpy as np
 
+from agents.factories import PROJECT_POLICIES, policy_factory
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
-from tmsp_gym.benchmark import POLICIES, BenchConfig, ProposalLog, make_policy, run_episode
+from tmsp_gym.bench_report import ProposalLog
+from tmsp_gym.benchmark import BenchConfig, run_episode
 from tmsp_gym.envs import TASK_FAMILIES
 
 HOLD_FRAMES = 12  # how long a verdict stays on screen (frames at 10 fps)
@@ -37,14 +39,14 @@ class FrameRecorder(gym.Wrapper):
         return out
 
 
-def record_episode(env, predictor, policy_name, seed, threshold, budget, max_proposals) -> tuple[list, list]:
+def record_episode(env, predictor, make_policy, seed, threshold, budget, max_proposals) -> tuple[list, list]:
     """The benchmark's episode loop (``run_episode``), watched: a verdict still per proposal, then
     the frames of its execution."""
     from tmsp_gym.filter import TMSPSafetyFilter
 
     recorder = FrameRecorder(env)
     filtered = TMSPSafetyFilter(recorder, predictor, threshold=threshold, max_rejections=None)
-    policy = make_policy(policy_name, env, np.random.default_rng(seed), *_bc(policy_name, predictor))
+    policy = make_policy(env, np.random.default_rng(seed))
     frames, verdicts = [], []
 
     def watch(proposal, record, frame_before):
@@ -80,18 +82,11 @@ def _pad_to(frame: np.ndarray, height: int) -> np.ndarray:
     return np.pad(frame, ((0, height - frame.shape[0]), (0, 0), (0, 0)), constant_values=255)
 
 
-def _bc(policy_name, predictor):
-    if policy_name != "bc":
-        return None, None
-    from agents.bc import load_bc
-
-    return load_bc(), (predictor.image_encoder, predictor.text_encoder)
-
-
 def main(argv=None) -> int:
     p = make_parser(__doc__)
     p.add_argument("--env-id", default="TMSPPick-v1", help="task")
-    p.add_argument("--policy", choices=POLICIES, default="noisy_expert", help="proposing policy")
+    p.add_argument("--policy", default="noisy_expert", metavar="NAME|SPEC",
+                   help=f"proposing policy: one of {', '.join(PROJECT_POLICIES)} or package.module:factory")
     p.add_argument("--seed", type=int, default=700_003, help="episode seed")
     p.add_argument("--budget", type=int, default=3, help="executed chunks per episode")
     p.add_argument("--max-proposals", type=int, default=6, help="step() calls per episode")
@@ -113,10 +108,11 @@ def main(argv=None) -> int:
     from tmsp_gym import make_env
     from tmsp_gym.visualize import grid
 
+    make_policy = policy_factory(a.policy)
     predictor = TMSPPredictor.from_pretrained()
     env = make_env(a.env_id, cpu_gym_wrapper=True)
-    off, _ = record_episode(env, predictor, a.policy, a.seed, 0.0, a.budget, a.max_proposals)
-    on, verdicts = record_episode(env, predictor, a.policy, a.seed, None, a.budget, a.max_proposals)
+    off, _ = record_episode(env, predictor, make_policy, a.seed, 0.0, a.budget, a.max_proposals)
+    on, verdicts = record_episode(env, predictor, make_policy, a.seed, None, a.budget, a.max_proposals)
     env.close()
     n = max(len(off), len(on))
     off += [off[-1]] * (n - len(off))

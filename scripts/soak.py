@@ -2,6 +2,7 @@
 descriptors and threads.
 
     python scripts/soak.py --json docs/bench/soak.json
+    python scripts/soak.py --policy mypkg.policies:make_policy --decisions 2000 --episodes 100
 
 Exit code 1 when memory grows by more than --rss-tolerance-mb after warm-up, or descriptors or
 threads do not return to their warm-up count.
@@ -11,18 +12,21 @@ from __future__ import annotations
 
 import sys
 
+from agents.factories import PROJECT_POLICIES, policy_factory
 from tmsp.cli import make_parser, run_main, setup_logging
 from tmsp.storage import write_json_atomic
+from tmsp_gym.provenance import provenance
+from tmsp_gym.soak import SoakConfig, run_soak
 
 
 def main(argv=None) -> int:
-    from tmsp_gym.soak import SoakConfig
-
     d = SoakConfig()
     p = make_parser(__doc__)
     p.add_argument("--decisions", type=int, default=d.decisions, help="filter decisions (scored, not executed)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="episodes: reset + one filtered chunk")
     p.add_argument("--env-id", default=d.env_id, help="task")
+    p.add_argument("--policy", default=d.policy, metavar="NAME|SPEC",
+                   help=f"proposing policy: one of {', '.join(PROJECT_POLICIES)} or package.module:factory")
     p.add_argument("--seed", type=int, default=d.seed, help="first episode seed")
     p.add_argument("--sample-every", type=int, default=d.sample_every, help="decisions between resource samples")
     p.add_argument("--warmup", type=int, default=d.warmup, help="decisions left out of the memory trend")
@@ -31,14 +35,14 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    cfg = SoakConfig(decisions=a.decisions, episodes=a.episodes, env_id=a.env_id, seed=a.seed, sample_every=a.sample_every,
-                     warmup=a.warmup, rss_tolerance_mb=a.rss_tolerance_mb, progress=not a.no_progress)
-
-    import tmsp_gym  # noqa: F401  (Vulkan, tasks)
-    from tmsp_gym.provenance import provenance
-    from tmsp_gym.soak import run_soak
-
-    result = run_soak(cfg)
+    cfg = SoakConfig(decisions=a.decisions, episodes=a.episodes, env_id=a.env_id, policy=a.policy, seed=a.seed,
+                     sample_every=a.sample_every, warmup=a.warmup, rss_tolerance_mb=a.rss_tolerance_mb,
+                     progress=not a.no_progress)
+    try:
+        policy = policy_factory(cfg.policy)
+    except ValueError as e:
+        p.error(str(e))
+    result = run_soak(cfg, policy)
     result.update(config=vars(a), **provenance())
     if a.json:
         write_json_atomic(a.json, result)

@@ -2,9 +2,11 @@
 
 Per scene: reset(seed), render the pre-manipulation frame once, snapshot the state, then for each
 candidate restore the snapshot, execute the chunk and a settle period, and label it by the task's
-own ``evaluate()["success"]``. With a lead-in, a benchmark policy first executes a chunk that fails,
-and the frame and candidates are of the state it left: what a filter sees when a policy is asked
-again after a failed execution, which pre-manipulation frames never show. Work is cut into shards
+own ``evaluate()["success"]``. The candidates come from a policy the caller gives as a factory
+(``tmsp_gym.policy.PolicyFactory``), asked once per candidate; each sample's mode is its chunk's
+``mode``. With a lead-in (another factory), that policy first executes chunks until one fails, and
+the frame and candidates are of the state it left: what a filter sees when a policy is asked again
+after a failed execution, which pre-manipulation frames never show. Work is cut into shards
 of consecutive scenes that never cross a split; a shard file on disk is complete (atomic rename),
 so a killed run resumes by skipping them.
 The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
@@ -16,7 +18,7 @@ import json
 import multiprocessing as mp
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
@@ -32,16 +34,16 @@ from tmsp.storage import (
     write_json_atomic,
     write_shard,
 )
+from tmsp_gym.envs import TASK_FAMILIES
+from tmsp_gym.make import get_instruction, make_env
+from tmsp_gym.policy import ChunkPolicy, PolicyFactory
 from tmsp_gym.provenance import provenance
 from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
 SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
-POLICY_SLOTS = ("bc", "bc_sample")  # candidates proposed by the behaviour-cloned policy
 SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
-LEAD_INS = ("noisy_expert", "bc")  # policies whose failed chunk can precede a scene's frame
-LEAD_IN_TRIES = 4  # lead-in draws from the reset state before an injected failure mode is forced
-LEAD_IN_FORCED_TRIES = 6  # then injected failure modes, until one fails
+LEAD_IN_MAX_TRIES = 10  # lead-in chunks from the reset state before the scene keeps the last state
 
 
 @dataclass
@@ -53,13 +55,14 @@ class CollectConfig:
     split_scenes: tuple[int, int, int] = (16, 2, 2)
     seed: int = 0
     env_ids: tuple[str, ...] = DEFAULT_ENV_IDS
-    # One entry per candidate: "expert", a failure mode, "failure" (a mode drawn per scene), or a
-    # learned policy's proposal: "bc" (its most likely chunk) or "bc_sample" (a draw).
+    # One label per candidate: the candidate policy is asked len(candidates) times per scene. The
+    # project's candidate slots take these labels as their slot names.
     candidates: tuple[str, ...] = ("expert", "noise", "noise", "failure", "failure")
-    bc_checkpoint: str | None = None  # for "bc" slots; None: the shipped checkpoints/bc-default
-    # None: the frame is before any motion (the paper's setting). A name from LEAD_INS: that policy's
-    # chunks run from the reset state until one fails (``run_lead_in``); the scene starts there.
+    policy: str = "candidate_slots"  # the candidate policy's name or "package.module:factory" spec
+    # None: the frame is before any motion (the paper's setting). Else the lead-in policy's name or
+    # spec: its chunks run from the reset state until one fails (``run_lead_in``); the scene starts there.
     lead_in: str | None = None
+    policy_args: dict[str, Any] = field(default_factory=dict)  # how the caller built its policies (recorded)
     scenes_per_shard: int = 20
     settle_steps: int = 10
     camera_size: int = 128
@@ -72,20 +75,15 @@ class CollectConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from agents.failures import FAILURE_MODES
-
         self.split_scenes = cast("tuple[int, int, int]", tuple(int(n) for n in self.split_scenes))  # checked below
         self.env_ids = tuple(self.env_ids)
         self.candidates = tuple(self.candidates)
         if len(self.split_scenes) != 3 or min(self.split_scenes) < 0 or sum(self.split_scenes) == 0:
             raise ValueError(f"split_scenes must be 3 counts (train, val, test), not all 0, got {self.split_scenes}")
-        unknown = [c for c in self.candidates if c not in FAILURE_MODES + ("expert", "failure") + POLICY_SLOTS]
-        if not self.candidates or unknown:
-            raise ValueError(
-                f"candidates must name 'expert', 'failure', {POLICY_SLOTS} or {FAILURE_MODES}; got {self.candidates}"
-            )
-        if self.lead_in is not None and self.lead_in not in LEAD_INS:
-            raise ValueError(f"lead_in must be None or one of {LEAD_INS}, got {self.lead_in!r}")
+        if not self.candidates or not all(isinstance(c, str) and c for c in self.candidates):
+            raise ValueError(f"candidates must be one or more non-empty labels, got {self.candidates}")
+        if not self.policy or self.lead_in == "":
+            raise ValueError(f"policy must be a name or spec and lead_in None or one, got {self.policy!r}, {self.lead_in!r}")
         if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0:
             raise ValueError(
                 f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
@@ -96,12 +94,10 @@ class CollectConfig:
             raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {self.splits}")
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {self.shard_index}/{self.num_shards}")
-        from tmsp_gym.envs import TASK_FAMILIES
-
         if not self.env_ids or not set(self.env_ids) <= set(TASK_FAMILIES.values()):
             raise ValueError(
-                f"env_ids must name instructed tasks {sorted(TASK_FAMILIES.values())} (the expert and the "
-                f"failure injector need their task spec), got {self.env_ids}"
+                f"env_ids must name instructed tasks {sorted(TASK_FAMILIES.values())} (a scene records its "
+                f"task family and instruction), got {self.env_ids}"
             )
 
     @property
@@ -147,77 +143,51 @@ def shard_is_done(path: str) -> bool:
 
 
 # ----- one scene -------------------------------------------------------------------------------
-def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, float], bc_policy=None) -> SceneRecord:
-    """Reset to ``scene_seed``, render once, and execute each candidate slot from a snapshot.
+def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, float], candidates: PolicyFactory,
+                  lead_in: PolicyFactory | None = None) -> SceneRecord:
+    """Reset to ``scene_seed``, run the lead-in if any, render once, and execute each candidate from a snapshot.
 
-    Returns the scene with one labelled sample per candidate; adds stage times to ``timing``.
+    Both policies are built for the scene with one generator seeded by ``scene_seed`` (their draws
+    depend on the scene seed only); the candidate policy is built after the lead-in, in the state the
+    frame shows, and asked ``len(cfg.candidates)`` times (feedback: the candidate's index after the
+    first). Returns the scene with one labelled sample per candidate; adds stage times to ``timing``.
     """
-    from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
-    from tmsp_gym.make import get_instruction
-
     t0 = time.perf_counter()
     env.reset(seed=scene_seed)
     rng = np.random.default_rng(scene_seed)
-    if bc_policy is not None:
-        bc_policy.rng = rng  # its draws depend on the scene seed only
     t_reset = time.perf_counter()
-    lead_steps = run_lead_in(env, cfg.lead_in, cfg.settle_steps, rng, bc_policy) if cfg.lead_in is not None else 0
+    lead_steps = run_lead_in(env, lead_in(env, rng), cfg.settle_steps) if lead_in is not None else 0
     t1 = time.perf_counter()
     frame, intrinsics, extrinsics = render_frame(env)
     t2 = time.perf_counter()
-    task = env.unwrapped.task_spec()
-    scene = SceneRecord(scene_seed, env.unwrapped.spec.id, task.family, get_instruction(env), frame, intrinsics, extrinsics)
-    injector = FailureInjector(env, rng)
-    drawable = [m for m in FAILURE_MODES if m != "noise" and m in MODES_BY_FAMILY[task.family]]
+    scene = SceneRecord(scene_seed, env.unwrapped.spec.id, env.unwrapped.task_spec().family, get_instruction(env),
+                        frame, intrinsics, extrinsics)
+    policy = candidates(env, rng)
     snapshot = Snapshot(env)
-    for k, slot in enumerate(cfg.candidates):
+    for k in range(len(cfg.candidates)):
         snapshot.restore()  # before every branch, the first too: the live state differs by ~1e-5
-        if slot in POLICY_SLOTS:
-            chunk = bc_policy.propose_for_frame(frame, intrinsics, extrinsics, scene.instruction, slot == "bc_sample")
-            mode = slot
-        else:
-            mode = str(rng.choice(drawable)) if slot == "failure" else slot
-            if mode not in MODES_BY_FAMILY[task.family] and mode != "expert":
-                mode = str(rng.choice(drawable))  # a named mode this family lacks (push has no grasp)
-            chunk = injector.propose(mode=mode)
+        chunk = policy.propose(env.unwrapped.get_obs(), None if k == 0 else dict(candidate=k))
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
-        scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, mode, k))
+        scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, chunk.mode, k))
     t3 = time.perf_counter()
     _add_timing(timing, reset=t_reset - t0, lead_in=t1 - t_reset, render=t2 - t1, execute=t3 - t2, scenes=1,
                 lead_in_steps=lead_steps, steps=sum(len(s.actions) + cfg.settle_steps for s in scene.samples))
     return scene
 
 
-def run_lead_in(env, lead_in: str, settle_steps: int, rng: np.random.Generator, bc_policy=None) -> int:
-    """Execute ``lead_in``'s chunks (a name from ``LEAD_INS``) from the reset state until one fails,
-    each followed by ``settle_steps``; returns the sim steps run.
+def run_lead_in(env, policy: ChunkPolicy, settle_steps: int) -> int:
+    """Execute ``policy``'s chunks from the reset state until one fails, each followed by
+    ``settle_steps``; returns the sim steps run.
 
     Each try starts from the reset state (a success is undone, as the benchmark would have ended
-    there). The BC policy proposes its mode first and draws after; the noisy expert draws its mode
-    as in the benchmark. After ``LEAD_IN_TRIES`` successes, injected failure modes are forced; should
-    all of those succeed too, the scene keeps the last state (its candidates are labelled as always).
+    there); the policy is re-asked with ``feedback={"attempt": k, "success": True}``. After
+    ``LEAD_IN_MAX_TRIES`` successes the scene keeps the last state (its candidates are labelled as always).
     """
-    from agents.failures import MODES_BY_FAMILY, FailureInjector
-    from tmsp_gym.benchmark import NOISY_EXPERT_WEIGHTS
-    from tmsp_gym.make import get_instruction
-
-    if lead_in not in LEAD_INS:
-        raise ValueError(f"lead_in must be one of {LEAD_INS}, got {lead_in!r}")
-    if lead_in == "bc" and bc_policy is None:
-        raise ValueError("a 'bc' lead-in needs the BC policy (bc_policy), got None")
-    family = env.unwrapped.task_spec().family
-    noisy_expert = FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
-    forced = [m for m in MODES_BY_FAMILY[family] if m != "noise"]
     reset_state, steps = Snapshot(env), 0
-    for attempt in range(LEAD_IN_TRIES + LEAD_IN_FORCED_TRIES):
+    for attempt in range(LEAD_IN_MAX_TRIES):
         reset_state.restore()
-        if attempt >= LEAD_IN_TRIES:
-            chunk = noisy_expert.propose(mode=str(rng.choice(forced)))
-        elif lead_in == "bc":
-            frame, intrinsics, extrinsics = render_frame(env)
-            chunk = bc_policy.propose_for_frame(frame, intrinsics, extrinsics, get_instruction(env), attempt > 0)
-        else:
-            chunk = noisy_expert.propose()
+        feedback = None if attempt == 0 else dict(attempt=attempt, success=True)
+        chunk = policy.propose(env.unwrapped.get_obs(), feedback)
         _, success = run_chunk(env, chunk.actions, settle_steps)
         steps += len(chunk.actions) + settle_steps
         if not success:
@@ -232,7 +202,8 @@ def _add_timing(timing: dict[str, float], **amounts: float) -> None:
 
 
 # ----- workers ---------------------------------------------------------------------------------
-def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
+def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
+                  lead_in: PolicyFactory | None = None) -> dict[str, Any]:
     """Collect and write one shard; returns its counts and stage timings.
 
     Each shard gets fresh envs: PhysX keeps a little history across resets (contact caches), so a
@@ -240,27 +211,15 @@ def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
     envs make every shard depend on its seeds only, so a resumed or re-sharded run reproduces it
     bit for bit. (Only the first env of a process compiles shaders; later ones take ~0.3 s.)
     """
-    import tmsp_gym  # noqa: F401  (registers the tasks, sets up Vulkan)
-    from tmsp_gym.make import make_env
-
     timing: dict[str, float] = {}
     envs: dict[str, Any] = {}
-    bc_policies: dict[str, Any] = {}
-    uses_bc = any(c in POLICY_SLOTS for c in cfg.candidates) or cfg.lead_in == "bc"
-    if uses_bc:
-        from agents.bc import BCPolicy, load_bc
-        from tmsp.encoders import ImageEncoder, TextEncoder
-
-        bc_net, encoders = load_bc(cfg.bc_checkpoint), (ImageEncoder(), TextEncoder())
     scenes = []
     try:
         for i in range(job.first, job.first + job.count):
             env_id = cfg.env_ids[i % len(cfg.env_ids)]
             if env_id not in envs:
                 envs[env_id] = make_env(env_id, camera_size=cfg.camera_size)
-                if uses_bc:
-                    bc_policies[env_id] = BCPolicy(envs[env_id], bc_net, image_encoder=encoders[0], text_encoder=encoders[1])
-            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing, bc_policies.get(env_id)))
+            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing, candidates, lead_in))
     finally:
         for env in envs.values():
             env.close()
@@ -271,15 +230,20 @@ def collect_shard(job: ShardJob, cfg: CollectConfig) -> dict[str, Any]:
 
 
 def _worker(args):
-    job, cfg = args
-    return collect_shard(job, cfg)
+    return collect_shard(*args)
 
 
-def collect(cfg: CollectConfig) -> dict[str, Any]:
+def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactory | None = None) -> dict[str, Any]:
     """Collect every shard of this machine's part that is not on disk yet, then write the manifest.
 
-    Returns a summary: shards done now / skipped, samples, success fraction, stage timings.
+    ``candidates`` builds the policy whose proposals are the candidates (``cfg.policy`` names it);
+    ``lead_in``, given exactly when ``cfg.lead_in`` names one, the lead-in policy. With several
+    workers both are pickled to the worker processes. Returns a summary: shards done now / skipped,
+    samples, success fraction, stage timings.
     """
+    if (lead_in is None) != (cfg.lead_in is None):
+        raise ValueError(f"give a lead-in factory exactly when cfg.lead_in names one; cfg.lead_in={cfg.lead_in!r}, "
+                         f"factory {'given' if lead_in is not None else 'None'}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "collect_config.json", asdict(cfg))
@@ -290,7 +254,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     # The manifest is kept current after every shard: a killed run leaves a dataset that validates
     # (with its missing shards listed) and that training can already read.
     write_manifest(cfg)
-    results = _run_jobs(todo, cfg, on_shard=lambda: write_manifest(cfg))
+    results = _run_jobs(todo, cfg, (candidates, lead_in), on_shard=lambda: write_manifest(cfg))
     manifest = write_manifest(cfg)
     timing: dict[str, float] = {}
     for r in results:
@@ -306,7 +270,8 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     )
 
 
-def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, on_shard=lambda: None) -> list[dict[str, Any]]:
+def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, policies: tuple[PolicyFactory, PolicyFactory | None],
+              on_shard=lambda: None) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
     total = sum(j.count for j in todo) * len(cfg.candidates)
@@ -324,11 +289,11 @@ def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, on_shard=lambda: None) -
 
     if cfg.workers == 1 or len(todo) <= 1:
         for job in todo:
-            done(collect_shard(job, cfg))
+            done(collect_shard(job, cfg, *policies))
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(min(cfg.workers, len(todo))) as pool:
-            for r in pool.imap_unordered(_worker, [(j, cfg) for j in todo]):
+            for r in pool.imap_unordered(_worker, [(j, cfg, *policies) for j in todo]):
                 done(r)
     bar.close()
     return results
@@ -375,6 +340,7 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         shard_sha256=checksums,
         env_ids=list(cfg.env_ids),
         env_kwargs=dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"),
+        policy=cfg.policy,
         lead_in=cfg.lead_in,
         config=asdict(cfg),
         **provenance(),

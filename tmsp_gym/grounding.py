@@ -16,6 +16,10 @@ from tmsp.data import load_manifest
 from tmsp.features import project_to_camera, save_grounding
 from tmsp.head import grasp_release_steps
 from tmsp.storage import SceneRecord, read_shard
+from tmsp_gym.collect import CollectConfig, run_lead_in
+from tmsp_gym.make import get_instruction, make_env
+from tmsp_gym.policy import PolicyFactory
+from tmsp_gym.sim import DatasetEnvs, render_frame
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +62,6 @@ def grounding_labels(root: str | Path, check_expert: bool = True) -> dict[str, A
     seeds whose reset drew another instruction; in the table plane ``expert_grasp_cm``, the target's distance to each expert candidate's grasp point, and
     ``expert_release_cm``, the destination's to its release point (see ``expert_grasps``).
     One env per env id, made with the manifest's env kwargs and state observations."""
-    from tmsp_gym.make import get_instruction
-    from tmsp_gym.sim import DatasetEnvs
-
     root = Path(root)
     manifest = load_manifest(root)
     seeds, target_uv, dest_uv, grasp_cm, release_cm = [], [], [], [], []
@@ -126,24 +127,16 @@ def _in_frame(uv: np.ndarray) -> int:
 GROUNDING_SEED_BASE = 2_000_000  # disjoint from the datasets', the BC policy's and the benchmark's seeds
 
 
-def grounding_scene(env, seed: int, lead_in: str | None = None, bc_policy=None) -> dict[str, Any]:
+def grounding_scene(env, seed: int, lead_in: PolicyFactory | None = None) -> dict[str, Any]:
     """Reset ``env`` to ``seed`` and read, as the collector would, its frame and instruction, and the
     target's and destination's (u, v) in that frame (NaN for none).
 
-    ``lead_in`` (a name from ``tmsp_gym.collect.LEAD_INS``) first runs that policy's chunks until one
-    fails, as a lead-in dataset's scene does: the frame then shows the arm where the failure left it,
-    often over the table, and the objects where it left them."""
-    from tmsp_gym.make import get_instruction
-    from tmsp_gym.sim import render_frame
-
+    ``lead_in`` (a policy factory) first runs that policy's chunks until one fails, as a lead-in
+    dataset's scene does (``tmsp_gym.collect.run_lead_in``, same seeding and settle steps): the frame
+    then shows the arm where the failure left it, often over the table, and the objects where it left them."""
     env.reset(seed=seed)
     if lead_in is not None:
-        from tmsp_gym.collect import CollectConfig, run_lead_in
-
-        rng = np.random.default_rng(seed)
-        if bc_policy is not None:
-            bc_policy.rng = rng  # its draws depend on the scene seed only
-        run_lead_in(env, lead_in, CollectConfig.settle_steps, rng, bc_policy)  # as a lead-in dataset's scene
+        run_lead_in(env, lead_in(env, np.random.default_rng(seed)), CollectConfig.settle_steps)
     frame, intrinsics, extrinsics = render_frame(env)
     target, dest = task_positions(env)
     size = frame.shape[0]
@@ -154,21 +147,13 @@ def grounding_scene(env, seed: int, lead_in: str | None = None, bc_policy=None) 
 
 
 def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: int = 128,
-                             lead_in: str | None = None) -> dict[str, np.ndarray]:
+                             lead_in: PolicyFactory | None = None) -> dict[str, np.ndarray]:
     """One scene per (env id, seed) pair, cycling env ids over ``seeds``: arrays ``frames`` (N, H, W, 3)
     uint8, ``instructions``, ``env_ids``, ``families`` (N,) str, ``seeds`` (N,), ``target_uv`` and
-    ``dest_uv`` (N, 2) float32. ``lead_in``: see ``grounding_scene``; a "bc" lead-in uses the shipped
-    BC policy."""
-    from tmsp_gym.collect import LEAD_INS
-    from tmsp_gym.make import make_env
-
-    if lead_in is not None and lead_in not in LEAD_INS:  # before any env is made
-        raise ValueError(f"lead_in must be None or one of {LEAD_INS}, got {lead_in!r}")
+    ``dest_uv`` (N, 2) float32. ``lead_in``: see ``grounding_scene``."""
     envs = {env_id: make_env(env_id, camera_size=camera_size) for env_id in env_ids}
-    bc_policies = _bc_policies(envs) if lead_in == "bc" else {}
     try:
-        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed, lead_in, bc_policies.get(env_ids[i % len(env_ids)]))
-                for i, seed in enumerate(seeds)]
+        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed, lead_in) for i, seed in enumerate(seeds)]
     finally:
         for env in envs.values():
             env.close()
@@ -177,15 +162,6 @@ def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: 
                 families=np.array([r["family"] for r in rows]),
                 target_uv=np.stack([r["target_uv"] for r in rows]).astype(np.float32),
                 dest_uv=np.stack([r["dest_uv"] for r in rows]).astype(np.float32))
-
-
-def _bc_policies(envs: dict[str, Any]) -> dict[str, Any]:
-    """The shipped BC policy on each env, sharing one network and one pair of encoders."""
-    from agents.bc import BCPolicy, load_bc
-    from tmsp.encoders import ImageEncoder, TextEncoder
-
-    net, image_encoder, text_encoder = load_bc(None), ImageEncoder(), TextEncoder()
-    return {k: BCPolicy(env, net, image_encoder=image_encoder, text_encoder=text_encoder) for k, env in envs.items()}
 
 
 def save_grounding_scenes(path: str | Path, scenes: dict[str, np.ndarray]) -> Path:

@@ -11,11 +11,18 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
+
+from tmsp import TMSPPredictor
+from tmsp_gym.filter import TMSPSafetyFilter
+from tmsp_gym.make import make_env
+from tmsp_gym.policy import PolicyFactory
 
 
 @dataclass
@@ -26,6 +33,7 @@ class SoakConfig:
     decisions: int = 10_000
     episodes: int = 500
     env_id: str = "TMSPPick-v1"
+    policy: str = "noisy_expert"  # the proposing policy's name or spec (recorded; the caller builds it)
     seed: int = 0
     sample_every: int = 250
     warmup: int = 1_000
@@ -105,25 +113,15 @@ def verdict(samples: list[dict], x_key: str, after: int, per: float, tolerance_m
     return out
 
 
-def run_soak(cfg: SoakConfig) -> dict[str, Any]:
-    """Both soaks on the real simulator and the shipped predictor; returns samples and verdicts."""
-    import time
-
-    from tqdm import tqdm
-
-    from agents.failures import FailureInjector
-    from tmsp import TMSPPredictor
-    from tmsp_gym.benchmark import NOISY_EXPERT_WEIGHTS
-    from tmsp_gym.filter import TMSPSafetyFilter
-    from tmsp_gym.make import make_env
-
+def run_soak(cfg: SoakConfig, policy: PolicyFactory) -> dict[str, Any]:
+    """Both soaks on the real simulator and the shipped predictor, ``policy`` (built once, with a
+    generator seeded by ``cfg.seed``) proposing every chunk; returns samples and verdicts."""
     predictor = TMSPPredictor.from_pretrained()
     env = make_env(cfg.env_id, cpu_gym_wrapper=True)
     start = process_resources()
     t0 = time.perf_counter()
     try:
-        policy = FailureInjector(env, np.random.default_rng(cfg.seed), NOISY_EXPERT_WEIGHTS)
-        propose = policy.propose
+        propose = policy(env, np.random.default_rng(cfg.seed)).propose
         with tqdm(total=cfg.decisions, unit="decision", disable=not cfg.progress, desc="soak decisions") as bar:
             scoring_only = TMSPSafetyFilter(env, predictor, threshold=1.0, mode="reject")
             decisions = soak_decisions(scoring_only, propose, cfg, bar)
