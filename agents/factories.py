@@ -75,6 +75,12 @@ def project_policy(name: str, bc_checkpoint: str | None = None) -> PolicyFactory
 
 
 # ----- the data engine's candidates and lead-ins -----------------------------------------------
+def _family(env: gym.Env) -> str:
+    """The task family of ``env``'s current episode (an instructed TMSP task)."""
+    base: Any = env.unwrapped  # an InstructedTabletopEnv
+    return base.task_spec().family
+
+
 class CandidateSlots:
     """Proposes one chunk per slot, in order: the k-th ``propose`` gives slot k's.
 
@@ -89,7 +95,7 @@ class CandidateSlots:
     def __init__(self, env: gym.Env, rng: np.random.Generator, slots: tuple[str, ...], bc: BCPolicy | None):
         if bc is None and any(s in BC_SLOTS for s in slots):
             raise ValueError(f"slots {slots} include BC slots but no BC policy was given")
-        family = env.unwrapped.task_spec().family
+        family = _family(env)
         self.slots, self.rng, self.bc, self.modes = slots, rng, bc, MODES_BY_FAMILY[family]
         self.injector = FailureInjector(env, rng)
         self.drawable = [m for m in FAILURE_MODES if m != "noise" and m in self.modes]
@@ -142,7 +148,7 @@ class LeadIn:
     def __init__(self, env: gym.Env, rng: np.random.Generator, bc: BCPolicy | None = None):
         self.env, self.rng, self.bc = env, rng, bc
         self.noisy_expert = FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
-        self.forced = [m for m in MODES_BY_FAMILY[env.unwrapped.task_spec().family] if m != "noise"]
+        self.forced = [m for m in MODES_BY_FAMILY[_family(env)] if m != "noise"]
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
         """The chunk of try ``feedback["attempt"]`` (0 without feedback) from the reset state."""

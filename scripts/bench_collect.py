@@ -15,11 +15,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from agents.factories import CandidateSlotsFactory
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 
 def run(workers: int, scenes: int, seed: int, progress: bool = False) -> dict:
+    from agents.factories import CandidateSlotsFactory  # heavy (torch, ManiSkill): after the arguments
     from tmsp_gym.collect import CollectConfig, collect
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -23,7 +23,8 @@ def main(argv=None) -> int:
     setup_logging(a.verbose)
     prepare_outputs(a.json)
     from tmsp.storage import write_json_atomic
-    from tmsp_gym.benchmark import markdown_table, percent, pool_runs
+    from tmsp_gym.bench_report import markdown_table, percent
+    from tmsp_gym.benchmark import pool_runs
     from tmsp_gym.provenance import provenance
 
     runs = []

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp_gym.benchmark import BenchConfig, _config_dict, _pool, _summarise_cell, markdown_table, pool_runs
+from tmsp_gym.bench_report import markdown_table, pool_cells, summarise_cell
+from tmsp_gym.benchmark import BenchConfig, config_dict, pool_runs
 
 MODES = ("off", "reject")
 
@@ -26,13 +27,14 @@ def episode(seed: int, mode: str) -> dict:
 
 def run(seeds: list[int], block: int, threshold: float = 0.7, modes: tuple[str, ...] = MODES) -> dict:
     """A benchmark result shaped as run_benchmark's, for one task/policy cell."""
-    cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",))
+    cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",),
+                      raise_per_failure=0.0)
     cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in modes}
     cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds],
                                  failures_before=[s % 3 for s in seeds], rejections_before=[s % 2 for s in seeds])
                          for m in modes}
-    cells = {"TMSPPick-v1/noisy_expert": _summarise_cell(cell, cfg)}
-    return dict(config=_config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=_pool(cells, cfg))
+    cells = {"TMSPPick-v1/noisy_expert": summarise_cell(cell, cfg)}
+    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=pool_cells(cells, cfg))
 
 
 def test_pooling_blocks_equals_one_run_over_all_their_episodes():
@@ -51,27 +53,22 @@ def test_runs_pool_the_modes_they_all_ran():
     assert pooled["pooled"] == run([10, 11, 12, 20, 21], 0)["pooled"]
 
 
-def test_runs_from_before_the_raise_pool_with_runs_without_one_only():
-    old = run([10, 11], 0)
-    del old["config"]["raise_per_failure"]  # written before the raise existed: none
+def test_runs_pool_with_runs_of_the_same_raise_only():
     no_raise, raised = run([20, 21], 1), run([30, 31], 2)
-    no_raise["config"]["raise_per_failure"], raised["config"]["raise_per_failure"] = 0.0, 1.0
-    assert pool_runs([old, no_raise])["runs"] == 2
+    raised["config"]["raise_per_failure"] = 1.0
     with pytest.raises(ValueError, match="raise_per_failure"):
-        pool_runs([old, raised])
-    recorded_none = run([40, 41], 3)  # a pool of old runs recorded None
-    assert recorded_none["config"]["raise_per_failure"] is None
-    pooled = pool_runs([recorded_none, no_raise])
-    assert pooled["config"]["raise_per_failure"] == 0.0  # recorded as applied
+        pool_runs([no_raise, raised])
+    raised_too = run([40, 41], 3)
+    raised_too["config"]["raise_per_failure"] = 1.0
+    assert pool_runs([raised, raised_too])["config"]["raise_per_failure"] == 1.0  # recorded as applied
 
 
-@pytest.mark.parametrize("count, logged", [("failures_before", [2, 0]), ("rejections_before", [0, 1])])
-def test_proposals_of_runs_that_did_not_log_a_count_pool_as_unknown(count, logged):
-    old = run([10, 11], 0)
-    for log in old["cells"]["TMSPPick-v1/noisy_expert"]["proposals"].values():
-        del log[count]  # written before it was logged
-    pooled = pool_runs([old, run([20, 21], 1)])
-    assert pooled["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["reject"][count] == [-1, -1] + logged
+@pytest.mark.parametrize("key, value", [("policies", ["bc"]), ("policy_args", {"bc_checkpoint": "other"})])
+def test_runs_of_other_policies_are_refused(key, value):
+    other = run([20, 21], 1)
+    other["config"][key] = value
+    with pytest.raises(ValueError, match=key):
+        pool_runs([run([10, 11], 0), other])
 
 
 def test_auroc_by_state_splits_first_proposals_from_those_after_a_failure():

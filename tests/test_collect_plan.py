@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import tmsp_gym.collect as collect
-from scripts.collect_dataset import parse_args
+from agents.factories import CandidateSlotsFactory, LeadInFactory
+from scripts.collect_dataset import parse_args, policies_for
 from tests.test_storage import make_scenes
 from tmsp.storage import write_shard
 from tmsp.validate import validate_dataset
@@ -49,11 +50,11 @@ def test_machine_shards_partition_the_jobs(tmp_path):
     "kwargs, message",
     [
         (dict(split_scenes=(0, 0, 0)), "split_scenes"),
-        (dict(candidates=("expert", "teleport")), "candidates"),
+        (dict(candidates=()), "candidates"),
         (dict(workers=0), "workers"),
         (dict(shard_index=3, num_shards=3), "shard"),
         (dict(env_ids=()), "env_ids"),
-        (dict(lead_in="teleport"), "lead_in must be None or one of"),
+        (dict(lead_in=""), "lead_in None or one"),
         (dict(splits=("train", "holdout")), "splits must be a non-empty subset"),
     ],
 )
@@ -72,10 +73,10 @@ def test_cli_parses_scenes_shard_and_candidates(tmp_path):
 
 def test_only_the_named_splits_are_collected_and_the_rest_stay_missing(tmp_path, monkeypatch):
     collected = []
-    monkeypatch.setattr(collect, "_run_jobs", lambda todo, cfg, on_shard: collected.extend(todo) or [])
+    monkeypatch.setattr(collect, "_run_jobs", lambda todo, cfg, policies, on_shard: collected.extend(todo) or [])
     cfg = parse_args(["--out", str(tmp_path), "--scenes", "50", "--scenes-per-shard", "5", "--splits", "val", "test",
                       "--no-progress"])
-    summary = collect.collect(cfg)
+    summary = collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))
     assert [j.split for j in collected] == ["val", "test"]  # 5 scenes each: one shard per split
     assert len(summary["manifest"]["missing_shards"]) == 10 and not summary["manifest"]["complete"]
 
@@ -84,8 +85,16 @@ def test_cli_parses_lead_in_and_the_manifest_records_it(tmp_path):
     cfg = parse_args(["--out", str(tmp_path), "--scenes", "3", "--lead-in", "bc"])
     assert cfg.lead_in == "bc"
     assert write_manifest(cfg)["lead_in"] == "bc"
+    assert policies_for(cfg)[1] == LeadInFactory("bc")
     with pytest.raises(SystemExit):
         parse_args(["--out", str(tmp_path), "--lead-in", "teleport"])
+    spec = parse_args(["--out", str(tmp_path), "--policy", "tests.user_policy:make_policy", "--num-candidates", "3",
+                       "--lead-in", "tests.user_policy:make_policy"])
+    assert spec.policy == "tests.user_policy:make_policy" and spec.candidates == (spec.policy,) * 3
+    manifest = write_manifest(spec)
+    assert manifest["policy"] == spec.policy and manifest["lead_in"] == spec.policy
+    with pytest.raises(SystemExit):  # the slots are the project's, not a user policy's
+        parse_args(["--out", str(tmp_path), "--policy", "tests.user_policy:make_policy", "--candidates", "expert"])
 
 
 def test_a_lead_in_dataset_is_refused_where_a_reset_must_rebuild_its_scenes(tmp_path):
@@ -106,7 +115,9 @@ def test_cli_refuses_no_scenes_and_names_bc_slots(tmp_path, capsys):
         parse_args(["--out", str(tmp_path), "--scenes", "0"])
     assert "--scenes must be >= 1, got 0" in capsys.readouterr().err
     cfg = parse_args(["--out", str(tmp_path), "--candidates", "bc", "bc_sample", "--bc-checkpoint", "x"])
-    assert cfg.candidates == ("bc", "bc_sample") and cfg.bc_checkpoint == "x"
+    assert cfg.candidates == ("bc", "bc_sample") and cfg.policy_args["bc_checkpoint"] == "x"
+    candidates, lead_in = policies_for(cfg)
+    assert candidates == CandidateSlotsFactory(("bc", "bc_sample"), "x") and lead_in is None
     with pytest.raises(ValueError, match="bc_sample"):
         parse_args(["--out", str(tmp_path), "--candidates", "bc_greedy"])
 

@@ -134,25 +134,22 @@ def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path):
 def lead_in_scene(lead_in: str, seed: int):
     """(reset frame, state failed after the lead-in?, scene) from a fresh env, as the collector makes one per shard."""
     import tmsp_gym  # noqa: F401  (registers the tasks)
-    from agents.bc import BCPolicy, load_bc
-    from tmsp.encoders import ImageEncoder, TextEncoder
+    from agents.factories import CandidateSlotsFactory, LeadInFactory
     from tmsp_gym.collect import CollectConfig, collect_scene, run_lead_in
     from tmsp_gym.make import make_env
     from tmsp_gym.sim import render_frame
 
     env = make_env("TMSPPlace-v1", camera_size=128)
     try:
-        bc = BCPolicy(env, load_bc(None), image_encoder=ImageEncoder(), text_encoder=TextEncoder())
         cfg = CollectConfig(out="unused", candidates=("expert",), lead_in=lead_in)
         env.reset(seed=seed)
         before, _, _ = render_frame(env)
-        with pytest.raises(ValueError, match="needs the BC policy"):
-            run_lead_in(env, "bc", cfg.settle_steps, np.random.default_rng(seed), None)
-        with pytest.raises(ValueError, match="lead_in must be one of"):
-            run_lead_in(env, "expert", cfg.settle_steps, np.random.default_rng(seed), None)
-        assert run_lead_in(env, lead_in, cfg.settle_steps, np.random.default_rng(seed), bc) > 0
+        with pytest.raises(ValueError, match="lead-ins are"):
+            LeadInFactory("expert")
+        policy = LeadInFactory(lead_in)(env, np.random.default_rng(seed))
+        assert run_lead_in(env, policy, cfg.settle_steps) > 0
         failed = not env.unwrapped.evaluate()["success"][0]
-        return before, failed, collect_scene(env, seed, cfg, {}, bc)
+        return before, failed, collect_scene(env, seed, cfg, {}, CandidateSlotsFactory(cfg.candidates), LeadInFactory(lead_in))
     finally:
         env.close()
 

@@ -70,18 +70,18 @@ def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):
     the same env (the scene kept something across the reset): each episode now rebuilds its scene."""
     import numpy as np
 
-    from agents.bc import load_bc
+    from agents.factories import project_policy
     from tmsp import TMSPPredictor
-    from tmsp_gym.benchmark import BenchConfig, ProposalLog, make_policy, run_episode
+    from tmsp_gym.bench_report import ProposalLog
+    from tmsp_gym.benchmark import BenchConfig, run_episode
     from tmsp_gym.filter import TMSPSafetyFilter
 
-    predictor, bc_net = TMSPPredictor.from_pretrained(), load_bc(None)
-    encoders = (predictor.image_encoder, predictor.text_encoder)
+    predictor = TMSPPredictor.from_pretrained()
     env = sim_env_factory("TMSPPick-v1", cpu_gym_wrapper=True)
     cfg = BenchConfig(env_ids=("TMSPPick-v1",))
 
     def episode(policy_name: str, threshold: float, seed: int = 700_000):
-        policy = make_policy(policy_name, env, np.random.default_rng(seed), bc_net, encoders)
+        policy = project_policy(policy_name)(env, np.random.default_rng(seed))
         filtered = TMSPSafetyFilter(env, predictor, threshold=threshold, raise_per_failure=0.5, audit=threshold > 0,
                                     max_rejections=None, settle_steps=cfg.settle_steps)
         log = ProposalLog()

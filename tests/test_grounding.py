@@ -230,6 +230,7 @@ def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path):
                "--candidates", "expert", "--lead-in", "noisy_expert"]
     done = subprocess.run(collect, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
+    from agents.factories import LeadInFactory
     from tmsp.storage import read_shard
     from tmsp_gym.grounding import grounding_scene
     from tmsp_gym.make import make_env
@@ -237,7 +238,7 @@ def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path):
     (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
     env = make_env("TMSPPlace-v1", camera_size=128)  # fresh, as a collector's shard is
     try:
-        row = grounding_scene(env, scene.seed, lead_in="noisy_expert")
+        row = grounding_scene(env, scene.seed, lead_in=LeadInFactory("noisy_expert"))
         at_reset = grounding_scene(env, scene.seed)
     finally:
         env.close()

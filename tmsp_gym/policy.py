@@ -1,13 +1,15 @@
 """The policy interface the workflows call: a chunk, a chunk-proposing policy, and a factory of them.
 
 The data engine, the benchmark and the soak never build a policy themselves: their caller passes a
-``PolicyFactory`` (env, rng) -> ``ChunkPolicy``, the project's from ``agents`` or a user's, named on
+``PolicyFactory`` (env, rng) -> ``ChunkPolicy``, the project's own or a user's, named on
 a command line as ``package.module:factory`` and loaded by ``load_policy_factory``.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -67,14 +69,18 @@ PolicyFactory = Callable[[gym.Env, np.random.Generator], ChunkPolicy]
 
 
 def load_policy_factory(spec: str) -> PolicyFactory:
-    """The callable named by ``spec``, "package.module:factory" (the module importable from here).
+    """The callable named by ``spec``, "package.module:factory".
 
+    The module is imported as usual, the current directory searched last (as ``python -m`` would
+    search it first), so a command line run from a project's folder finds that project's modules.
     Raises ValueError naming what was expected and what came: no colon, module not found, attribute
     missing, or an attribute that is not callable.
     """
     module_name, sep, attribute = spec.partition(":")
     if not sep or not module_name or not attribute:
         raise ValueError(f"a policy factory is named 'package.module:factory', got {spec!r}")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
