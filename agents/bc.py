@@ -15,7 +15,9 @@ rejected chunk, and a filter in reject mode would then reject the same chunk unt
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,10 +25,16 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
+from tqdm import tqdm
 
 from agents.expert import ScriptedExpert, grasp_yaw, keyframes_to_chunk, plan_keyframes
+from tmsp.encoders import ImageEncoder, TextEncoder
+from tmsp.storage import write_json_atomic
+from tmsp_gym.make import get_instruction, make_env
 from tmsp_gym.policy import Chunk
+from tmsp_gym.sim import render_frame
 
 GRID = 16  # heatmap side: the encoder's stride-8 map of a 128x128 frame
 OBJECT_CENTRE_Z = 0.02  # every object's centre rests this high above the table
@@ -146,8 +154,6 @@ class BCPolicy:
 
     def __init__(self, env, net: BCNet, rng: np.random.Generator | None = None, temperature: float = 1.0,
                  image_encoder=None, text_encoder=None):
-        from tmsp.encoders import ImageEncoder, TextEncoder
-
         self.expert = ScriptedExpert(env)  # for the start pose and the env checks only
         self.env, self.net = env, net.eval()
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -184,9 +190,6 @@ class BCPolicy:
 
     def propose(self, obs: Any = None, feedback: dict[str, Any] | None = None) -> Chunk:
         """Render the current frame and propose from it; the heatmap mode first, a sample once re-asked."""
-        from tmsp_gym.make import get_instruction
-        from tmsp_gym.sim import render_frame
-
         frame, k, e = render_frame(self.env)
         if self._tried_frame is None or not np.array_equal(frame, self._tried_frame):
             self._tried_frame, self._tried = frame, []  # a new state: nothing proposed for it yet
@@ -221,12 +224,6 @@ class BCPolicy:
 # ----- data and training -----------------------------------------------------------------------
 def collect_bc_data(env_ids: list[str], seeds: list[int], progress: bool = False) -> dict[str, Any]:
     """Frames, cameras, instructions and the expert's plan parameters for each (env, seed) scene."""
-    from tqdm import tqdm
-
-    from tmsp_gym import make_env
-    from tmsp_gym.make import get_instruction
-    from tmsp_gym.sim import render_frame
-
     rows: dict[str, list] = {k: [] for k in ("frame", "target_uv", "dest_uv", "yaw", "dest_z", "instruction", "family")}
     for env_id in env_ids:
         env = make_env(env_id)
@@ -291,10 +288,6 @@ def encode_bc_inputs(data: dict, image_encoder, text_encoder, batch: int = 32) -
 def train_bc(data: dict, cfg: BCConfig, image_encoder=None, text_encoder=None,
              progress: bool = False) -> tuple[BCNet, dict[str, Any]]:
     """Fit a BCNet to collected scenes; returns it and the per-epoch training loss."""
-    from tqdm import tqdm
-
-    from tmsp.encoders import ImageEncoder, TextEncoder
-
     inputs = encode_bc_inputs(data, image_encoder or ImageEncoder(), text_encoder or TextEncoder())
     targets = _targets(data)
     torch.manual_seed(cfg.seed)
@@ -324,12 +317,6 @@ DEFAULT_BC = Path(__file__).resolve().parent.parent / "checkpoints" / "bc-defaul
 
 def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
     """Write the weights (safetensors) and a JSON of the config plus ``metadata`` atomically to ``folder``."""
-    import os
-
-    from safetensors.torch import save_file
-
-    from tmsp.storage import write_json_atomic
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(folder / (WEIGHTS + ".tmp")))
@@ -339,10 +326,6 @@ def save_bc(folder: str | Path, net: BCNet, metadata: dict[str, Any]) -> None:
 
 def load_bc(folder: str | Path | None = None) -> BCNet:
     """The BC network of ``folder`` (default: the shipped checkpoint) in eval mode; raise if files are missing."""
-    import json
-
-    from safetensors.torch import load_file
-
     folder = Path(folder) if folder is not None else DEFAULT_BC
     if not (folder / WEIGHTS).is_file() or not (folder / META).is_file():
         raise FileNotFoundError(f"no BC checkpoint in {folder} (expected {WEIGHTS} and {META}); train one with scripts/train_bc.py")

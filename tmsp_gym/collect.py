@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+from tqdm import tqdm
 
 from tmsp.storage import (
     SHA256_HEX,
@@ -272,8 +273,6 @@ def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactor
 
 def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, policies: tuple[PolicyFactory, PolicyFactory | None],
               on_shard=lambda: None) -> list[dict[str, Any]]:
-    from tqdm import tqdm
-
     total = sum(j.count for j in todo) * len(cfg.candidates)
     bar = tqdm(total=total, unit="sample", disable=not cfg.progress, desc="collect", smoothing=0.05)
     results: list[dict[str, Any]] = []

@@ -19,9 +19,12 @@ from typing import Any
 import numpy as np
 
 from tmsp.data import load_manifest
+from tmsp.encoders import TextEncoder
+from tmsp.features import save_counterfactuals
 from tmsp.storage import read_shard
 from tmsp_gym.envs.base import TaskSpec
 from tmsp_gym.instructions import pick_instruction, place_instruction, push_instruction
+from tmsp_gym.sim import DatasetEnvs, Snapshot, run_chunk
 
 
 def other_object_tasks(spec: TaskSpec, rng: np.random.Generator) -> list[tuple[str, TaskSpec]]:
@@ -101,8 +104,6 @@ def alternative_specs(env, seed: int) -> list[tuple[str, TaskSpec]]:
 def dataset_counterfactuals(root: str | Path) -> dict[str, Any]:
     """Every scene's alternatives: ``seeds`` (R,), ``kinds`` (R,), ``texts`` (R,), one row per
     alternative, plus ``scenes`` and ``scenes_without`` (scenes with none)."""
-    from tmsp_gym.sim import DatasetEnvs
-
     root = Path(root)
     manifest = load_manifest(root)
     seeds, kinds, texts, scenes, without = [], [], [], 0, 0
@@ -123,9 +124,6 @@ def dataset_counterfactuals(root: str | Path) -> dict[str, Any]:
 def write_counterfactuals(root: str | Path) -> dict[str, Any]:
     """Compute the dataset's counterfactual instructions, encode them with the frozen text encoder
     and save them (``DIR/features/counterfactual.npz``); returns a summary."""
-    from tmsp.encoders import TextEncoder
-    from tmsp.features import save_counterfactuals
-
     cf = dataset_counterfactuals(root)
     feats, mask = encode_texts(TextEncoder(), list(cf["texts"]))
     path = save_counterfactuals(root, cf["seeds"], cf["kinds"], cf["texts"], feats, mask)
@@ -149,8 +147,6 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
     (the collected instruction succeeds again), ``alternatives`` tested and ``alternative_success``
     (those that succeed too: counterfactual labels that would be wrong), per kind, and ``wrong``,
     each such case's seed, kind and instruction."""
-    from tmsp_gym.sim import DatasetEnvs, Snapshot, run_chunk
-
     root = Path(root)
     manifest = load_manifest(root)
     settle = int(manifest.get("config", {}).get("settle_steps", 10))

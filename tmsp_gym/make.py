@@ -6,6 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from mani_skill.utils.wrappers import CPUGymWrapper
 
 from tmsp_gym.instructions import BUILTIN_INSTRUCTIONS, builtin_instruction
 from tmsp_gym.vulkan import explain_vulkan_error
@@ -29,8 +30,6 @@ def make_env(env_id: str, cpu_gym_wrapper: bool = False, **kwargs: Any) -> gym.E
             raise explain_vulkan_error(error) from error
         raise
     if cpu_gym_wrapper:
-        from mani_skill.utils.wrappers import CPUGymWrapper
-
         env = CPUGymWrapper(env)
     return env
 
