@@ -50,6 +50,16 @@ def test_collect_dataset_collects_a_user_policys_candidates(tmp_path):
     assert not (scene.samples[0].planned == scene.samples[1].planned).all()  # a new jitter per ask
 
 
+def test_the_soak_runs_a_user_policy_and_records_its_spec(tmp_path):
+    out = tmp_path / "soak.json"
+    done = subprocess.run([sys.executable, "scripts/soak.py", "--policy", SPEC, "--decisions", "10", "--episodes", "1",
+                           "--sample-every", "5", "--warmup", "5", "--no-progress", "--json", str(out)],
+                          cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
+    assert done.returncode in (0, 1), done.stderr[-3000:]  # 1: not flat, which 10 decisions cannot tell
+    result = json.loads(out.read_text())
+    assert result["config"]["policy"] == SPEC and result["decisions"][-1]["decisions"] == 10
+
+
 @pytest.mark.parametrize("args, message", [
     (["scripts/eval_filter.py", "--policies", "--policy", "tests.user_policy"],
      "error: a policy factory is named 'package.module:factory', got 'tests.user_policy'"),
