@@ -19,7 +19,8 @@ from tmsp_gym.filter import TMSPSafetyFilter  # noqa: E402
 from tmsp_gym.filter_core import FilterConfig  # noqa: E402
 from tmsp_gym.flatten import FlattenChunkActions  # noqa: E402
 from tmsp_gym.make import make_env  # noqa: E402
+from tmsp_gym.policy import Chunk, ChunkPolicy, PolicyFactory, load_policy_factory  # noqa: E402
 from tmsp_gym.protocol import SuccessPredictor  # noqa: E402
 
 __all__ = ["envs", "make_env", "configure_vulkan", "TMSPSafetyFilter", "TMSPBatchedSafetyFilter", "FilterConfig",
-           "SuccessPredictor", "FlattenChunkActions"]
+           "SuccessPredictor", "FlattenChunkActions", "Chunk", "ChunkPolicy", "PolicyFactory", "load_policy_factory"]

@@ -1,4 +1,4 @@
-"""Per-episode counts of the safety filter (the definitions of ../shared/DESIGN.md's benchmark)."""
+"""Per-episode counts of the safety filter (the definitions are in docs/BENCHMARKS.md, "The wasted-execution benchmark: definitions")."""
 
 from __future__ import annotations
 
