@@ -1,5 +1,6 @@
-"""The README and docs/ stand alone: every relative link resolves, the pages keep their size, and
-they describe the product, not how it was made."""
+"""The README and docs/ stand alone: every relative link resolves, every result file, repository
+path and test they cite exists, the pages keep their size, and they describe the product, not how
+it was made."""
 
 from __future__ import annotations
 
@@ -100,6 +101,50 @@ def test_every_result_file_is_cited_by_a_page():
                if p.relative_to(ROOT / "docs").as_posix() not in cited]
     assert len(files) <= 25, f"docs/bench holds {len(files)} files, expected at most 25"
     assert not uncited, f"docs/bench files no page cites: {uncited}"
+
+
+# A repository path a page names (commands included), not a placeholder such as scripts/NAME.py.
+REPO_PATH = re.compile(r"(?<![\w/.$-])((?:tmsp|tmsp_gym|agents|scripts|tests|tools)/[\w./-]*\w)")
+PLACEHOLDERS = {"scripts/NAME.py", "scripts/X.py"}
+# test_file.py::test_name, where a name ending in "..." stands for the tests it begins.
+CITED_TEST = re.compile(r"\b(test_\w+\.py)::(test_\w+)(\.\.\.)?")
+# A test named without its file (the file named before it in the same cell): `test_name` or `test_na...`.
+BARE_TEST = re.compile(r"(?<![\w:])`(test_\w+)(\.\.\.)?`")
+NOT_TESTS = {"test_extra"}  # a results key (train_tmsp.py --extra-data), spelled like a test
+
+
+def defines(source: str, name: str, prefix: bool) -> bool:
+    """Whether ``source`` defines the test ``name`` (with ``prefix``: a test whose name begins so)."""
+    return re.search(rf"^def {name}" + ("" if prefix else r"\("), source, re.MULTILINE) is not None
+
+
+@pytest.mark.parametrize("page", [*PAGES, ROOT / "CHANGELOG.md"], ids=page_id)
+def test_every_cited_repository_path_exists(page: Path):
+    cited = set(REPO_PATH.findall(page.read_text(encoding="utf-8"))) - PLACEHOLDERS
+    missing = sorted(p for p in cited if not (ROOT / p).exists())
+    assert not missing, f"{page_id(page)} names paths that do not exist: {missing}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=page_id)
+def test_every_cited_test_exists(page: Path):
+    text = page.read_text(encoding="utf-8")
+    all_tests = "\n".join(f.read_text(encoding="utf-8") for f in sorted((ROOT / "tests").glob("test_*.py")))
+    missing = []
+    for file, name, dots in CITED_TEST.findall(text):
+        source = ROOT / "tests" / file
+        if not source.exists() or not defines(source.read_text(encoding="utf-8"), name, bool(dots)):
+            missing.append(f"{file}::{name}{dots}")
+    missing += [f"{name}{dots}" for name, dots in BARE_TEST.findall(text)
+                if name not in NOT_TESTS and not defines(all_tests, name, bool(dots))]
+    assert not missing, f"{page_id(page)} cites tests that do not exist: {missing}"
+
+
+def test_the_cited_test_patterns_read_files_names_and_prefixes():
+    text = "`test_a.py::test_one`, `test_b.py::test_two_...`, test_c.py alone, then `test_three`, `test_fo...`"
+    assert CITED_TEST.findall(text) == [("test_a.py", "test_one", ""), ("test_b.py", "test_two_", "...")]
+    assert BARE_TEST.findall(text) == [("test_three", ""), ("test_fo", "...")]
+    assert defines("def test_one(x):\n", "test_one", False) and not defines("def test_one_more():\n", "test_one", False)
+    assert defines("def test_one_more():\n", "test_one", True)
 
 
 def section_code(markdown: str, heading: str, language: str = "python") -> str:
