@@ -136,7 +136,7 @@ def test_bad_sensor_or_instruction_is_refused_naming_the_real_cameras(env, predi
     from tmsp_gym.checks import frame_problem
     from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
-    with pytest.raises(ValueError, match=r"env has no camera 'hand_camera'; its cameras: \['base_camera'\] \(pass sensor="):
+    with pytest.raises(ValueError, match=r"env has no camera 'hand_camera'; its cameras: \['base_camera'\] \(set FilterConfig\(sensor="):
         TMSPSafetyFilter(env, predictor, config=FilterConfig(sensor="hand_camera"))
     with pytest.raises(ValueError, match=r"instruction= must be a non-empty string.*got ' '"):
         TMSPSafetyFilter(env, predictor, config=FilterConfig(instruction=" "))

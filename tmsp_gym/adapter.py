@@ -188,4 +188,4 @@ def check_camera(base, sensor: str) -> None:
             f"frame: give the task a sensor camera (a CameraConfig in _default_sensor_configs, e.g. {sensor!r})"
         )
     if sensor not in cameras:
-        raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras} (pass sensor= one of them)")
+        raise ValueError(f"env has no camera {sensor!r}; its cameras: {cameras} (set FilterConfig(sensor=...) to one of them)")
