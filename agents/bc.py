@@ -45,11 +45,11 @@ WEIGHTS, META = "bc.safetensors", "bc.json"
 @dataclass
 class BCConfig:
     """Training hyperparameters of ``BCNet`` (``hidden`` is its channel width)."""
-    hidden: int = 64
-    epochs: int = 60
-    lr: float = 2e-3
-    batch_size: int = 32
-    seed: int = 0
+    hidden: int = 64  # channel width of the network
+    epochs: int = 60  # training epochs
+    lr: float = 2e-3  # learning rate
+    batch_size: int = 32  # samples per optimiser step
+    seed: int = 0  # training seed
 
     def __post_init__(self) -> None:
         if self.hidden < 1 or self.epochs < 1 or self.lr <= 0 or self.batch_size < 1:

@@ -8,7 +8,7 @@ to SB3's own episode statistics.
 from __future__ import annotations
 
 import importlib.util
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -18,15 +18,16 @@ from stable_baselines3.common.callbacks import BaseCallback
 @dataclass
 class PPOConfig:
     """Settings of the PPO-through-the-filter demo: env, controller, chunk length, rollout sizes, rewards."""
-    env_id: str = "TMSPPick-v1"
-    control_mode: str = "pd_ee_delta_pose"  # bounded [-1, 1] actions suit a Gaussian policy
-    chunk_len: int = 8
-    total_timesteps: int = 256  # chunks; brief: this shows the loop works, it does not solve the task
-    n_steps: int = 64
-    batch_size: int = 32
-    reject_reward: float = -0.05
-    max_rejections: int = 8
-    seed: int = 0
+    env_id: str = "TMSPPick-v1"  # task
+    control_mode: str = "pd_ee_delta_pose"  # the env's controller: bounded [-1, 1] actions suit a Gaussian policy
+    chunk_len: int = 8  # actions per chunk
+    # Chunks to train on (a demo: it shows the loop works, it does not solve the task).
+    total_timesteps: int = field(default=256, metadata={"flag": "timesteps"})
+    n_steps: int = 64  # PPO rollout length
+    batch_size: int = 32  # PPO minibatch size
+    reject_reward: float = -0.05  # the reward of a rejected chunk
+    max_rejections: int = 8  # truncate an episode after this many steps that executed nothing
+    seed: int = 0  # training seed
     log_dir: str | None = None  # Monitor CSV, SB3 CSV and (if tensorboard is installed) TensorBoard logs go here
 
     def __post_init__(self) -> None:

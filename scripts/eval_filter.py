@@ -17,10 +17,17 @@ import os
 import sys
 
 from agents.factories import PROJECT_POLICIES, policy_factory
-from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
+from tmsp.cli import (
+    add_config_options,
+    config_from_args,
+    make_parser,
+    prepare_outputs,
+    run_main,
+    setup_logging,
+)
 from tmsp.storage import write_json_atomic
 from tmsp_gym.bench_report import markdown_table, percent
-from tmsp_gym.benchmark import MODES, BenchConfig, run_benchmark
+from tmsp_gym.benchmark import BenchConfig, run_benchmark
 from tmsp_gym.policy import load_policy_factory
 from tmsp_gym.provenance import provenance
 
@@ -54,26 +61,14 @@ def plot_curve(result: dict, path: str) -> None:
 
 
 def main(argv=None) -> int:
-    d = BenchConfig()
     p = make_parser(__doc__)
-    p.add_argument("--env-ids", nargs="+", default=list(d.env_ids), help="tasks")
-    p.add_argument("--policies", nargs="*", choices=PROJECT_POLICIES, default=list(d.policies),
-                   help="the project's proposing policies (none: only --policy ones)")
+    add_config_options(p, BenchConfig, skip=("policy_args",), options=dict(policies=dict(
+        nargs="*", choices=PROJECT_POLICIES, help="the project's proposing policies (none: only --policy ones)")))
     p.add_argument("--policy", action="append", default=[], metavar="SPEC",
                    help="a user's policy factory, package.module:factory (repeat for several)")
-    p.add_argument("--modes", nargs="+", choices=MODES, default=list(d.modes), help="filter modes (off: no filter)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes per task and policy")
-    p.add_argument("--budget", type=int, default=d.budget, help="executed chunks per episode")
-    p.add_argument("--max-proposals", type=int, default=d.max_proposals, help="step() calls per episode")
-    p.add_argument("--threshold", type=float, default=None, help="decision threshold (default: the checkpoint's)")
-    p.add_argument("--raise-per-failure", type=float, default=None,
-                   help="raise the threshold's logit by this per failed execution in an episode (default: the checkpoint's)")
-    p.add_argument("--checkpoint", default=None, help="predictor checkpoint folder (default: the shipped one)")
     p.add_argument("--bc-checkpoint", default=None, help="the bc policy's folder (default: agents/checkpoints/bc-default)")
-    p.add_argument("--seed", type=int, default=d.seed, help="episode seed block")
     p.add_argument("--json", default=None, help="write everything here")
     p.add_argument("--curve", default=None, help="write the trade-off curve PNG here")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     policies = {name: policy_factory(name, a.bc_checkpoint) for name in a.policies}
@@ -84,10 +79,7 @@ def main(argv=None) -> int:
     if not policies:
         p.error("no policy: name some with --policies or give --policy package.module:factory")
     prepare_outputs(a.json, a.curve)
-    cfg = BenchConfig(env_ids=tuple(a.env_ids), policies=tuple(policies), modes=tuple(a.modes), episodes=a.episodes,
-                      budget=a.budget, max_proposals=a.max_proposals, threshold=a.threshold,
-                      raise_per_failure=a.raise_per_failure, seed=a.seed, checkpoint=a.checkpoint,
-                      policy_args=dict(bc_checkpoint=a.bc_checkpoint), progress=not a.no_progress)
+    cfg = config_from_args(BenchConfig, a, policies=tuple(policies), policy_args=dict(bc_checkpoint=a.bc_checkpoint))
     result = run_benchmark(cfg, policies)
     print(markdown_table(result))
     if a.json:

@@ -13,31 +13,20 @@ from __future__ import annotations
 import sys
 
 from agents.factories import PROJECT_POLICIES, policy_factory
-from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp.cli import add_config_options, config_from_args, make_parser, run_main, setup_logging
 from tmsp.storage import write_json_atomic
 from tmsp_gym.provenance import provenance
 from tmsp_gym.soak import SoakConfig, run_soak
 
 
 def main(argv=None) -> int:
-    d = SoakConfig()
     p = make_parser(__doc__)
-    p.add_argument("--decisions", type=int, default=d.decisions, help="filter decisions (scored, not executed)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="episodes: reset + one filtered chunk")
-    p.add_argument("--env-id", default=d.env_id, help="task")
-    p.add_argument("--policy", default=d.policy, metavar="NAME|SPEC",
-                   help=f"proposing policy: one of {', '.join(PROJECT_POLICIES)} or package.module:factory")
-    p.add_argument("--seed", type=int, default=d.seed, help="first episode seed")
-    p.add_argument("--sample-every", type=int, default=d.sample_every, help="decisions between resource samples")
-    p.add_argument("--warmup", type=int, default=d.warmup, help="decisions left out of the memory trend")
-    p.add_argument("--rss-tolerance-mb", type=float, default=d.rss_tolerance_mb, help="growth after warm-up that counts as flat")
+    add_config_options(p, SoakConfig, options=dict(policy=dict(
+        help=f"proposing policy: one of {', '.join(PROJECT_POLICIES)} or package.module:factory")))
     p.add_argument("--json", default=None, help="write samples and verdicts here")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    cfg = SoakConfig(decisions=a.decisions, episodes=a.episodes, env_id=a.env_id, policy=a.policy, seed=a.seed,
-                     sample_every=a.sample_every, warmup=a.warmup, rss_tolerance_mb=a.rss_tolerance_mb,
-                     progress=not a.no_progress)
+    cfg = config_from_args(SoakConfig, a)
     try:
         policy = policy_factory(cfg.policy)
     except ValueError as e:

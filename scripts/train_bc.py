@@ -10,7 +10,14 @@ import sys
 import time
 from typing import Any
 
-from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
+from tmsp.cli import (
+    add_config_options,
+    config_from_args,
+    make_parser,
+    prepare_outputs,
+    run_main,
+    setup_logging,
+)
 
 TRAIN_SEED_BASE = 500_000  # BC's scenes: disjoint from the dataset's and from eval_filter's seeds
 HELD_OUT_SEED_BASE = 600_000
@@ -52,14 +59,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="agents/checkpoints/bc-default", help="checkpoint folder")
     p.add_argument("--scenes", type=int, default=200, help="training scenes per task family")
     p.add_argument("--eval-scenes", type=int, default=20, help="held-out scenes per family")
-    p.add_argument("--epochs", type=int, default=BCConfig.epochs, help="epochs")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
+    add_config_options(p, BCConfig)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     a = p.parse_args(argv)
     if a.scenes < 1 or a.eval_scenes < 1:
         p.error(f"--scenes and --eval-scenes must be >= 1, got {a.scenes} and {a.eval_scenes}")
     setup_logging(a.verbose)
-    cfg = BCConfig(epochs=a.epochs, seed=a.seed)  # validates before the collection starts
+    cfg = config_from_args(BCConfig, a)  # validates before the collection starts
     prepare_outputs(f"{a.out}/metrics.json")
     from tmsp.storage import write_json_atomic
     from tmsp_gym.provenance import provenance

@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from tmsp.cli import make_parser, require_files, run_main, setup_logging
+from tmsp.cli import add_config_options, config_from_args, make_parser, require_files, run_main, setup_logging
 
 log = logging.getLogger("train_locator")
 
@@ -24,16 +24,16 @@ log = logging.getLogger("train_locator")
 def main(argv: Sequence[str] | None = None) -> int:
     from tmsp.locator import LocatorConfig, LocatorTrainConfig
 
-    d, m = LocatorTrainConfig(), LocatorConfig()
     p = make_parser(__doc__)
     p.add_argument("--scenes", nargs="+", required=True, metavar="NPZ", help="scene files of collect_grounding.py")
     p.add_argument("--out", required=True, help="folder for locator.safetensors + locator.json")
-    p.add_argument("--epochs", type=int, default=d.epochs, help="training epochs")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="scenes per step")
-    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (one-cycle)")
-    p.add_argument("--grounding-dim", type=int, default=m.grounding_dim, help="width of the map features")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the split and the initialisation")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    add_config_options(p, LocatorTrainConfig, options=dict(  # tmsp.locator's fields carry no comments
+        epochs=dict(help="training epochs"), batch_size=dict(help="scenes per step"),
+        lr=dict(help="peak learning rate (one-cycle)"), weight_decay=dict(help="AdamW weight decay"),
+        val_fraction=dict(help="share of the scenes held out for validation"),
+        seed=dict(help="seed of the split and the initialisation")))
+    add_config_options(p, LocatorConfig, options=dict(grounding_dim=dict(help="width of the map features")))
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     require_files(a.scenes, "scene file", "write it with scripts/collect_grounding.py")
@@ -42,8 +42,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from tmsp.locator import cached_scene_features, save_locator, train_locator
 
     torch.set_num_threads(a.threads)
-    cfg = LocatorTrainConfig(epochs=a.epochs, batch_size=a.batch_size, lr=a.lr, seed=a.seed)
-    model_cfg = LocatorConfig(grounding_dim=a.grounding_dim)
+    cfg = config_from_args(LocatorTrainConfig, a)
+    model_cfg = config_from_args(LocatorConfig, a)
     feats = cached_scene_features(a.scenes)
     model, metrics = train_locator(feats, cfg, model_cfg, log=log.info)
     save_locator(a.out, model, dict(metrics=metrics, train_config=vars(cfg), scenes=[Path(s).name for s in a.scenes]))

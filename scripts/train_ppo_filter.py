@@ -13,28 +13,29 @@ import time
 import gymnasium as gym
 
 from agents.sb3 import PPOConfig, train_ppo
-from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
+from tmsp.cli import (
+    add_config_options,
+    config_from_args,
+    make_parser,
+    prepare_outputs,
+    run_main,
+    setup_logging,
+)
 from tmsp.storage import write_json_atomic
 from tmsp_gym.envs import TASK_FAMILIES
 from tmsp_gym.provenance import provenance
 
 
 def main(argv=None) -> int:
-    d = PPOConfig()
     p = make_parser(__doc__)
-    p.add_argument("--env-id", default=d.env_id, help="task")
-    p.add_argument("--timesteps", type=int, default=d.total_timesteps, help="chunks to train on")
-    p.add_argument("--n-steps", type=int, default=d.n_steps, help="PPO rollout length")
-    p.add_argument("--chunk-len", type=int, default=d.chunk_len, help="actions per chunk")
-    p.add_argument("--seed", type=int, default=d.seed, help="training seed")
+    add_config_options(p, PPOConfig, skip=("log_dir",))
     p.add_argument("--log-dir", default="runs/ppo", help="Monitor, SB3 CSV and TensorBoard logs, the model, results.json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     if a.env_id not in gym.registry:
         p.error(f"--env-id {a.env_id!r} is not a registered env (the TMSP tasks: {', '.join(TASK_FAMILIES.values())})")
     setup_logging(a.verbose)
-    cfg = PPOConfig(env_id=a.env_id, total_timesteps=a.timesteps, n_steps=a.n_steps, batch_size=min(32, a.n_steps),
-                    chunk_len=a.chunk_len, seed=a.seed, log_dir=a.log_dir)
+    cfg = config_from_args(PPOConfig, a, batch_size=min(a.batch_size, a.n_steps), log_dir=a.log_dir)
     prepare_outputs(f"{a.log_dir}/results.json")
     t0 = time.perf_counter()
     result = train_ppo(cfg, progress=not a.no_progress)

@@ -233,3 +233,47 @@ def test_a_field_with_no_option_type_must_be_skipped():
     assert config_from_args(Nested, p.parse_args([]), model=Toy(out="x")) == Nested(model=Toy(out="x"))
     with pytest.raises(TypeError, match="needs a dataclass"):
         toy_parser(dict)
+
+
+@dataclass
+class Renamed:
+    num_threads: int = field(default=2, metadata={"flag": "threads"})  # torch threads
+    checkpoint: str | None = field(default=None, metadata={"metavar": "DIR"})  # where the weights are
+    policies: tuple[str, ...] = ("a", "b")  # proposing policies
+    d_model: int = 64  # token width
+    use_image: bool = True  # read the frame
+
+
+def test_a_flag_in_the_metadata_renames_the_option_not_the_field():
+    p = toy_parser(Renamed)
+    text = " ".join(p.format_help().split())
+    assert "--threads THREADS torch threads (default: 2)" in text and "--num-threads" not in text
+    assert "--checkpoint DIR where the weights are" in text
+    assert config_from_args(Renamed, p.parse_args(["--threads", "5"])).num_threads == 5
+    with pytest.raises(SystemExit):
+        p.parse_args(["--num-threads", "5"])
+
+
+def test_options_given_by_the_script_replace_the_generated_keywords(capsys):
+    p = toy_parser(Renamed, options=dict(policies=dict(nargs="*", choices=("a", "b", "c"), help="the project's")))
+    text = " ".join(p.format_help().split())
+    assert "--policies [{a,b,c} ...] the project's (default: a b)" in text
+    assert config_from_args(Renamed, p.parse_args(["--policies"])).policies == ()  # none: nargs="*"
+    assert config_from_args(Renamed, p.parse_args(["--policies", "c"])).policies == ("c",)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--policies", "d"])
+    assert "invalid choice: 'd'" in capsys.readouterr().err
+    with pytest.raises(TypeError, match=r"options names no field of Renamed: \['nope'\]"):
+        toy_parser(Renamed, options=dict(nope=dict(help="x")))
+
+
+def test_only_given_options_reach_the_namespace_and_the_help_keeps_the_defaults():
+    p = make_parser(None)
+    add_config_options(p, Toy, skip=("out",))
+    add_config_options(p, Renamed, skip=("num_threads", "checkpoint", "policies"), only_given=True)
+    text = " ".join(p.format_help().split())
+    assert "--d-model D_MODEL token width (default: 64)" in text
+    assert "--use-image, --no-use-image read the frame (default: True)" in text
+    a = p.parse_args(["--seed", "1", "--no-use-image"])
+    assert not hasattr(a, "d_model") and a.use_image is False and a.seed == 1
+    assert config_from_args(Renamed, a, d_model=8) == Renamed(d_model=8, use_image=False)  # the rest: defaults

@@ -34,8 +34,11 @@ def run(args: list[str], importtime: bool = False) -> subprocess.CompletedProces
 
 
 def has_defaults(script: Path) -> bool:
-    """Whether the script declares an option with a default other than None (then --help shows it)."""
+    """Whether the script declares an option with a default other than None (then --help shows it),
+    by hand or from a config dataclass (``add_config_options``; every converted config has one)."""
     for node in ast.walk(ast.parse(script.read_text())):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "add_config_options":
+            return True
         if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "add_argument":
             for kw in node.keywords:
                 if kw.arg == "default" and not (isinstance(kw.value, ast.Constant) and kw.value.value is None):

@@ -42,7 +42,7 @@ import textwrap
 import tokenize
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -132,7 +132,8 @@ def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | 
 
 # ----- options from a config dataclass -------------------------------------------------------------
 def add_config_options(parser: argparse.ArgumentParser, config_class: type, skip: Sequence[str] = (),
-                       title: str | None = None) -> argparse._ArgumentGroup:
+                       title: str | None = None, options: Mapping[str, Mapping[str, Any]] | None = None,
+                       only_given: bool = False) -> argparse._ArgumentGroup:
     """Add one option per field of the dataclass ``config_class``, in a group (``title``, default the
     class name): ``--field-name``, its default the field's (a field without one: a required option).
 
@@ -140,17 +141,31 @@ def add_config_options(parser: argparse.ArgumentParser, config_class: type, skip
     ``--flag/--no-flag``; ``tuple[X, ...]`` as one or more values, ``tuple[X, X]`` as exactly two;
     ``Literal[...]`` or ``metadata={"choices": ...}`` as choices. The help is
     ``metadata={"help": ...}``, else the field's comment as tyro reads it (on its line, else the comment
-    lines right above it). A field of another type raises TypeError unless it is in ``skip``.
+    lines right above it). ``metadata={"flag": "threads"}`` names the option ``--threads`` (the value
+    still lands in the field's name), ``metadata={"metavar": ...}`` its value. ``options`` maps a field
+    to ``add_argument`` keywords that only the script knows (e.g. ``choices`` from a layer the config's
+    package must not import, or ``nargs="*"``); they replace the generated ones. With ``only_given``
+    the namespace holds only the options given on the command line (the help still shows the field
+    defaults), so a script can lay them over values of its own (e.g. a model variant's). A field of
+    another type raises TypeError unless it is in ``skip``.
     """
     if not dataclasses.is_dataclass(config_class):
         raise TypeError(f"add_config_options needs a dataclass, got {config_class!r}")
     hints = typing.get_type_hints(config_class)
     comments = field_comments(config_class)
+    options = options or {}
+    unknown = sorted(set(options) - {f.name for f in dataclasses.fields(config_class)})
+    if unknown:
+        raise TypeError(f"options names no field of {config_class.__name__}: {unknown}")
     group = parser.add_argument_group(title or config_class.__name__)
     for field in dataclasses.fields(config_class):
         if field.init and field.name not in skip:
+            given = dict(options.get(field.name, {}))
             option = _option(field, hints[field.name], comments.get(field.name, ""), config_class.__name__)
-            group.add_argument("--" + field.name.replace("_", "-"), dest=field.name, **option)
+            if only_given:
+                option.update(_shown_in_help(option), default=argparse.SUPPRESS)
+            flag = "--" + str(field.metadata.get("flag", field.name.replace("_", "-")))
+            group.add_argument(flag, dest=field.name, **{**option, **given})
     return group
 
 
@@ -221,6 +236,8 @@ def _option(field: dataclasses.Field, annotation: Any, comment: str, owner: str)
         option["required"] = True
     if option["help"] is None and option.get("default") not in (None, ()):  # undocumented: the default alone
         option["help"] = f"(default: {shown_default(option['default'])})"
+    if "metavar" in field.metadata or "flag" in field.metadata:  # a renamed option's value named after it
+        option["metavar"] = field.metadata.get("metavar", str(field.metadata.get("flag")).upper().replace("-", "_"))
     kind, optional = _without_none(annotation)
     if kind is bool:
         return {**option, "action": argparse.BooleanOptionalAction}
@@ -242,6 +259,14 @@ def _option(field: dataclasses.Field, annotation: Any, comment: str, owner: str)
     if choices is not None:
         option["choices"] = (*choices, None) if optional else tuple(choices)
     return option
+
+
+def _shown_in_help(option: dict[str, Any]) -> dict[str, Any]:
+    """``help`` with the default written in (which ``HelpFormatter`` cannot show for a suppressed one)."""
+    help_, default = option.get("help"), option.get("default")
+    if default in (None, ()) or (help_ and "(default:" in help_):
+        return {}
+    return {"help": f"{help_ or ''} (default: {shown_default(default)})".strip()}
 
 
 def _none_or(convert: Callable[[str], Any]) -> Callable[[str], Any]:

@@ -21,22 +21,24 @@ class ModelConfig:
     """
 
     # Compact by default: training 30 runs (6 variants x 5 seeds) must fit a 2-core CPU.
-    d_model: int = 64
-    n_heads: int = 4
-    encoder_layers: int = 2
-    decoder_layers: int = 2
-    ff_dim: int = 256
-    dropout: float = 0.1
-    traj_encoder: str = "conv"
+    d_model: int = 64  # token width of the transformer
+    n_heads: int = 4  # attention heads (d_model must be divisible by them)
+    encoder_layers: int = 2  # transformer encoder layers
+    decoder_layers: int = 2  # transformer decoder layers
+    ff_dim: int = 256  # width of the transformer's feed-forward layers
+    dropout: float = 0.1  # dropout in the transformer and the MLP head
+    # The trajectory encoder: "conv" (1-D convolution along time, then pooling) or "linear".
+    traj_encoder: str = field(default="conv", metadata={"choices": TRAJ_ENCODERS})
     traj_resample: int = 64  # any T is resampled to this many steps before the encoder
     traj_pool: int = 16  # d_trm: length of each channel's pooled time profile
-    conv_kernel: int = 5
-    mid_grid: int = 4  # side of the mid-level visual grid (8: native 8x8; 4: pooled 2x2)
-    use_image: bool = True
-    use_text: bool = True
-    use_traj: bool = True
-    camera_traj: bool = False
-    traj_glimpses: bool = False
+    conv_kernel: int = 5  # kernel size of the trajectory encoder's convolution
+    # Side of the mid-level visual grid (8: native 8x8; 4: pooled 2x2).
+    mid_grid: int = field(default=4, metadata={"choices": (4, 8)})
+    use_image: bool = True  # read the frame (off: the no_image baseline)
+    use_text: bool = True  # read the instruction (off: the no_text baseline)
+    use_traj: bool = True  # read the trajectory (off: the no_traj baseline)
+    camera_traj: bool = False  # add the trajectory projected into the camera as 3 more channels
+    traj_glimpses: bool = False  # image features sampled where the trajectory goes, as extra tokens
     # Dimensions of the frozen features (fixed by the encoders).
     text_dim: int = 384
     image_global_dim: int = 1280
@@ -87,33 +89,34 @@ class ModelConfig:
 class TrainConfig:
     """How to train: optimisation, early stopping, seeds, where to write."""
 
-    data: str
-    out: str
+    data: str  # dataset folder (manifest.json + shards)
+    out: str  # run folder: best/ checkpoint, last/ (the state to resume), log.csv, results.json
     # More datasets whose train and val splits join the primary's (e.g. a policy's own rollouts);
     # test metrics stay on the primary's test split, each extra test split is reported beside it.
-    extra_data: tuple[str, ...] = ()
+    extra_data: tuple[str, ...] = field(default=(), metadata={"metavar": "DIR"})
     extra_repeat: int = 1  # each extra train split counted this many times per epoch (a small set weighs more)
     # Add to the training split one negative per success: its frame and trajectory under an
-    # instruction naming another object or destination (tmsp_gym.counterfactual; needs the sidecar).
+    # instruction naming another object or destination (tmsp_gym.counterfactual; needs the sidecar
+    # that scripts/counterfactual_instructions.py writes for each dataset).
     counterfactual: bool = False
-    variant: str = "full"
-    seed: int = 0
-    epochs: int = 40
-    batch_size: int = 64
-    lr: float = 3e-4
-    weight_decay: float = 0.01
+    variant: str = field(default="full", metadata={"choices": VARIANTS})  # model variant or baseline
+    seed: int = 0  # training seed
+    epochs: int = 40  # maximum epochs
+    batch_size: int = 64  # batch size (global under torchrun)
+    lr: float = 3e-4  # learning rate
+    weight_decay: float = 0.01  # AdamW weight decay
     patience: int = 6  # epochs without validation improvement before stopping
     # What picks the best epoch (and stops early): validation "loss", or "auroc", which a shifted
     # class balance (counterfactual negatives move the logits, not the ranking) leaves alone.
-    select_by: str = "loss"
-    num_threads: int = 2
-    progress: bool = True
+    select_by: str = field(default="loss", metadata={"choices": ("loss", "auroc")})
+    num_threads: int = field(default=2, metadata={"flag": "threads"})  # torch CPU threads (per process under torchrun)
+    progress: bool = True  # a progress bar
     # Continue from out/last (saved every epoch) when it is there. A resumed run may change only
     # out, progress, num_threads and resume; any other difference is a ValueError naming the fields.
     resume: bool = True
     # Start from this checkpoint's weights and trajectory normalisation instead of a fresh model
     # (fine-tuning); ``model`` must equal the checkpoint's model config.
-    init_from: str | None = None
+    init_from: str | None = field(default=None, metadata={"metavar": "CHECKPOINT"})
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self) -> None:

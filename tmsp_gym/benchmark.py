@@ -41,22 +41,23 @@ class BenchConfig:
     env; ``policy_args`` records how the caller built them (e.g. a checkpoint), for provenance.
     """
 
-    env_ids: tuple[str, ...] = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
-    policies: tuple[str, ...] = ("noisy_expert", "bc")
-    modes: tuple[str, ...] = MODES
-    episodes: int = 8  # per env and policy
+    env_ids: tuple[str, ...] = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")  # tasks
+    policies: tuple[str, ...] = ("noisy_expert", "bc")  # the caller's proposing policies, by name
+    modes: tuple[str, ...] = field(default=MODES, metadata={"choices": MODES})  # filter modes (off: no filter)
+    episodes: int = 8  # episodes per env and policy
     budget: int = 3  # executed chunks per episode
     max_proposals: int = 8  # step() calls per episode, so a filter that rejects everything ends too
-    threshold: float | None = None  # None: the checkpoint's calibrated threshold
-    raise_per_failure: float | None = None  # threshold logit raised per failed execution; None: the checkpoint's
-    max_replans: int = 2
-    candidates_per_round: int = 2
-    seed: int = 0
-    checkpoint: str | None = None
+    threshold: float | None = None  # decision threshold; None: the checkpoint's calibrated one
+    # The threshold's logit raised by this per failed execution in an episode; None: the checkpoint's.
+    raise_per_failure: float | None = None
+    max_replans: int = 2  # "replan" mode: rounds of new proposals before the fallback
+    candidates_per_round: int = 2  # "replan" mode: proposals scored together per round
+    seed: int = 0  # episode seed block: seeds EVAL_SEED_BASE + seed * SEEDS_PER_BLOCK + i
+    checkpoint: str | None = None  # predictor checkpoint folder; None: the shipped one
     policy_args: dict[str, Any] = field(default_factory=dict)
-    settle_steps: int = 10
-    sweep: tuple[float, ...] = tuple(np.round(np.linspace(0.05, 0.95, 19), 2))
-    progress: bool = True
+    settle_steps: int = 10  # steps holding the last action before reading success
+    sweep: tuple[float, ...] = tuple(np.round(np.linspace(0.05, 0.95, 19), 2))  # thresholds swept over the filter-off proposals
+    progress: bool = True  # progress bars
 
     def __post_init__(self) -> None:
         self.env_ids, self.policies, self.modes = tuple(self.env_ids), tuple(self.policies), tuple(self.modes)

@@ -52,28 +52,28 @@ class CollectConfig:
     """What to collect. Scene ``i`` uses env ``env_ids[i % len(env_ids)]`` and seed
     ``seed * SEED_STRIDE + i``; the first ``split_scenes[0]`` scenes are train, then val, then test."""
 
-    out: str
-    split_scenes: tuple[int, int, int] = (16, 2, 2)
-    seed: int = 0
-    env_ids: tuple[str, ...] = DEFAULT_ENV_IDS
+    out: str  # dataset folder (created; resumed if it exists)
+    split_scenes: tuple[int, int, int] = (16, 2, 2)  # scenes of train, val, test
+    seed: int = 0  # collection seed
+    env_ids: tuple[str, ...] = DEFAULT_ENV_IDS  # tasks to cycle through
     # One label per candidate: the candidate policy is asked len(candidates) times per scene. The
     # project's candidate slots take these labels as their slot names.
     candidates: tuple[str, ...] = ("expert", "noise", "noise", "failure", "failure")
     policy: str = "candidate_slots"  # the candidate policy's name or "package.module:factory" spec
     # None: the frame is before any motion (the paper's setting). Else the lead-in policy's name or
     # spec: its chunks run from the reset state until one fails (``run_lead_in``); the scene starts there.
-    lead_in: str | None = None
+    lead_in: str | None = field(default=None, metadata={"metavar": "NAME|SPEC"})
     policy_args: dict[str, Any] = field(default_factory=dict)  # how the caller built its policies (recorded)
-    scenes_per_shard: int = 20
-    settle_steps: int = 10
-    camera_size: int = 128
-    workers: int = 1
-    shard_index: int = 0
+    scenes_per_shard: int = 20  # scenes per HDF5 shard
+    settle_steps: int = 10  # steps holding the last action before labelling
+    camera_size: int = 128  # frame width = height in pixels
+    workers: int = 1  # parallel processes
+    shard_index: int = 0  # collect only shard shard_index of num_shards (one machine's share)
     num_shards: int = 1
     # Collect only these splits' shards (e.g. a preset's val and test, to evaluate a checkpoint
     # without its training data); the manifest lists the others as missing.
-    splits: tuple[str, ...] = SPLITS
-    progress: bool = True
+    splits: tuple[str, ...] = field(default=SPLITS, metadata={"choices": SPLITS})
+    progress: bool = True  # a progress bar
 
     def __post_init__(self) -> None:
         self.split_scenes = cast("tuple[int, int, int]", tuple(int(n) for n in self.split_scenes))  # checked below

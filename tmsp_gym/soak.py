@@ -13,7 +13,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -30,15 +30,16 @@ class SoakConfig:
     """How long to soak. The first ``warmup`` decisions (allocator, caches, shader compilation)
     are excluded from the memory trend; ``rss_tolerance_mb`` is how much growth counts as flat."""
 
-    decisions: int = 10_000
-    episodes: int = 500
-    env_id: str = "TMSPPick-v1"
-    policy: str = "noisy_expert"  # the proposing policy's name or spec (recorded; the caller builds it)
-    seed: int = 0
-    sample_every: int = 250
-    warmup: int = 1_000
-    rss_tolerance_mb: float = 20.0
-    progress: bool = True
+    decisions: int = 10_000  # filter decisions (scored, not executed)
+    episodes: int = 500  # episodes: reset + one filtered chunk
+    env_id: str = "TMSPPick-v1"  # task
+    # The proposing policy's name or spec (recorded; the caller builds it).
+    policy: str = field(default="noisy_expert", metadata={"metavar": "NAME|SPEC"})
+    seed: int = 0  # first episode seed
+    sample_every: int = 250  # decisions between resource samples
+    warmup: int = 1_000  # decisions left out of the memory trend
+    rss_tolerance_mb: float = 20.0  # growth after warm-up that counts as flat
+    progress: bool = True  # progress bars
 
     def __post_init__(self) -> None:
         if self.decisions < 1 or self.episodes < 0 or self.sample_every < 1 or not 0 <= self.warmup < self.decisions:
