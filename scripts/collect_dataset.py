@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(PRESETS), default=None, help="a named size (paper: 13,915 samples)")
     p.add_argument("--scenes", type=int, default=None, help="total scenes, split 80/10/10 (overrides the preset)")
     p.add_argument("--shard", default="0/1", help="i/n: collect only shard i of n")
-    p.add_argument("--policy", default=None, metavar="SPEC",
+    p.add_argument("--policy", dest="policy_spec", default=None, metavar="SPEC",  # not CollectConfig.policy's default
                    help="a user's policy factory, package.module:factory, proposes the candidates instead of the slots")
     p.add_argument("--num-candidates", type=int, default=len(p.get_default("candidates")),
                    help="with --policy: candidates per scene (the policy is asked this many times)")
@@ -58,10 +58,10 @@ def collect_config(p: argparse.ArgumentParser, a: argparse.Namespace) -> Collect
         n_val = max(1, a.scenes // 10) if a.scenes >= 3 else 0  # 1 or 2 scenes: all train
         kwargs["split_scenes"] = (a.scenes - 2 * n_val, n_val, n_val)
     slots_given = tuple(a.candidates) != p.get_default("candidates")
-    if a.policy is not None:
+    if a.policy_spec is not None:
         if slots_given or a.num_candidates < 1:
             p.error(f"--policy takes --num-candidates >= 1, not --candidates; got {a.candidates}, {a.num_candidates}")
-        kwargs.update(candidates=(a.policy,) * a.num_candidates, policy=a.policy)
+        kwargs.update(candidates=(a.policy_spec,) * a.num_candidates, policy=a.policy_spec)
     else:
         CandidateSlotsFactory(tuple(a.candidates))  # checks the slot names before anything runs
     if a.lead_in is not None and not is_spec(a.lead_in) and a.lead_in not in LEAD_INS:

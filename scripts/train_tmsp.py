@@ -36,17 +36,27 @@ def parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = make_parser(__doc__)
     add_config_options(p, TrainConfig, skip=("model",))
     add_config_options(p, ModelConfig, skip=FROZEN_FEATURE_DIMS, only_given=True,
                        title="ModelConfig: the --variant's model with these changed (defaults shown: the full one's)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a ModelConfig field of the variant, e.g. --set dropout=0.2 (repeatable)")
+    return p
+
+
+def train_config(p: argparse.ArgumentParser, a: argparse.Namespace) -> TrainConfig:
+    """The config of the parsed options, its model the variant's or the --init-from checkpoint's."""
+    variant, model = model_for(p, a)
+    return config_from_args(TrainConfig, a, variant=variant, model=model)
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    variant, model = model_for(p, a)
-    cfg = config_from_args(TrainConfig, a, variant=variant, model=model)
+    cfg = train_config(p, a)
     from tmsp.distributed import context_from_env  # heavy (torch): after the arguments, so --help is quick
     from tmsp.train import train
     from tmsp_gym.provenance import provenance
@@ -57,7 +67,7 @@ def main(argv=None) -> int:
     results.update(provenance())
     write_json_atomic(f"{a.out}/results.json", results)
     t = results["test"]["overall"]
-    print(f"{variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
+    print(f"{cfg.variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
           f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f}); "
           f"checkpoint {results['checkpoint']}")
     return 0

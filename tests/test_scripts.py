@@ -141,3 +141,33 @@ def test_train_table_checks_the_dataset_before_anything(tmp_path):
                        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=TIMEOUT_S)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "manifest.json not found" in r.stderr
     assert not runs.exists()
+
+
+def train_tmsp_config(*args: str):
+    from scripts.train_tmsp import build_parser, train_config
+
+    p = build_parser()
+    return train_config(p, p.parse_args(["--data", "d", "--out", "o", *args]))
+
+
+def test_train_tmsp_options_build_the_config_the_flags_always_meant():
+    from tmsp.config import ModelConfig, TrainConfig
+
+    assert train_tmsp_config() == TrainConfig(data="d", out="o")  # every default is the dataclass's
+    cfg = train_tmsp_config("--variant", "no_traj", "--seed", "2", "--epochs", "3", "--patience", "4", "--lr", "5e-4",
+                            "--batch-size", "8", "--threads", "1", "--no-progress", "--no-resume", "--counterfactual",
+                            "--extra-data", "e1", "e2", "--select-by", "auroc", "--set", "dropout=0", "--d-model", "32")
+    assert cfg == TrainConfig(data="d", out="o", variant="no_traj", seed=2, epochs=3, patience=4, lr=5e-4, batch_size=8,
+                              num_threads=1, progress=False, resume=False, counterfactual=True, extra_data=("e1", "e2"),
+                              select_by="auroc", model=ModelConfig.for_variant("no_traj", dropout=0.0, d_model=32))
+    assert train_tmsp_config("--variant", "no_traj", "--use-traj").model == ModelConfig()  # an option given wins
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--init-from", "ckpt", "--dropout", "0.2"], "leave out --variant, --set and the model's options (given: ['dropout'])"),
+    (["--variant", "grounded"], "argument --variant: invalid choice: 'grounded'"),
+    (["--select-by", "f1"], "argument --select-by: invalid choice: 'f1'"),
+])
+def test_train_tmsp_refuses_options_before_any_work(args, message):
+    r = run(["scripts/train_tmsp.py", "--data", "d", "--out", "o", *args])
+    assert r.returncode == 2 and "Traceback" not in r.stderr and message in r.stderr.strip().splitlines()[-1], r.stderr

@@ -171,7 +171,8 @@ def add_config_options(parser: argparse.ArgumentParser, config_class: type, skip
 
 def config_from_args(config_class: Callable[..., ConfigT], namespace: argparse.Namespace, **values: Any) -> ConfigT:
     """``config_class(**values)``, each field not in ``values`` taken from the namespace attribute of
-    its name (the options ``add_config_options`` added), else left to its default. Lists of
+    its name (the options ``add_config_options`` added; a hand-written option for a skipped field needs
+    another ``dest``, or its value is taken too), else left to its default. Lists of
     ``nargs`` options become tuples; ``__post_init__`` checks the values (a ValueError ends a script
     run by ``run_main`` with status 2)."""
     hints = typing.get_type_hints(config_class)
