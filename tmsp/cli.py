@@ -160,12 +160,12 @@ def add_config_options(parser: argparse.ArgumentParser, config_class: type, skip
     group = parser.add_argument_group(title or config_class.__name__)
     for field in dataclasses.fields(config_class):
         if field.init and field.name not in skip:
-            given = dict(options.get(field.name, {}))
+            from_script = dict(options.get(field.name, {}))
             option = _option(field, hints[field.name], comments.get(field.name, ""), config_class.__name__)
             if only_given:
                 option.update(_shown_in_help(option), default=argparse.SUPPRESS)
             flag = "--" + str(field.metadata.get("flag", field.name.replace("_", "-")))
-            group.add_argument(flag, dest=field.name, **{**option, **given})
+            group.add_argument(flag, dest=field.name, **{**option, **from_script})
     return group
 
 
