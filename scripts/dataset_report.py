@@ -1,7 +1,7 @@
 """Describe a collected dataset: success rates per split, task family and failure mode, trajectory
 lengths, and a picture of sample frames with their instructions and candidate trajectories.
 
-    python scripts/dataset_report.py --data data/paper --json docs/data_stats.json --figure docs/figures/samples.png
+    python scripts/dataset_report.py --data data/paper --json docs/bench/data_stats.json --figure docs/figures/samples.png
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Measure a grounding locator on labelled scenes it was not trained on.
 
     python scripts/eval_locator.py --locator tmsp/checkpoints/tmsp-default/locator \
-        --scenes data/grounding_after/noisy_expert_part0.npz --json docs/bench/locator_after.json
+        --scenes data/grounding_after/noisy_expert_part0.npz --json docs/bench/locator/shipped_after_failure.json
 
 Per map (target object, destination): the share of scenes whose most likely cell is the labelled
 one, and the median and 90th-percentile error of the read position in pixels, over all scenes of
