@@ -28,12 +28,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", required=True, metavar="NPZ", help="scene files of collect_grounding.py")
     p.add_argument("--out", required=True, help="folder for locator.safetensors + locator.json")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    add_config_options(p, LocatorTrainConfig, options=dict(  # tmsp.locator's fields carry no comments
-        epochs=dict(help="training epochs"), batch_size=dict(help="scenes per step"),
-        lr=dict(help="peak learning rate (one-cycle)"), weight_decay=dict(help="AdamW weight decay"),
-        val_fraction=dict(help="share of the scenes held out for validation"),
-        seed=dict(help="seed of the split and the initialisation")))
-    add_config_options(p, LocatorConfig, options=dict(grounding_dim=dict(help="width of the map features")))
+    add_config_options(p, LocatorTrainConfig)
+    add_config_options(p, LocatorConfig)
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     require_files(a.scenes, "scene file", "write it with scripts/collect_grounding.py")

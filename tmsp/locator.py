@@ -40,7 +40,7 @@ WEIGHTS, META = "locator.safetensors", "locator.json"
 class LocatorConfig:
     """Size of the locator (its maps live on the 16 x 16 fine grid of a 128-px frame)."""
 
-    grounding_dim: int = 48
+    grounding_dim: int = 48  # width of the map features
 
     def __post_init__(self) -> None:
         if self.grounding_dim < 1:
@@ -91,12 +91,12 @@ def map_positions(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 class LocatorTrainConfig:
     """How to train the locator on cached scene features."""
 
-    epochs: int = 30
-    batch_size: int = 128
-    lr: float = 2e-3
-    weight_decay: float = 0.01
-    val_fraction: float = 0.1
-    seed: int = 0
+    epochs: int = 30  # training epochs
+    batch_size: int = 128  # scenes per step
+    lr: float = 2e-3  # peak learning rate (one-cycle)
+    weight_decay: float = 0.01  # AdamW weight decay
+    val_fraction: float = 0.1  # share of the scenes held out for validation
+    seed: int = 0  # seed of the split and the initialisation
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or not 0 < self.val_fraction < 1:
