@@ -53,7 +53,7 @@ def _bc_parts(checkpoint: str | None) -> tuple[BCNet, ImageEncoder, TextEncoder]
 
 @dataclass(frozen=True)
 class BCFactory:
-    """The behaviour-cloned policy of ``checkpoint`` (None: the shipped checkpoints/bc-default)."""
+    """The behaviour-cloned policy of ``checkpoint`` (None: the shipped agents/checkpoints/bc-default)."""
 
     checkpoint: str | None = None
 
