@@ -412,6 +412,20 @@ def test_the_config_is_frozen_and_recorded_with_threshold_and_mode():
     assert f._saved_kwargs == dict(threshold=0.4, mode="reject", config=config)
 
 
+def test_a_config_read_back_from_the_wrappers_json_spec_rebuilds_the_same_filter():
+    import dataclasses
+    import json
+
+    config = FilterConfig(chunk_len=4, max_replans=1, fallback="best")
+    as_json = json.loads(json.dumps(dataclasses.asdict(config)))  # what env.spec.to_json() holds
+    f = TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), 0.4, "reject", config=as_json, adapter=FakeAdapter())
+    assert f.config == config and f.action_space.shape == (4, 2)
+    with pytest.raises(ValueError, match="Expect `fallback` one of"):
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), config=dict(as_json, fallback="coin"), adapter=FakeAdapter())
+    with pytest.raises(TypeError, match="Expect `config` a FilterConfig, a mapping of its fields or None, got int"):
+        TMSPSafetyFilter(FakeChunkEnv(), FakePredictor(), config=3, adapter=FakeAdapter())  # type: ignore[arg-type]
+
+
 def test_action_space_is_a_chunk_of_the_env_actions():
     f, _ = make(chunk_len=8)
     assert f.action_space.shape == (8, 2) and f.action_space.low.min() == -1.0

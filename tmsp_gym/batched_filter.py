@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, cast
 
 import gymnasium as gym
@@ -30,7 +30,14 @@ from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.chunks import ChunkConverter
 from tmsp_gym.decision import decide_each
 from tmsp_gym.filter import chunk_space
-from tmsp_gym.filter_core import FilterConfig, FilterCore, Scene, check_frame_size, check_mode
+from tmsp_gym.filter_core import (
+    FilterConfig,
+    FilterCore,
+    Scene,
+    as_filter_config,
+    check_frame_size,
+    check_mode,
+)
 from tmsp_gym.protocol import SuccessPredictor
 from tmsp_gym.sim import sensor_cameras, sensor_frames
 
@@ -99,8 +106,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Arguments as ``TMSPSafetyFilter``'s; ``adapter``: a ``ManiSkillBatchedAdapter``-like object."""
 
     def __init__(self, env: gym.Env, predictor: SuccessPredictor | None = None, threshold: float | None = None,
-                 mode: str = "reject", *, config: FilterConfig | None = None, adapter: Any = None):
-        config = FilterConfig() if config is None else config
+                 mode: str = "reject", *, config: FilterConfig | Mapping[str, Any] | None = None,
+                 adapter: Any = None):
+        config = as_filter_config(config)
         gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, mode=mode, config=config)
         gym.Wrapper.__init__(self, env)
         check_mode(mode, None, modes=("reject",))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -29,6 +30,7 @@ from tmsp_gym.filter_core import (
     FilterCore,
     Scene,
     Scored,
+    as_filter_config,
     check_frame_size,
     check_mode,
     chunk_actions,
@@ -95,11 +97,11 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         threshold: float | None = None,
         mode: str = "reject",
         *,
-        config: FilterConfig | None = None,
+        config: FilterConfig | Mapping[str, Any] | None = None,
         proposer: Any = None,
         adapter: Any = None,
     ):
-        config = FilterConfig() if config is None else config
+        config = as_filter_config(config)
         gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, mode=mode, config=config)
         gym.Wrapper.__init__(self, env)
         check_mode(mode, proposer)

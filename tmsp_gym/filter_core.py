@@ -14,7 +14,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -63,6 +63,18 @@ class FilterConfig:
             raise ValueError(f"Expect `reject_reward` finite, got {self.reject_reward}")
         if not isinstance(self.info_key, str) or not self.info_key:
             raise ValueError(f"Expect `info_key` a non-empty string, got {self.info_key!r}")
+
+
+def as_filter_config(config: FilterConfig | Mapping[str, Any] | None) -> FilterConfig:
+    """A filter's options: None gives the defaults, a mapping its fields (what a wrapper's spec holds
+    once read back from JSON: ``env.spec.to_json()`` writes the config as a dict)."""
+    if config is None:
+        return FilterConfig()
+    if isinstance(config, FilterConfig):
+        return config
+    if isinstance(config, Mapping):
+        return FilterConfig(**config)
+    raise TypeError(f"Expect `config` a FilterConfig, a mapping of its fields or None, got {type(config).__name__}")
 
 
 def _check_at_least(value: Any, low: int, name: str) -> None:
