@@ -11,7 +11,6 @@ that raises or returns bad output fails closed or open as ``on_predictor_error``
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -143,10 +142,6 @@ class Scored:
         self.failed = np.concatenate([self.failed, other.failed])
 
 
-def _convert(trajectory: Callable[[np.ndarray, int], np.ndarray], slot: int, actions: np.ndarray) -> np.ndarray:
-    return trajectory(actions, slot)
-
-
 def load_default_predictor() -> SuccessPredictor:
     """The shipped checkpoint (``tmsp.TMSPPredictor.from_pretrained()``)."""
     from tmsp import TMSPPredictor  # heavy (torch models): only when no predictor is given
@@ -211,7 +206,7 @@ class FilterCore:
         out = Scored(p=np.full(n, np.nan), failed=np.zeros(n, bool))
         trajectories: list[np.ndarray | None] = []
         for proposal, slot in zip(proposals, slots):
-            problem, run, dropped, traj = self._runnable(proposal, steps_left[slot], functools.partial(_convert, trajectory, slot))
+            problem, run, dropped, traj = self._runnable(proposal, steps_left[slot], trajectory, slot)
             out.reasons.append(problem or "scored")
             out.runs.append(run)
             out.dropped.append(dropped)
@@ -242,8 +237,8 @@ class FilterCore:
             out.failed[valid] = True
         return out
 
-    def _runnable(self, proposal: Any, left: int | None, trajectory: Callable[[np.ndarray], np.ndarray]
-                  ) -> tuple[str | None, np.ndarray | None, int, np.ndarray | None]:
+    def _runnable(self, proposal: Any, left: int | None, trajectory: Callable[[np.ndarray, int], np.ndarray],
+                  slot: int) -> tuple[str | None, np.ndarray | None, int, np.ndarray | None]:
         """(problem, the float32 actions that would run, how many were cut, their planned trajectory):
         the chunk cut to the steps its episode has left; a problem and Nones when it cannot be scored."""
         try:
@@ -257,7 +252,7 @@ class FilterCore:
             return "episode_over: the episode has no steps left (truncated); call reset()", None, 0, None
         run = actions[:left].astype(np.float32)
         try:
-            traj = trajectory(run)
+            traj = trajectory(run, slot)
         except ValueError as error:
             return f"no_trajectory: {error}", None, 0, None
         return None, run, len(actions) - len(run), traj
