@@ -19,6 +19,7 @@ from agents.bc import BCNet, BCPolicy, load_bc
 from agents.expert import ScriptedExpert
 from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
 from tmsp.encoders import ImageEncoder, TextEncoder
+from tmsp_gym.collect import CollectConfig
 from tmsp_gym.make import get_instruction
 from tmsp_gym.policy import Chunk, ChunkPolicy, PolicyFactory, load_policy_factory
 from tmsp_gym.sim import render_frame
@@ -32,7 +33,7 @@ LEAD_INS = ("noisy_expert", "bc")  # policies whose failed chunk can precede a c
 LEAD_IN_TRIES = 4  # lead-in draws from the reset state before an injected failure mode is forced
 BC_SLOTS = ("bc", "bc_sample")  # candidates proposed by the behaviour-cloned policy
 CANDIDATE_SLOTS = ("expert", "failure", *FAILURE_MODES, *BC_SLOTS)
-DEFAULT_CANDIDATES = ("expert", "noise", "noise", "failure", "failure")
+DEFAULT_CANDIDATES = CollectConfig.candidates  # the data engine's default slots, written once there
 
 
 def expert(env: gym.Env, rng: np.random.Generator) -> ScriptedExpert:
