@@ -1,22 +1,18 @@
-"""Choose a checkpoint's operating point for a false-rejection budget on development runs of the
-benchmark, and (with --write) store it in the checkpoint's config.json (an ensemble's ensemble.json).
+"""Choose a checkpoint's operating point (threshold and raise per failure) by risk control on
+development runs of the benchmark, and (with --write) store it in the checkpoint's config.json (an
+ensemble's ensemble.json) with the evidence.
 
-From the sweep of one run (over its filter-off proposals, each scored once):
+    python scripts/eval_filter.py --role dev --blocks 1 2 3 4 --modes off reject --checkpoint CKPT --json runs/dev.json
+    python scripts/choose_threshold.py --dev runs/dev.json --alpha 0.10 --confidence 0.90 --checkpoint CKPT --write
 
-    python scripts/eval_filter.py --seed 1 --modes off reject --checkpoint CKPT --json runs/dev.json
-    python scripts/choose_threshold.py --dev runs/dev.json --budget 0.10 --checkpoint CKPT --write
-
-takes the highest swept threshold that rejects at most --budget of the proposals that succeeded.
-
-From closed-loop runs (--closed-loop: reject mode itself at several --threshold / --raise-per-failure
-settings on one block) takes the run with the largest wasted-execution cut within the budget, and
-stores its threshold and raise per failure together. The closed loop is what a user gets: a policy
-asked again after a rejection proposes something like its last proposal, so one scene the predictor
-misjudges is rejected again and again; the sweep counts it once.
-
-Pick on episode blocks you do not report (block 1 here; or blocks 1-3 pooled with
-pool_eval_filter.py), then report others (block 0 is the default benchmark). The threshold fitted
-on validation is kept as ``threshold_validation``.
+The calibration proposals are every cell's reject-mode proposals (what the filter saw in the closed
+loop, re-proposals after a rejection included), or a run's filter-off proposals when it has no reject
+mode. Learn-then-Test (tmsp_gym/risk_control.py) keeps the points of a threshold x raise grid whose
+false-rejection rate is shown to be at most --alpha at --confidence, and takes the one rejecting
+the most calibration failures. The guarantee holds for episodes exchangeable with the dev episodes
+(the same policies and task mix): report on other blocks (eval_filter.py refuses the dev blocks
+stored here). Runs marked ``role: "report"`` are refused. The threshold fitted on validation is
+kept as ``threshold_validation``.
 """
 
 from __future__ import annotations
@@ -24,88 +20,131 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from tmsp.checkpoint import META
 from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
+from tmsp.storage import write_json_atomic
+from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK
+from tmsp_gym.risk_control import (
+    DEFAULT_RAISES,
+    Calibration,
+    RiskControlConfig,
+    RiskControlResult,
+    choose_operating_point,
+)
+
+RULE = "learn-then-test risk control of the false-rejection rate on dev-block proposals"
 
 
 def dev_blocks(dev: dict) -> list[int]:
-    """The episode blocks (``--seed``) a run, or a pool of runs, covered."""
-    from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK
-
+    """The episode blocks a run, or a pool of runs, covered (from its seeds; else its blocks or --seed)."""
     seeds = dev.get("seeds")
-    if not seeds:
-        return [dev["config"]["seed"]]
-    return sorted({(s - EVAL_SEED_BASE) // SEEDS_PER_BLOCK for s in seeds})
+    if seeds:
+        return sorted({(s - EVAL_SEED_BASE) // SEEDS_PER_BLOCK for s in seeds})
+    return sorted(dev["blocks"]) if dev.get("blocks") else [dev["config"]["seed"]]
 
 
-def from_sweep(dev: dict, budget: float) -> dict:
-    """The sweep rule's threshold, and what it says of the dev block."""
-    from tmsp_gym.benchmark import threshold_for_budget
-
-    threshold = threshold_for_budget(dev["pooled"]["sweep"], budget)
-    row = next(r for r in dev["pooled"]["sweep"] if r["threshold"] == threshold)
-    print(f"threshold {threshold:.2f}: on the dev block {row['wasted_saved']:.0%} of wasted executions saved, "
-          f"{row['false_rejection_rate']:.0%} false rejections (budget {budget:.0%})")
-    return dict(threshold=threshold, raise_per_failure=0.0, source=dict(
-        rule="highest sweep threshold within the false-rejection budget", budget=budget,
-        dev_blocks=dev_blocks(dev), dev_wasted_saved=row["wasted_saved"],
-        dev_false_rejection_rate=row["false_rejection_rate"]))
+def scored_checkpoint(dev: dict) -> Path:
+    """The checkpoint folder a run scored (its config's, or the shipped one)."""
+    return Path(dev["config"].get("checkpoint") or DEFAULT_CHECKPOINT).resolve()
 
 
-def from_closed_loop(devs: list[dict], budget: float) -> dict:
-    """The closed-loop rule's threshold and raise per failure, and what they gave on the dev block."""
-    from tmsp_gym.benchmark import closed_loop_points, operating_point_for_budget
+def check_dev_runs(devs: list[tuple[str, dict]]) -> None:
+    """Refuse report runs, runs of different checkpoints and runs that share an episode block."""
+    reports = [name for name, dev in devs if dev.get("role") == "report"]
+    if reports:
+        raise ValueError(f"{', '.join(reports)}: role 'report'; choose on dev runs (eval_filter.py --role dev)")
+    checkpoints = {str(scored_checkpoint(dev)) for _, dev in devs}
+    if len(checkpoints) > 1:
+        raise ValueError(f"the dev runs scored different checkpoints: {sorted(checkpoints)}")
+    seen: dict[int, str] = {}
+    for name, dev in devs:
+        for block in dev_blocks(dev):
+            if block in seen:
+                raise ValueError(f"block {block} is in both {seen[block]} and {name}: give each run its own blocks")
+            seen[block] = name
 
-    points = closed_loop_points(devs)
-    for pt in sorted(points, key=lambda q: (q["raise_per_failure"], q["threshold"])):
-        print(f"  threshold {pt['threshold']:.2f}, raise {pt['raise_per_failure']:g}: wasted cut "
-              f"{pt['wasted_cut']:.0%}, false rejections {pt['false_rejection_rate']:.0%}")
-    best = operating_point_for_budget(points, budget)
-    print(f"chosen: threshold {best['threshold']:.2f}, raise per failure {best['raise_per_failure']:g} "
-          f"(budget {budget:.0%})")
-    return dict(threshold=best["threshold"], raise_per_failure=best["raise_per_failure"], source=dict(
-        rule="closed-loop reject run with the largest wasted cut within the false-rejection budget", budget=budget,
-        dev_blocks=dev_blocks(devs[0]), dev_wasted_cut=best["wasted_cut"],
-        dev_false_rejection_rate=best["false_rejection_rate"], candidates=points))
+
+def run_calibration(dev: dict) -> tuple[dict[str, list], dict[str, Any]]:
+    """One run's calibration proposals, pooled over its cells, and where they came from."""
+    cells = dev["cells"].values()
+    mode = "reject" if cells and all("reject" in cell["proposals"] for cell in cells) else "off"
+    logs = [cell["proposals"][mode] for cell in cells]
+    joined = {key: [x for log in logs for x in log[key]] for key in ("p", "success", "failures_before")}
+    source = dict(blocks=dev_blocks(dev), mode=mode, proposals=len(joined["p"]), threshold=dev.get("threshold"),
+                  raise_per_failure=dev["config"].get("raise_per_failure"))
+    return joined, source
 
 
-def write_operating_point(checkpoint: str, devs: list[dict], chosen: dict) -> Path:
-    """Store the threshold and raise per failure in the checkpoint the dev runs scored (refuses another)."""
-    from tmsp.checkpoint import META
-    from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
-    from tmsp.storage import write_json_atomic
+def calibration_from_runs(devs: list[tuple[str, dict]]) -> tuple[Calibration, list[dict[str, Any]]]:
+    """Every run's calibration proposals as one set, and one source record per run."""
+    check_dev_runs(devs)
+    runs = [run_calibration(dev) for _, dev in devs]
+    proposals = {key: np.concatenate([np.asarray(r[0][key]) for r in runs]) for key in ("p", "success", "failures_before")}
+    return Calibration(**proposals), [r[1] for r in runs]
 
-    ran = devs[0]["config"].get("checkpoint") or DEFAULT_CHECKPOINT
-    if Path(ran).resolve() != Path(checkpoint).resolve():
+
+def threshold_source(result: RiskControlResult, config: RiskControlConfig, sources: list[dict[str, Any]]) -> dict:
+    """The metadata's record of how the operating point was chosen (interfaces: rule, dev_blocks, alpha, confidence)."""
+    evidence = {k: v for k, v in result.to_dict().items() if k not in ("threshold", "raise_per_failure", "alpha",
+                                                                      "confidence", "method")}
+    return dict(rule=RULE, method=result.method, alpha=config.alpha, confidence=config.confidence,
+                dev_blocks=sorted(b for s in sources for b in s["blocks"]), calibration=sources,
+                grid=dict(thresholds=list(config.thresholds), raises=list(config.raises)), evidence=evidence)
+
+
+def write_operating_point(checkpoint: str, devs: list[tuple[str, dict]], result: RiskControlResult, source: dict) -> Path:
+    """Store the threshold, raise per failure and their source in the checkpoint the dev runs scored (refuses another)."""
+    ran = scored_checkpoint(devs[0][1])
+    if ran != Path(checkpoint).resolve():
         raise ValueError(f"the dev runs scored {ran}, not {checkpoint}: they say nothing of this checkpoint")
     meta_path = Path(checkpoint) / (ENSEMBLE_FILE if (Path(checkpoint) / ENSEMBLE_FILE).exists() else META)
     meta = json.loads(meta_path.read_text())
     meta.setdefault("threshold_validation", meta["threshold"])
-    meta.update(threshold=chosen["threshold"], raise_per_failure=chosen["raise_per_failure"],
-                threshold_source=chosen["source"])
+    meta.update(threshold=result.threshold, raise_per_failure=result.raise_per_failure, threshold_source=source)
     write_json_atomic(meta_path, meta)
     return meta_path
 
 
+def describe(result: RiskControlResult, sources: list[dict[str, Any]]) -> str:
+    """What was chosen, on what, with what it did on the calibration proposals."""
+    used = ", ".join(f"blocks {s['blocks']} ({s['mode']} mode, {s['proposals']} proposals)" for s in sources)
+    cut = result.failure_rejection_rate
+    return (f"calibration: {used}; {result.successes} would succeed, {result.failures} would fail\n"
+            f"chosen: threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} "
+            f"({result.valid_points} of {result.tested_points} points valid)\n"
+            f"on the calibration proposals: {result.false_rejection_rate:.1%} false rejections "
+            f"({result.false_rejections}/{result.successes}, p = {result.p_value:.3g}), "
+            f"{'-' if cut is None else f'{cut:.0%}'} of failures rejected\n"
+            f"guarantee: false-rejection rate <= {result.alpha:g} with probability >= {result.confidence:g}, "
+            "for episodes exchangeable with these")
+
+
 def main(argv=None) -> int:
     p = make_parser(__doc__)
-    p.add_argument("--dev", nargs="+", required=True, help="eval_filter.py --json output(s) of the development block")
-    p.add_argument("--closed-loop", action="store_true",
-                   help="choose among the reject-mode runs given (threshold and raise per failure), not the sweep")
-    p.add_argument("--budget", type=float, default=0.10, help="false-rejection budget, a fraction")
+    p.add_argument("--dev", nargs="+", required=True, help="eval_filter.py --json output(s) of dev blocks")
+    p.add_argument("--alpha", type=float, default=0.10, help="target false-rejection rate")
+    p.add_argument("--confidence", type=float, default=0.90, help="probability the target holds (1 - delta)")
+    p.add_argument("--raises", type=float, nargs="+", default=list(DEFAULT_RAISES),
+                   help="raises per failure (logit units) to choose among")
     p.add_argument("--checkpoint", default=None, help="checkpoint folder the dev runs scored (checked)")
     p.add_argument("--write", action="store_true", help="store the choice in the checkpoint's config")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
-    if len(a.dev) > 1 and not a.closed_loop:
-        raise ValueError(f"the sweep rule reads one dev run, got {len(a.dev)}; pass --closed-loop to choose among runs")
     if a.write and a.checkpoint is None:
         raise ValueError("--write needs --checkpoint")
-    devs = [json.loads(Path(d).read_text()) for d in a.dev]
-    chosen = from_closed_loop(devs, a.budget) if a.closed_loop else from_sweep(devs[0], a.budget)
+    config = RiskControlConfig(alpha=a.alpha, confidence=a.confidence, raises=tuple(a.raises))
+    devs = [(d, json.loads(Path(d).read_text())) for d in a.dev]
+    calibration, sources = calibration_from_runs(devs)
+    result = choose_operating_point(calibration, config)
+    print(describe(result, sources))
     if a.write:
-        path = write_operating_point(a.checkpoint, devs, chosen)
-        print(f"wrote threshold {chosen['threshold']:.2f}, raise per failure {chosen['raise_per_failure']:g} into {path}")
+        path = write_operating_point(a.checkpoint, devs, result, threshold_source(result, config, sources))
+        print(f"wrote threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} into {path}")
     return 0
 
 
