@@ -54,7 +54,12 @@ def scored_checkpoint(dev: dict) -> Path:
 
 
 def check_dev_runs(devs: list[tuple[str, dict]]) -> None:
-    """Refuse report runs, runs of different checkpoints and runs that share an episode block."""
+    """Refuse what is not a benchmark result, report runs, runs of different checkpoints and runs
+    that share an episode block."""
+    for name, dev in devs:
+        missing = [key for key in ("config", "cells") if not isinstance(dev.get(key), dict)]
+        if missing:
+            raise ValueError(f"{name} is not an eval_filter.py result: no {' or '.join(missing)}")
     reports = [name for name, dev in devs if dev.get("role") == "report"]
     if reports:
         raise ValueError(f"{', '.join(reports)}: role 'report'; choose on dev runs (eval_filter.py --role dev)")

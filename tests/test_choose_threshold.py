@@ -117,6 +117,7 @@ def test_single_checkpoint_is_written_in_its_config(tmp_path):
     ([dev_run([1], None), dev_run([1], None)], "block 1 is in both"),
     ([dev_run([1], None), dev_run([2], "elsewhere")], "different checkpoints"),
     ([dev_run([1], None, n=20)], "no operating point keeps false rejections within 0.1"),
+    ([dict(pooled={})], "dev0.json is not an eval_filter.py result: no config or cells"),
 ])
 def test_runs_that_cannot_calibrate_are_refused(tmp_path, capsys, runs, message):
     devs = [write(tmp_path, f"dev{i}.json", r) for i, r in enumerate(runs)]

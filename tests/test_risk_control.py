@@ -132,19 +132,21 @@ def test_calibration_is_validated():
     assert Calibration(p=[0.5, 0.6], success=[1, 0]).failures_before.tolist() == [0, 0]
 
 
-# ----- against MAPIE's risk-control module ---------------------------------------------------------
-mapie_rc = pytest.importorskip("mapie.risk_control")
+# ----- against MAPIE's risk-control module (the dev extra) -----------------------------------------
+@pytest.fixture
+def mapie_rc():
+    return pytest.importorskip("mapie.risk_control")
 
 
-def false_rejection_risk():
+def false_rejection_risk(mapie_rc):
     """The false-rejection rate as a MAPIE binary risk: predicted 0 (rejected) among true 1 (would succeed)."""
     return mapie_rc.BinaryRisk(risk_occurrence=lambda y_true, y_pred: y_pred == 0,
                                risk_condition=lambda y_true, y_pred: y_true == 1, higher_is_better=False)
 
 
-def mapie_controller(scores: np.ndarray, success: np.ndarray, config: RiskControlConfig, confidence: float):
+def mapie_controller(mapie_rc, scores: np.ndarray, success: np.ndarray, config: RiskControlConfig, confidence: float):
     controller = mapie_rc.BinaryClassificationController(
-        predict_function=lambda x: np.c_[1.0 - x, x], risk=false_rejection_risk(), target_level=config.alpha,
+        predict_function=lambda x: np.c_[1.0 - x, x], risk=false_rejection_risk(mapie_rc), target_level=config.alpha,
         confidence_level=confidence, best_predict_param_choice="fpr",
         list_predict_params=np.array(config.thresholds), fwer_method="fixed_sequence")
     with warnings.catch_warnings():
@@ -159,10 +161,10 @@ def lowered_scores(calibration: Calibration, rise: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize("n, seed", [(60, 0), (200, 1), (200, 2), (800, 3), (2000, 4), (2000, 5)])
-def test_the_valid_set_and_choice_are_mapies_at_raise_zero(n, seed):
+def test_the_valid_set_and_choice_are_mapies_at_raise_zero(mapie_rc, n, seed):
     calibration = synthetic(n, seed)
     config = RiskControlConfig(alpha=0.1, confidence=0.9, raises=(0.0,))
-    mapie = mapie_controller(calibration.p, calibration.success, config, config.confidence)
+    mapie = mapie_controller(mapie_rc, calibration.p, calibration.success, config, config.confidence)
     ours = [q.threshold for q in valid_points(calibration, config)]
     assert ours == mapie.valid_predict_params.tolist()
     if not ours:
@@ -177,7 +179,7 @@ def test_the_valid_set_and_choice_are_mapies_at_raise_zero(n, seed):
 
 
 @pytest.mark.parametrize("n, seed", [(400, 6), (1500, 7), (3000, 8)])
-def test_with_raises_the_valid_set_is_mapies_per_raise_at_the_bonferroni_level(n, seed):
+def test_with_raises_the_valid_set_is_mapies_per_raise_at_the_bonferroni_level(mapie_rc, n, seed):
     # MAPIE's fixed-sequence testing takes one-dimensional parameters only: per raise, the scores
     # lowered by the raise give the same rejections at plain thresholds, tested at 1 - delta / R.
     calibration = synthetic(n, seed)
@@ -186,7 +188,7 @@ def test_with_raises_the_valid_set_is_mapies_per_raise_at_the_bonferroni_level(n
     valid = valid_points(calibration, config)
     best_saved = []
     for rise in config.raises:
-        mapie = mapie_controller(lowered_scores(calibration, rise), calibration.success, config, confidence)
+        mapie = mapie_controller(mapie_rc, lowered_scores(calibration, rise), calibration.success, config, confidence)
         assert [q.threshold for q in valid if q.raise_per_failure == rise] == mapie.valid_predict_params.tolist()
         if mapie.best_predict_param is not None:
             rejected = rejection_matrix(calibration, (mapie.best_predict_param,), rise)[0]
@@ -194,7 +196,7 @@ def test_with_raises_the_valid_set_is_mapies_per_raise_at_the_bonferroni_level(n
     assert choose_operating_point(calibration, config).failures_rejected == max(best_saved)
 
 
-def test_p_values_are_mapies_hoeffding_bentkus_for_a_binary_loss():
+def test_p_values_are_mapies_hoeffding_bentkus_for_a_binary_loss(mapie_rc):
     from mapie.risk_control.methods import compute_hoeffding_bentkus_p_value
 
     for n in (5, 43, 300, 2000):

@@ -24,7 +24,7 @@ calibration proposals.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -69,13 +69,12 @@ class Calibration:
 
     p: np.ndarray
     success: np.ndarray
-    failures_before: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    failures_before: np.ndarray | None = None  # None: every proposal an episode's first attempt (0)
 
     def __post_init__(self) -> None:
         p = np.asarray(self.p, dtype=np.float64).reshape(-1)
         success = np.asarray(self.success).reshape(-1)
-        failures = np.asarray(self.failures_before).reshape(-1)
-        failures = np.zeros(len(p), np.int64) if failures.size == 0 and len(p) else failures
+        failures = np.zeros(len(p), np.int64) if self.failures_before is None else np.asarray(self.failures_before).reshape(-1)
         if not (len(p) == len(success) == len(failures)):
             raise ValueError(f"p, success and failures_before differ in length: {len(p)}, {len(success)}, {len(failures)}")
         if not np.all((p >= 0.0) & (p <= 1.0)):
@@ -122,6 +121,7 @@ class RiskControlResult:
 
 def rejection_matrix(calibration: Calibration, thresholds: tuple[float, ...], raise_per_failure: float) -> np.ndarray:
     """(T, N) True where the filter rejects proposal n at threshold t and this raise per failure."""
+    assert calibration.failures_before is not None  # filled in by Calibration.__post_init__
     counts, inverse = np.unique(calibration.failures_before, return_inverse=True)
     limits = np.array([[raised_threshold(t, int(f), raise_per_failure) for f in counts] for t in thresholds])
     return calibration.p[None, :] < limits[:, inverse.reshape(-1)]
