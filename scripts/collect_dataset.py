@@ -3,9 +3,12 @@
     python scripts/collect_dataset.py --out data/paper --preset paper --workers 2
     python scripts/collect_dataset.py --out data/small --scenes 20 --seed 0
     python scripts/collect_dataset.py --out data/paper --preset paper --shard 0/4   # machine 0 of 4
+    python scripts/collect_dataset.py --out data/paper --preset paper --backend ray --address auto  # a Ray cluster
     python scripts/collect_dataset.py --out data/mine --scenes 20 --policy mypkg.policies:make_policy
 
-Re-running the same command resumes: complete shards are kept, the rest are collected. The
+Re-running the same command resumes: complete shards are kept, the rest are collected (a folder
+collected with another config is refused; one driver at a time holds its collect.lock). With
+--backend ray each shard is one Ray task, retried (--retries) when it raises or its worker dies. The
 candidates are the project's candidate slots (--candidates), or with --policy package.module:factory
 a user's policy (a callable (env, rng) -> ChunkPolicy, see tmsp_gym.policy), asked --num-candidates
 times per scene; each sample's mode is its chunk's ``mode``.

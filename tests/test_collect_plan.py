@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -172,3 +174,110 @@ def test_a_manifest_with_unusable_checksums_is_rehashed(tmp_path):
     for old in ("{not json", json.dumps([1]), json.dumps(dict(shard_sha256="x")), json.dumps(dict(shard_sha256={name: "x"}))):
         (tmp_path / "manifest.json").write_text(old)
         assert write_manifest(cfg)["shard_sha256"] == {name: want}
+
+
+# ----- one driver per folder, resumes of the same config, retries ------------------------------
+TINY = dict(split_scenes=(2, 1, 0), scenes_per_shard=1, camera_size=16, candidates=("expert", "noise", "failure", "failure"),
+            progress=False)
+
+
+def fake_shard(failures: list[str] | None = None, fail_times: int = 0):
+    """A stand-in for ``collect.collect_shard`` writing a fake shard; raises its first ``fail_times`` calls
+    (recording each call's shard in ``failures``)."""
+    rng = np.random.default_rng(3)
+
+    def collect_shard(job, cfg, candidates, lead_in):
+        if failures is not None and len(failures) < fail_times:
+            failures.append(Path(job.path).name)
+            raise RuntimeError(f"the simulator crashed in {Path(job.path).name}")
+        write_fake_shard(job, rng)
+        return dict(path=job.path, samples=job.count * 4, successes=0, timing=dict(scenes=job.count))
+
+    return collect_shard
+
+
+def test_a_shard_that_raises_once_is_retried_and_the_manifest_is_complete(tmp_path, monkeypatch):
+    failures: list[str] = []
+    monkeypatch.setattr(collect, "collect_shard", fake_shard(failures, fail_times=1))
+    summary = collect.collect(CollectConfig(out=str(tmp_path), **TINY), CandidateSlotsFactory(TINY["candidates"]))
+    assert failures == ["train-0000000-0000000.h5"]  # the first shard failed once, then was collected
+    assert summary["shards_collected"] == 3 and summary["manifest"]["complete"]
+    assert validate_dataset(tmp_path)["ok"]
+    assert not (tmp_path / collect.LOCK_NAME).exists()
+
+
+def test_without_retries_a_failed_shard_ends_the_run_with_a_valid_partial_dataset(tmp_path, monkeypatch):
+    failures: list[str] = []
+    monkeypatch.setattr(collect, "collect_shard", fake_shard(failures, fail_times=1))
+    with pytest.raises(RuntimeError, match="crashed in train-0000000"):
+        collect.collect(CollectConfig(out=str(tmp_path), retries=0, **TINY), CandidateSlotsFactory(TINY["candidates"]))
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert not manifest["complete"] and len(manifest["missing_shards"]) == 3
+    assert not (tmp_path / collect.LOCK_NAME).exists()  # released on the way out
+    monkeypatch.setattr(collect, "collect_shard", fake_shard())
+    resumed = collect.collect(CollectConfig(out=str(tmp_path), **TINY), CandidateSlotsFactory(TINY["candidates"]))
+    assert resumed["manifest"]["complete"]
+
+
+def test_a_second_driver_on_the_folder_is_refused(tmp_path, monkeypatch):
+    from tmsp_gym.fanout import LockHeldError, driver_lock
+
+    monkeypatch.setattr(collect, "collect_shard", fake_shard())
+    cfg = CollectConfig(out=str(tmp_path), **TINY)
+    with driver_lock(tmp_path / collect.LOCK_NAME):  # the first driver, still running
+        with pytest.raises(LockHeldError, match=f"pid {os.getpid()}"):
+            collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))
+        assert not list(tmp_path.glob("*.h5")) and not (tmp_path / "manifest.json").exists()  # nothing written
+    assert collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))["manifest"]["complete"]
+
+
+def test_the_cli_reports_a_held_lock_as_an_error(tmp_path, capsys):
+    from scripts.collect_dataset import main
+    from tmsp.cli import run_main
+    from tmsp_gym.fanout import driver_lock
+
+    with driver_lock(tmp_path / collect.LOCK_NAME):
+        assert run_main(main, ["--out", str(tmp_path), "--scenes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {tmp_path} is being written by another driver: pid {os.getpid()}")
+
+
+def test_resuming_with_another_config_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(collect, "collect_shard", fake_shard())
+    cfg = CollectConfig(out=str(tmp_path), **{**TINY, "split_scenes": (3, 1, 0)}, splits=("val",))
+    collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))  # the val shard only
+    for changed, message in [(dict(seed=1), "seed: 0 there, 1 here"),
+                             (dict(settle_steps=5), "settle_steps: 10 there, 5 here"),
+                             (dict(candidates=("expert", "expert", "failure", "failure")), "candidates: ")]:
+        other = CollectConfig(**{**asdict(cfg), **changed})
+        with pytest.raises(ValueError, match=f"collected with another config \\({message}"):
+            collect.collect(other, CandidateSlotsFactory(other.candidates))
+    # How a run goes is not what it collects: other workers, retries, splits and shard of n resume
+    # (shard 0 of 3 is train-0 and the val shard already there: one shard to collect, in this process).
+    same = CollectConfig(**{**asdict(cfg), "workers": 2, "retries": 0, "splits": ("train", "val"),
+                            "shard_index": 0, "num_shards": 3})
+    summary = collect.collect(same, CandidateSlotsFactory(cfg.candidates))
+    assert (summary["shards_collected"], summary["shards_skipped"]) == (1, 1)
+
+
+def test_a_manifest_without_a_config_is_refused_on_resume(tmp_path):
+    (tmp_path / "manifest.json").write_text(json.dumps(dict(format="tmsp-shards")))
+    cfg = CollectConfig(out=str(tmp_path), **TINY)
+    with pytest.raises(ValueError, match="records no collection config"):
+        collect.check_resumable(cfg)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(backend="dask"), "backend must be one of"),
+    (dict(address="auto"), "an address needs backend ray"),
+    (dict(retries=-1), "retries >= 0"),
+])
+def test_bad_run_options_are_a_clear_error(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CollectConfig(out=str(tmp_path), **kwargs)
+
+
+def test_cli_parses_backend_address_and_retries(tmp_path):
+    cfg = parse_args(["--out", str(tmp_path), "--backend", "ray", "--address", "auto", "--retries", "1", "--workers", "3"])
+    assert (cfg.backend, cfg.address, cfg.retries, cfg.workers) == ("ray", "auto", 1, 3)
+    assert parse_args(["--out", str(tmp_path)]).backend == "local"

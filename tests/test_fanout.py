@@ -1,6 +1,10 @@
 from __future__ import annotations
 
+import json
+import logging
 import os
+import socket
+import subprocess
 import sys
 import time
 from functools import partial
@@ -8,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tmsp_gym.fanout import RAY_MISSING, run_tasks
+from tmsp_gym.fanout import RAY_MISSING, LockHeldError, driver_lock, run_tasks
 
 
 def square(x: int) -> int:
@@ -94,11 +98,63 @@ def test_ray_missing_is_a_clear_error(monkeypatch):
 
 
 def test_importing_fanout_does_not_import_ray():
-    import subprocess
-
     code = "import sys, tmsp_gym.fanout; print('ray' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, stdin=subprocess.DEVNULL)
     assert out.stdout.strip() == "False"
+
+
+# ----- the driver lock -----------------------------------------------------------------------
+def dead_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_second_driver_is_refused_while_the_first_holds_the_lock(tmp_path):
+    lock = tmp_path / "collect.lock"
+    with driver_lock(lock) as me:
+        assert json.loads(lock.read_text()) == me and me["pid"] == os.getpid()
+        assert me["host"] == socket.gethostname() and me["started"]
+        with pytest.raises(LockHeldError, match=f"pid {os.getpid()} on {socket.gethostname()}") as info:
+            with driver_lock(lock):
+                pass
+        assert f"rm {lock}" in str(info.value)
+        assert json.loads(lock.read_text()) == me  # the refused driver left the holder's lock alone
+    assert not lock.exists()
+
+
+def test_the_lock_is_released_when_the_block_raises(tmp_path):
+    lock = tmp_path / "collect.lock"
+    with pytest.raises(RuntimeError, match="crash"):
+        with driver_lock(lock):
+            raise RuntimeError("crash")
+    assert not lock.exists()
+
+
+def test_a_stale_lock_on_this_host_is_taken_over_with_a_warning(tmp_path, caplog):
+    lock = tmp_path / "collect.lock"
+    pid = dead_pid()
+    lock.write_text(json.dumps(dict(pid=pid, host=socket.gethostname(), started="2026-01-01T00:00:00+00:00")))
+    with caplog.at_level(logging.WARNING, logger="tmsp_gym.fanout"):
+        with driver_lock(lock) as me:
+            assert json.loads(lock.read_text()) == me
+    assert f"taking over the lock {lock} of pid {pid}" in caplog.text
+    assert not lock.exists()
+
+
+@pytest.mark.parametrize("content, message", [
+    (json.dumps(dict(pid=1, host="another-machine", started="x")), "pid 1 on another-machine"),  # cannot be checked
+    ("", "cannot be read as a lock"),  # a driver killed between creating and writing it
+    (json.dumps(dict(pid="1", host="h")), "cannot be read as a lock"),
+])
+def test_a_lock_that_cannot_be_known_stale_is_refused(tmp_path, content, message):
+    lock = tmp_path / "collect.lock"
+    lock.write_text(content)
+    with pytest.raises(LockHeldError, match=message):
+        with driver_lock(lock):
+            pass
+    assert lock.read_text() == content
 
 
 # ----- ray (local mode) -----------------------------------------------------------------------

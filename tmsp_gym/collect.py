@@ -9,16 +9,19 @@ the frame and candidates are of the state it left: what a filter sees when a pol
 after a failed execution, which pre-manipulation frames never show. Work is cut into shards
 of consecutive scenes that never cross a split; a shard file on disk is complete (atomic rename),
 so a killed run resumes by skipping them.
-The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
+The shards run as tasks of ``tmsp_gym.fanout.run_tasks`` (this process, a local pool or Ray), each
+retried when it raises. The driver alone writes the manifest, after each shard, under a lock file
+that keeps a second driver out of the folder; it refuses to resume a folder collected with another
+config. The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
@@ -36,6 +39,7 @@ from tmsp.storage import (
     write_shard,
 )
 from tmsp_gym.envs import TASK_FAMILIES
+from tmsp_gym.fanout import BACKENDS, driver_lock, run_tasks
 from tmsp_gym.make import get_instruction, make_env
 from tmsp_gym.policy import ChunkPolicy, PolicyFactory
 from tmsp_gym.provenance import provenance
@@ -45,6 +49,9 @@ SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
 SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
 LEAD_IN_MAX_TRIES = 10  # lead-in chunks from the reset state before the scene keeps the last state
+LOCK_NAME = "collect.lock"  # the running driver's lock file in the dataset folder
+# Fields of how a run goes, not of what it collects: a resumed run may change them.
+RUN_FIELDS = ("out", "workers", "backend", "address", "retries", "shard_index", "num_shards", "splits", "progress")
 
 
 @dataclass
@@ -67,7 +74,11 @@ class CollectConfig:
     scenes_per_shard: int = 20  # scenes per HDF5 shard
     settle_steps: int = 10  # steps holding the last action before labelling
     camera_size: int = 128  # frame width = height in pixels
-    workers: int = 1  # parallel processes
+    workers: int = 1  # parallel processes (local), or the CPUs of a local Ray (ray without --address)
+    backend: str = field(default="local", metadata={"choices": BACKENDS})  # run the shards here or on Ray
+    # with backend ray: the cluster to join ("auto": the one this machine is part of); unset: a local Ray
+    address: str | None = field(default=None, metadata={"metavar": "ADDR"})
+    retries: int = 2  # a shard whose collection raises is collected again up to this many times
     shard_index: int = 0  # collect only shard shard_index of num_shards (one machine's share)
     num_shards: int = 1
     # Collect only these splits' shards (e.g. a preset's val and test, to evaluate a checkpoint
@@ -85,11 +96,14 @@ class CollectConfig:
             raise ValueError(f"candidates must be one or more non-empty labels, got {self.candidates}")
         if not self.policy or self.lead_in == "":
             raise ValueError(f"policy must be a name or spec and lead_in None or one, got {self.policy!r}, {self.lead_in!r}")
-        if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0:
+        if self.scenes_per_shard < 1 or self.workers < 1 or self.settle_steps < 0 or self.retries < 0:
             raise ValueError(
-                f"scenes_per_shard and workers must be >= 1 and settle_steps >= 0, got "
-                f"{self.scenes_per_shard}, {self.workers}, {self.settle_steps}"
+                f"scenes_per_shard and workers must be >= 1, settle_steps and retries >= 0, got "
+                f"{self.scenes_per_shard}, {self.workers}, {self.settle_steps}, {self.retries}"
             )
+        if self.backend not in BACKENDS or (self.address is not None and self.backend != "ray"):
+            raise ValueError(f"backend must be one of {BACKENDS}, and an address needs backend ray; got "
+                             f"backend={self.backend!r}, address={self.address!r}")
         self.splits = tuple(self.splits)
         if not self.splits or not set(self.splits) <= set(SPLITS):
             raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {self.splits}")
@@ -230,23 +244,27 @@ def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
     return dict(path=job.path, samples=len(labels), successes=int(sum(labels)), timing=dict(timing))
 
 
-def _worker(args):
-    return collect_shard(*args)
-
-
 def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactory | None = None) -> dict[str, Any]:
     """Collect every shard of this machine's part that is not on disk yet, then write the manifest.
 
     ``candidates`` builds the policy whose proposals are the candidates (``cfg.policy`` names it);
-    ``lead_in``, given exactly when ``cfg.lead_in`` names one, the lead-in policy. With several
-    workers both are pickled to the worker processes. Returns a summary: shards done now / skipped,
-    samples, success fraction, stage timings.
+    ``lead_in``, given exactly when ``cfg.lead_in`` names one, the lead-in policy. Off this process
+    (several workers, or Ray) both are pickled to the workers. Raises ``LockHeldError`` while another
+    driver holds the folder's lock, and ValueError when the folder's manifest records another config.
+    Returns a summary: shards done now / skipped, samples, success fraction, stage timings.
     """
     if (lead_in is None) != (cfg.lead_in is None):
         raise ValueError(f"give a lead-in factory exactly when cfg.lead_in names one; cfg.lead_in={cfg.lead_in!r}, "
                          f"factory {'given' if lead_in is not None else 'None'}")
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    with driver_lock(out / LOCK_NAME):
+        check_resumable(cfg)
+        return _collect_locked(cfg, candidates, lead_in)
+
+
+def _collect_locked(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactory | None) -> dict[str, Any]:
+    out = Path(cfg.out)
     write_json_atomic(out / "collect_config.json", asdict(cfg))
     for stale in out.glob("*.h5.tmp"):
         stale.unlink()  # left by a killed run; its shard is redone
@@ -261,41 +279,55 @@ def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactor
     for r in results:
         _add_timing(timing, **r["timing"])
     samples = sum(r["samples"] for r in results)
-    return dict(
-        shards_collected=len(results),
-        shards_skipped=len(mine) - len(todo),
-        samples_collected=samples,
-        success_fraction=(sum(r["successes"] for r in results) / samples) if samples else None,
-        timing=dict(timing),
-        manifest=manifest,
-    )
+    return dict(shards_collected=len(results), shards_skipped=len(mine) - len(todo), samples_collected=samples,
+                success_fraction=(sum(r["successes"] for r in results) / samples) if samples else None,
+                timing=dict(timing), manifest=manifest)
 
 
 def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, policies: tuple[PolicyFactory, PolicyFactory | None],
               on_shard=lambda: None) -> list[dict[str, Any]]:
+    """Collect the ``todo`` shards on ``cfg.backend``; ``on_shard`` runs in this process after each."""
     total = sum(j.count for j in todo) * len(cfg.candidates)
     bar = tqdm(total=total, unit="sample", disable=not cfg.progress, desc="collect", smoothing=0.05)
-    results: list[dict[str, Any]] = []
-    successes = 0
+    samples = successes = 0
 
-    def done(r):
-        nonlocal successes
-        results.append(r)
-        successes += r["successes"]
+    def done(_index: int, r: dict[str, Any]) -> None:
+        nonlocal samples, successes
+        samples, successes = samples + r["samples"], successes + r["successes"]
         bar.update(r["samples"])
-        bar.set_postfix(success=f"{successes / max(1, sum(x['samples'] for x in results)):.2f}")
+        bar.set_postfix(success=f"{successes / max(1, samples):.2f}")
         on_shard()
 
-    if cfg.workers == 1 or len(todo) <= 1:
-        for job in todo:
-            done(collect_shard(job, cfg, *policies))
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(cfg.workers, len(todo))) as pool:
-            for r in pool.imap_unordered(_worker, [(j, cfg, *policies) for j in todo]):
-                done(r)
-    bar.close()
-    return results
+    one_shard = partial(collect_shard, cfg=cfg, candidates=policies[0], lead_in=policies[1])
+    try:
+        return run_tasks(one_shard, todo, backend=cfg.backend, workers=cfg.workers, address=cfg.address,
+                         retries=cfg.retries, on_result=done)
+    finally:
+        bar.close()
+
+
+def check_resumable(cfg: CollectConfig) -> None:
+    """Refuse (ValueError) to add shards to a folder whose manifest was collected with another config.
+
+    Only what decides the shards' contents is compared (not ``RUN_FIELDS``: workers, backend, which
+    shards or splits this run takes). A folder without a manifest is a new collection.
+    """
+    path = Path(cfg.out) / "manifest.json"
+    if not path.exists():
+        return
+    try:
+        recorded = json.loads(path.read_text()).get("config")
+    except (OSError, ValueError, AttributeError):
+        recorded = None
+    if not isinstance(recorded, dict):
+        raise ValueError(f"{path} records no collection config to check this run against: collect into "
+                         f"another --out, or delete the manifest to resume without the check")
+    here = json.loads(json.dumps(asdict(cfg), default=str))  # tuples as the JSON lists recorded
+    differ = [f"{k}: {recorded.get(k, 'not recorded')!r} there, {v!r} here" for k, v in here.items()
+              if k not in RUN_FIELDS and recorded.get(k, "not recorded") != v]
+    if differ:
+        raise ValueError(f"{cfg.out} was collected with another config ({'; '.join(differ)}): resuming would "
+                         f"mix two datasets; collect into another --out, or run with the recorded values")
 
 
 def write_manifest(cfg: CollectConfig) -> dict[str, Any]:

@@ -1,18 +1,26 @@
 """Fan a list of independent tasks out to local processes or a Ray cluster, with retries.
 
-    results = run_tasks(collect_one, jobs, backend="ray", address="auto", on_result=write_row)
+    with driver_lock(out / "collect.lock"):   # one driver per output folder
+        results = run_tasks(collect_one, jobs, backend="ray", address="auto", on_result=write_row)
 
 ``fn`` runs on the workers; ``on_result`` runs in the calling process (the driver) as each result
-arrives, so the driver is the only writer of shared files (a manifest, a JSONL log). Ray is an
-optional extra (``pip install 'tmsp-gym[ray]'``), imported only when ``backend="ray"`` is asked for.
+arrives, so the driver is the only writer of shared files (a manifest, a JSONL log), and
+``driver_lock`` keeps a second driver out of the folder. Ray is an optional extra
+(``pip install 'tmsp-gym[ray]'``), imported only when ``backend="ray"`` is asked for.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+import os
+import socket
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -130,3 +138,83 @@ def _run_ray(fn, tasks: list[Any], workers: int, address: str | None, retries: i
     finally:
         if started:
             ray.shutdown()
+
+
+# ----- one driver per output folder -----------------------------------------------------------
+class LockHeldError(FileExistsError):
+    """Another driver holds the lock file (or one that cannot be read is there)."""
+
+
+@contextmanager
+def driver_lock(path: str | Path) -> Iterator[dict[str, Any]]:
+    """Hold the lock file ``path`` for the with-block; yields what it records (pid, host, started).
+
+    Taken with O_CREAT | O_EXCL, so of two drivers exactly one creates it. A lock whose process is
+    gone (its host is this machine and its pid is dead) is taken over with a warning; any other is
+    refused with a ``LockHeldError`` that names its holder and how to remove it. Removed at the end
+    of the block, however it ends (a SIGKILL leaves it: the next driver on this host takes it over).
+    """
+    path = Path(path)
+    me = dict(pid=os.getpid(), host=socket.gethostname(),
+              started=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    if not _create_lock(path, me):
+        holder = _read_lock(path)
+        if holder is None or not _is_stale(holder):
+            raise LockHeldError(_held_message(path, holder))
+        log.warning("taking over the lock %s of pid %s on %s (started %s): that process is gone",
+                    path, holder["pid"], holder["host"], holder.get("started"))
+        # Re-read just before removing, so a lock another driver took over meanwhile is not removed
+        # (two drivers taking over the same stale lock within microseconds could still both succeed).
+        if _read_lock(path) == holder:
+            path.unlink(missing_ok=True)
+        if not _create_lock(path, me):
+            raise LockHeldError(_held_message(path, _read_lock(path)))
+    try:
+        yield me
+    finally:
+        if _read_lock(path) == me:  # ours still: a lock another driver holds is left alone
+            path.unlink(missing_ok=True)
+
+
+def _create_lock(path: Path, record: dict[str, Any]) -> bool:
+    """Create ``path`` holding ``record`` as JSON; False if it exists."""
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        json.dump(record, f)
+    return True
+
+
+def _read_lock(path: Path) -> dict[str, Any] | None:
+    """The lock's record; None when it is gone, unreadable or not a pid + host record."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("pid"), int) or not isinstance(record.get("host"), str):
+        return None
+    return record
+
+
+def _is_stale(holder: dict[str, Any]) -> bool:
+    """Whether the holder's process is known to be gone: on this host, and its pid not running."""
+    if holder["host"] != socket.gethostname():
+        return False  # another machine's process cannot be checked from here
+    try:
+        os.kill(holder["pid"], 0)  # signal 0: checks the process exists, sends nothing
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False  # exists, another user's
+    return False
+
+
+def _held_message(path: Path, holder: dict[str, Any] | None) -> str:
+    if holder is None:
+        return (f"{path} is there but cannot be read as a lock (pid and host): if no driver is writing "
+                f"{path.parent}, delete it (rm {path}) and run again")
+    return (f"{path.parent} is being written by another driver: pid {holder['pid']} on {holder['host']}, "
+            f"started {holder.get('started')} ({path}); wait for it, or if that process is gone, delete "
+            f"the lock (rm {path}) and run again")
