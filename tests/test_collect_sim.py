@@ -1,4 +1,4 @@
-"""The collector end to end on the real simulator: a short collection, resume after SIGKILL."""
+"""The collector end to end on the real simulator: a short collection, resume after SIGKILL, the Ray backend."""
 
 from __future__ import annotations
 
@@ -22,18 +22,24 @@ REPO = Path(__file__).resolve().parent.parent
 SCRIPT = REPO / "scripts" / "collect_dataset.py"
 
 
-def collect_cmd(out: Path, scenes: int, env_ids=("TMSPPick-v1",), candidates=("expert", "failure")):
-    return [
-        sys.executable, str(SCRIPT), "--out", str(out), "--scenes", str(scenes), "--seed", "7",
-        "--scenes-per-shard", "1", "--no-progress", "--env-ids", *env_ids, "--candidates", *candidates,
-    ]
+def collect_args(out: Path, scenes: int, env_ids=("TMSPPick-v1",), candidates=("expert", "failure")) -> list[str]:
+    return ["--out", str(out), "--scenes", str(scenes), "--seed", "7", "--scenes-per-shard", "1", "--no-progress",
+            "--env-ids", *env_ids, "--candidates", *candidates]
+
+
+def collect_cmd(out: Path, scenes: int, **kwargs) -> list[str]:
+    return [sys.executable, str(SCRIPT), *collect_args(out, scenes, **kwargs)]
+
+
+SMALL = dict(scenes=6, env_ids=("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"), candidates=("expert", "expert", "failure", "failure"))
 
 
 def shard_contents(root: Path) -> dict[str, list]:
     out = {}
     for path in sorted(root.glob("*.h5")):
         out[path.name] = [
-            (sc.seed, sc.instruction, [(s.mode, s.label, s.planned.tobytes(), s.executed.tobytes()) for s in sc.samples])
+            (sc.seed, sc.instruction, sc.frame.tobytes(),
+             [(s.mode, s.label, s.planned.tobytes(), s.executed.tobytes()) for s in sc.samples])
             for sc in read_shard(path)
         ]
     return out
@@ -42,8 +48,7 @@ def shard_contents(root: Path) -> dict[str, list]:
 @pytest.fixture(scope="module")
 def small_collection(tmp_path_factory):
     out = tmp_path_factory.mktemp("collect") / "ds"
-    cmd = collect_cmd(out, 6, env_ids=("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"),
-                      candidates=("expert", "expert", "failure", "failure"))
+    cmd = collect_cmd(out, **SMALL)
     done = subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     return out, done.stdout
@@ -71,6 +76,38 @@ def test_small_collection_is_real_and_labelled(small_collection):
     for it in items:
         by_scene.setdefault(it["seed"], set()).add(it["label"])
     assert any(len(labels) == 2 for labels in by_scene.values())
+
+
+class FailOnce:
+    """A candidate factory whose first call, over all processes, raises (the one that creates
+    ``marker``); the others build ``inner``'s policy."""
+
+    def __init__(self, marker: str, inner):
+        self.marker, self.inner = marker, inner
+
+    def __call__(self, env, rng):
+        try:
+            os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            return self.inner(env, rng)
+        raise RuntimeError("a simulator crash in the first shard task")
+
+
+def test_ray_backend_retries_a_failed_shard_and_collects_the_local_backends_shards(small_collection, tmp_path):
+    from agents.factories import CandidateSlotsFactory
+    from scripts.collect_dataset import parse_args
+    from tmsp_gym.collect import collect
+
+    reference, _ = small_collection
+    out, marker = tmp_path / "ray", tmp_path / "failed-once"
+    cfg = parse_args([*collect_args(out, **SMALL), "--backend", "ray", "--workers", "2"])  # a local Ray of 2 CPUs
+    summary = collect(cfg, FailOnce(str(marker), CandidateSlotsFactory(cfg.candidates)))
+    assert marker.exists() and summary["shards_collected"] == 6 and summary["samples_collected"] == 24
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and manifest["config"]["backend"] == "ray"
+    assert_checksums_are_the_files(out)
+    assert shard_contents(out) == shard_contents(reference)  # the same frames, chunks and labels
+    assert not (out / "collect.lock").exists()
 
 
 def assert_checksums_are_the_files(root: Path) -> None:
