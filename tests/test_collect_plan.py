@@ -124,11 +124,15 @@ def test_cli_refuses_no_scenes_and_names_bc_slots(tmp_path, capsys):
         parse_args(["--out", str(tmp_path), "--candidates", "bc_greedy"])
 
 
-def write_fake_shard(job: collect.ShardJob, rng: np.random.Generator) -> None:
+def fake_scenes(job: collect.ShardJob, rng: np.random.Generator) -> list:
     scenes = make_scenes(rng, n_scenes=job.count, k=4, frame_size=16)
     for i, scene in enumerate(scenes):
         scene.seed = job.first + i  # unique, as the collector's
-    write_shard(job.path, scenes, dict(split=job.split, first=job.first, count=job.count))
+    return scenes
+
+
+def write_fake_shard(job: collect.ShardJob, rng: np.random.Generator) -> None:
+    write_shard(job.path, fake_scenes(job, rng), dict(split=job.split, first=job.first, count=job.count))
 
 
 def test_manifest_records_each_shards_sha256_hashing_each_once(tmp_path, monkeypatch):
@@ -182,16 +186,15 @@ TINY = dict(split_scenes=(2, 1, 0), scenes_per_shard=1, camera_size=16, candidat
 
 
 def fake_shard(failures: list[str] | None = None, fail_times: int = 0):
-    """A stand-in for ``collect.collect_shard`` writing a fake shard; raises its first ``fail_times`` calls
-    (recording each call's shard in ``failures``)."""
+    """A stand-in for ``collect.collect_shard`` returning fake scenes (and writing nothing, as a worker);
+    raises its first ``fail_times`` calls (recording each call's shard in ``failures``)."""
     rng = np.random.default_rng(3)
 
     def collect_shard(job, cfg, candidates, lead_in):
         if failures is not None and len(failures) < fail_times:
             failures.append(Path(job.path).name)
             raise RuntimeError(f"the simulator crashed in {Path(job.path).name}")
-        write_fake_shard(job, rng)
-        return dict(path=job.path, samples=job.count * 4, successes=0, timing=dict(scenes=job.count))
+        return dict(scenes=fake_scenes(job, rng), timing=dict(scenes=job.count))
 
     return collect_shard
 
@@ -202,6 +205,7 @@ def test_a_shard_that_raises_once_is_retried_and_the_manifest_is_complete(tmp_pa
     summary = collect.collect(CollectConfig(out=str(tmp_path), **TINY), CandidateSlotsFactory(TINY["candidates"]))
     assert failures == ["train-0000000-0000000.h5"]  # the first shard failed once, then was collected
     assert summary["shards_collected"] == 3 and summary["manifest"]["complete"]
+    assert summary["samples_collected"] == 12 and summary["timing"] == dict(scenes=3)
     assert validate_dataset(tmp_path)["ok"]
     assert not (tmp_path / collect.LOCK_NAME).exists()
 

@@ -38,8 +38,8 @@ def shard_contents(root: Path) -> dict[str, list]:
     out = {}
     for path in sorted(root.glob("*.h5")):
         out[path.name] = [
-            (sc.seed, sc.instruction, sc.frame.tobytes(),
-             [(s.mode, s.label, s.planned.tobytes(), s.executed.tobytes()) for s in sc.samples])
+            (sc.seed, sc.instruction, [(s.mode, s.label, s.planned.tobytes(), s.executed.tobytes()) for s in sc.samples],
+             sc.frame.tobytes())
             for sc in read_shard(path)
         ]
     return out

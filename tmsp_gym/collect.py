@@ -8,11 +8,10 @@ own ``evaluate()["success"]``. The candidates come from a policy the caller give
 the frame and candidates are of the state it left: what a filter sees when a policy is asked again
 after a failed execution, which pre-manipulation frames never show. Work is cut into shards
 of consecutive scenes that never cross a split; a shard file on disk is complete (atomic rename),
-so a killed run resumes by skipping them.
-The shards run as tasks of ``tmsp_gym.fanout.run_tasks`` (this process, a local pool or Ray), each
-retried when it raises. The driver alone writes the manifest, after each shard, under a lock file
-that keeps a second driver out of the folder; it refuses to resume a folder collected with another
-config. The manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
+so a killed run resumes by skipping them. Shards are tasks of ``tmsp_gym.fanout.run_tasks`` (here,
+a local pool or Ray), retried when they raise, that return their scenes: the driver alone writes the
+folder, holding its lock file, and refuses to resume one collected with another config. The
+manifest records each complete shard's SHA-256, taken once, when the shard is first seen complete.
 """
 
 from __future__ import annotations
@@ -216,10 +215,11 @@ def _add_timing(timing: dict[str, float], **amounts: float) -> None:
         timing[key] = amount + timing.get(key, 0)
 
 
-# ----- workers ---------------------------------------------------------------------------------
+# ----- workers and the driver ------------------------------------------------------------------
 def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
                   lead_in: PolicyFactory | None = None) -> dict[str, Any]:
-    """Collect and write one shard; returns its counts and stage timings.
+    """Collect one shard's scenes (the task a worker runs); returns ``scenes`` and stage ``timing``
+    for the driver to write (``save_shard``), so workers need no access to the dataset folder.
 
     Each shard gets fresh envs: PhysX keeps a little history across resets (contact caches), so a
     shard collected after other work could differ at 1e-7 from the same shard collected first. Fresh
@@ -238,10 +238,17 @@ def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
     finally:
         for env in envs.values():
             env.close()
-    meta = dict(split=job.split, first=job.first, count=job.count, timing=dict(timing))
-    write_shard(job.path, scenes, meta)
+    return dict(scenes=scenes, timing=dict(timing))
+
+
+def save_shard(job: ShardJob, result: dict[str, Any]) -> dict[str, Any]:
+    """Write the shard ``collect_shard`` returned (in the driver); turns ``result`` into the shard's
+    counts and timings in place, dropping its scenes (``run_tasks`` keeps every result to the end)."""
+    scenes = result.pop("scenes")
+    write_shard(job.path, scenes, dict(split=job.split, first=job.first, count=job.count, timing=result["timing"]))
     labels = [s.label for sc in scenes for s in sc.samples]
-    return dict(path=job.path, samples=len(labels), successes=int(sum(labels)), timing=dict(timing))
+    result.update(path=job.path, samples=len(labels), successes=int(sum(labels)))
+    return result
 
 
 def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactory | None = None) -> dict[str, Any]:
@@ -260,21 +267,16 @@ def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactor
     out.mkdir(parents=True, exist_ok=True)
     with driver_lock(out / LOCK_NAME):
         check_resumable(cfg)
-        return _collect_locked(cfg, candidates, lead_in)
-
-
-def _collect_locked(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactory | None) -> dict[str, Any]:
-    out = Path(cfg.out)
-    write_json_atomic(out / "collect_config.json", asdict(cfg))
-    for stale in out.glob("*.h5.tmp"):
-        stale.unlink()  # left by a killed run; its shard is redone
-    mine = [j for j in plan_shards(cfg)[cfg.shard_index :: cfg.num_shards] if j.split in cfg.splits]
-    todo = [j for j in mine if not shard_is_done(j.path)]
-    # The manifest is kept current after every shard: a killed run leaves a dataset that validates
-    # (with its missing shards listed) and that training can already read.
-    write_manifest(cfg)
-    results = _run_jobs(todo, cfg, (candidates, lead_in), on_shard=lambda: write_manifest(cfg))
-    manifest = write_manifest(cfg)
+        write_json_atomic(out / "collect_config.json", asdict(cfg))
+        for stale in out.glob("*.h5.tmp"):
+            stale.unlink()  # left by a killed run; its shard is redone
+        mine = [j for j in plan_shards(cfg)[cfg.shard_index :: cfg.num_shards] if j.split in cfg.splits]
+        todo = [j for j in mine if not shard_is_done(j.path)]
+        # The manifest is kept current after every shard: a killed run leaves a dataset that validates
+        # (with its missing shards listed) and that training can already read.
+        write_manifest(cfg)
+        results = _run_jobs(todo, cfg, (candidates, lead_in), on_shard=lambda: write_manifest(cfg))
+        manifest = write_manifest(cfg)
     timing: dict[str, float] = {}
     for r in results:
         _add_timing(timing, **r["timing"])
@@ -286,13 +288,14 @@ def _collect_locked(cfg: CollectConfig, candidates: PolicyFactory, lead_in: Poli
 
 def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, policies: tuple[PolicyFactory, PolicyFactory | None],
               on_shard=lambda: None) -> list[dict[str, Any]]:
-    """Collect the ``todo`` shards on ``cfg.backend``; ``on_shard`` runs in this process after each."""
+    """Collect the ``todo`` shards on ``cfg.backend``, writing each here as it arrives, then ``on_shard()``."""
     total = sum(j.count for j in todo) * len(cfg.candidates)
     bar = tqdm(total=total, unit="sample", disable=not cfg.progress, desc="collect", smoothing=0.05)
     samples = successes = 0
 
-    def done(_index: int, r: dict[str, Any]) -> None:
+    def done(index: int, r: dict[str, Any]) -> None:
         nonlocal samples, successes
+        save_shard(todo[index], r)
         samples, successes = samples + r["samples"], successes + r["successes"]
         bar.update(r["samples"])
         bar.set_postfix(success=f"{successes / max(1, samples):.2f}")
