@@ -73,7 +73,7 @@ def test_local_retries_a_task_that_fails_once(tmp_path, workers):
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_local_without_retries_the_exception_ends_the_run(tmp_path, workers):
-    with pytest.raises(RuntimeError, match="first attempt of 0"):
+    with pytest.raises(RuntimeError, match="first attempt of [01]"):  # in a pool, whichever fails first
         run_tasks(fail_first_attempt, [(str(tmp_path / "m0"), 0), (str(tmp_path / "m1"), 1)], workers=workers, retries=0)
     with pytest.raises(ValueError, match="task 1 always fails"):
         run_tasks(always_fail, [1], retries=2)
