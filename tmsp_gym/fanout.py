@@ -42,7 +42,8 @@ def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, backend: str = 
 
     backend "local": ``workers == 1`` runs the tasks here in order, ``workers > 1`` in a pool of that
     many spawned processes. backend "ray": joins the cluster at ``address`` ("auto": the one this
-    machine belongs to), or with no address starts a local Ray with ``workers`` CPUs (an already
+    machine belongs to; its CPUs decide how many tasks run at once, one CPU each), or with no
+    address starts a local Ray with ``workers`` CPUs (an already
     initialised Ray is used as it is); one Ray task per item, which Ray also retries when its worker
     process dies. A Ray this call started is shut down before it returns.
     """
