@@ -5,36 +5,34 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp_gym.bench_report import markdown_table, pool_cells, summarise_cell
-from tmsp_gym.benchmark import BenchConfig, config_dict, pool_runs
+from tmsp_gym.bench_report import markdown_table, report_cells
+from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK, BenchConfig, config_dict, pool_runs
 
 MODES = ("off", "reject")
 
 
 def episode(seed: int, mode: str) -> dict:
-    """A made-up episode whose counts depend on its seed and mode."""
+    """A made-up episode record whose counts depend on its seed and mode."""
     rng = np.random.default_rng(seed + (0 if mode == "off" else 1))
     executed = int(rng.integers(1, 4))
     wasted = int(rng.integers(0, executed + 1))
     rejected = 0 if mode == "off" else int(rng.integers(0, 3))
     false = int(rng.integers(0, rejected + 1))
-    return dict(seed=seed, proposals=executed + rejected, decisions=executed + rejected, executed=executed,
-                rejected=rejected, wasted_executions=wasted, executed_steps=40 * executed, wasted_steps=40 * wasted,
-                execution_time_s=0.3 * executed, wasted_time_s=0.3 * wasted, decision_time_s=0.05,
-                true_rejections=rejected - false, false_rejections=false, replans=0,
-                attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
+    counts = dict(proposals=executed + rejected, decisions=executed + rejected, executed=executed,
+                  rejected=rejected, wasted_executions=wasted, executed_steps=40 * executed, wasted_steps=40 * wasted,
+                  execution_time_s=0.3 * executed, wasted_time_s=0.3 * wasted, decision_time_s=0.05,
+                  true_rejections=rejected - false, false_rejections=false, replans=0,
+                  attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
+    proposals = dict(p=[seed / 1000 % 1], success=[seed % 2 == 0], failures_before=[seed % 3], rejections_before=[seed % 2])
+    return dict(task="TMSPPick-v1", policy="noisy_expert", mode=mode, seed=seed, counts=counts, proposals=proposals)
 
 
 def run(seeds: list[int], block: int, threshold: float = 0.7, modes: tuple[str, ...] = MODES) -> dict:
     """A benchmark result shaped as run_benchmark's, for one task/policy cell."""
-    cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",),
-                      raise_per_failure=0.0)
-    cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in modes}
-    cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds],
-                                 failures_before=[s % 3 for s in seeds], rejections_before=[s % 2 for s in seeds])
-                         for m in modes}
-    cells = {"TMSPPick-v1/noisy_expert": summarise_cell(cell, cfg)}
-    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=pool_cells(cells, cfg))
+    cfg = BenchConfig(modes=modes, episodes=len(seeds), blocks=(block,), policies=("noisy_expert",),
+                      env_ids=("TMSPPick-v1",), raise_per_failure=0.0)
+    report = report_cells([episode(s, m) for s in seeds for m in modes], modes, cfg.sweep)
+    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, **report)
 
 
 def test_pooling_blocks_equals_one_run_over_all_their_episodes():
@@ -43,6 +41,8 @@ def test_pooling_blocks_equals_one_run_over_all_their_episodes():
     assert pooled["seeds"] == whole["seeds"] and pooled["runs"] == 2
     assert pooled["pooled"] == whole["pooled"]
     assert pooled["cells"] == whole["cells"]
+    assert pooled["auroc_all"] == whole["auroc_all"] and pooled["auroc_all_ci"] == whole["auroc_all_ci"]
+    assert pooled["config"]["blocks"] == [0, 1] and pooled["role"] == "report"
     assert "| all | reject |" in markdown_table(pooled)
 
 
@@ -69,6 +69,19 @@ def test_runs_of_other_policies_are_refused(key, value):
     other["config"][key] = value
     with pytest.raises(ValueError, match=key):
         pool_runs([run([10, 11], 0), other])
+
+
+def test_a_dev_run_makes_the_pool_a_dev_result():
+    dev = run([20, 21], 1)
+    dev["config"]["role"] = "dev"
+    assert pool_runs([run([10, 11], 0), dev])["role"] == "dev"
+
+
+def test_runs_whose_proposals_carry_no_seeds_are_refused():
+    bare = run([10, 11], 0)
+    del bare["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["off"]["seed"]
+    with pytest.raises(ValueError, match="carry no episode seeds"):
+        pool_runs([bare])
 
 
 def test_auroc_by_state_splits_first_proposals_from_those_after_a_failure():
@@ -146,7 +159,8 @@ def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_p
 def closed_loop_run(threshold: float, raise_per_failure: float, cut: float, false_rate: float, block: int = 1,
                     checkpoint: str | None = None) -> dict:
     """A reject-mode result with the given pooled figures (what closed_loop_points reads)."""
-    return dict(threshold=threshold, config=dict(checkpoint=checkpoint, seed=block, episodes=8,
+    return dict(threshold=threshold, seeds=[EVAL_SEED_BASE + block * SEEDS_PER_BLOCK + i for i in range(8)],
+                config=dict(checkpoint=checkpoint, blocks=[block], episodes=8,
                                                  raise_per_failure=raise_per_failure),
                 pooled=dict(reject=dict(vs_off=dict(wasted_execution_reduction=cut, false_rejection_rate=false_rate))))
 
@@ -164,7 +178,7 @@ def test_the_closed_loop_point_for_a_budget_cuts_most_within_it():
     assert operating_point_for_budget(points, 0.2)["threshold"] == 0.5
     with pytest.raises(ValueError, match="no closed-loop run keeps false rejections within 1%"):
         operating_point_for_budget(points, 0.01)
-    with pytest.raises(ValueError, match="must share checkpoint, episode block"):
+    with pytest.raises(ValueError, match="must share checkpoint, episode blocks"):
         closed_loop_points([CLOSED[0], closed_loop_run(0.5, 0.0, 0.5, 0.1, block=2)])
     off_only = dict(CLOSED[0], pooled={})
     with pytest.raises(ValueError, match=r"runs \[1\] have no reject mode"):

@@ -2,23 +2,35 @@
 policies with the filter off, in "reject" mode and in "replan" mode, every rejection audited. The
 policies come from the caller as factories (``tmsp_gym.policy.PolicyFactory``), by name.
 
+The unit of work is one episode (task, policy, mode, seed): an ``EpisodeJob`` that
+``run_episode_job`` runs in any process (envs and the predictor built once per process) and that
+returns a plain record. The jobs fan out through ``tmsp_gym.fanout.run_tasks`` (local processes or
+Ray); with a log (``tmsp_gym.bench_log``) each finished episode is kept as it ends, and a run
+continues where a killed one stopped. Every figure is pooled from the episode records
+(``tmsp_gym.bench_report``).
+
 "off" is the same wrapper with threshold 0 (every scorable proposal runs, and its p_success is
 still recorded), so all three modes share one code path and one accounting.
 """
 
 from __future__ import annotations
 
+import atexit
+import json
 import logging
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from tmsp import TMSPPredictor
-from tmsp_gym.bench_report import ProposalLog, auroc, auroc_by_state, pool_cells, summarise_cell
+from tmsp_gym.bench_log import EpisodeLog, episode_key
+from tmsp_gym.bench_report import ProposalLog, records_of, report_cells
+from tmsp_gym.fanout import run_tasks
 from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 from tmsp_gym.make import make_env
 from tmsp_gym.policy import PolicyFactory
@@ -26,8 +38,11 @@ from tmsp_gym.sim import render_frame
 
 log = logging.getLogger(__name__)
 MODES = ("off", "reject", "replan")
+ROLES = ("report", "dev")
+TMSP_TASKS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
+STOCK_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1", "PullCube-v1", "LiftPegUpright-v1")
 EVAL_SEED_BASE = 700_000  # disjoint from the dataset's and the BC policy's scenes
-SEEDS_PER_BLOCK = 10_000  # block B (--seed B) runs episode seeds EVAL_SEED_BASE + B * SEEDS_PER_BLOCK + i
+SEEDS_PER_BLOCK = 10_000  # block B runs episode seeds EVAL_SEED_BASE + B * SEEDS_PER_BLOCK + i
 # Every episode rebuilds its scene (~0.2 s): a reset alone keeps something of the earlier episodes in
 # the physics scene, so an episode's outcome would depend on what ran before it in the process.
 FRESH_SCENE = {"reconfigure": True}
@@ -35,16 +50,18 @@ FRESH_SCENE = {"reconfigure": True}
 
 @dataclass
 class BenchConfig:
-    """What the filter benchmark runs: envs, policies, filter modes, episodes, budgets and threshold sweep.
+    """What the filter benchmark runs: tasks, policies, filter modes, episode blocks, budgets and sweep.
 
-    ``policies`` name the caller's policy factories (``run_benchmark``'s mapping), each a cell per
-    env; ``policy_args`` records how the caller built them (e.g. a checkpoint), for provenance.
+    ``policies`` name the caller's policy factories (``run_benchmark``'s mapping); each runs in the
+    tasks it supports (its ``env_ids``, see tmsp_gym.policy). ``policy_args`` records how the caller
+    built them (e.g. a checkpoint), for provenance. ``role`` "report" refuses the blocks the
+    checkpoint's operating point was chosen on; "dev" runs anywhere (docs/BENCHMARKS.md, protocol).
     """
 
-    env_ids: tuple[str, ...] = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")  # tasks
-    policies: tuple[str, ...] = ("noisy_expert", "bc")  # the caller's proposing policies, by name
+    env_ids: tuple[str, ...] = TMSP_TASKS + STOCK_TASKS  # tasks
+    policies: tuple[str, ...] = ("noisy_expert", "bc", "motion_planner")  # the caller's policies, by name
     modes: tuple[str, ...] = field(default=MODES, metadata={"choices": MODES})  # filter modes (off: no filter)
-    episodes: int = 8  # episodes per env and policy
+    episodes: int = 8  # episodes per block, task and policy
     budget: int = 3  # executed chunks per episode
     max_proposals: int = 8  # step() calls per episode, so a filter that rejects everything ends too
     threshold: float | None = None  # decision threshold; None: the checkpoint's calibrated one
@@ -52,7 +69,9 @@ class BenchConfig:
     raise_per_failure: float | None = None
     max_replans: int = 2  # "replan" mode: rounds of new proposals before the fallback
     candidates_per_round: int = 2  # "replan" mode: proposals scored together per round
-    seed: int = 0  # episode seed block: seeds EVAL_SEED_BASE + seed * SEEDS_PER_BLOCK + i
+    # Episode seed blocks, pooled: block B runs seeds EVAL_SEED_BASE + B * SEEDS_PER_BLOCK + i.
+    blocks: tuple[int, ...] = (0,)
+    role: str = field(default="report", metadata={"choices": ROLES})  # report: never on the checkpoint's dev blocks
     checkpoint: str | None = None  # predictor checkpoint folder; None: the shipped one
     policy_args: dict[str, Any] = field(default_factory=dict)
     settle_steps: int = 10  # steps holding the last action before reading success
@@ -61,6 +80,7 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         self.env_ids, self.policies, self.modes = tuple(self.env_ids), tuple(self.policies), tuple(self.modes)
+        self.blocks = tuple(int(b) for b in self.blocks)
         bad = [m for m in self.modes if m not in MODES] + [p for p in self.policies if not isinstance(p, str) or not p]
         if bad or not self.modes or not self.policies or not self.env_ids or len(set(self.policies)) < len(self.policies):
             raise ValueError(f"modes from {MODES} and distinct policy names, none empty; got {self.modes}, {self.policies}")
@@ -68,6 +88,37 @@ class BenchConfig:
             raise ValueError("modes must include 'off': reductions are measured against it")
         if self.episodes < 1 or self.budget < 1 or self.max_proposals < self.budget:
             raise ValueError(f"episodes, budget >= 1 and max_proposals >= budget; got {self.episodes}, {self.budget}, {self.max_proposals}")
+        if not self.blocks or min(self.blocks) < 0 or len(set(self.blocks)) < len(self.blocks):
+            raise ValueError(f"blocks must be distinct episode blocks >= 0, at least one; got {self.blocks}")
+        if self.episodes > SEEDS_PER_BLOCK:
+            raise ValueError(f"a block holds {SEEDS_PER_BLOCK} episodes, got episodes={self.episodes}")
+        if self.role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {self.role!r}")
+
+    @property
+    def seeds(self) -> list[int]:
+        """The episode seeds of every block, block by block."""
+        return [EVAL_SEED_BASE + b * SEEDS_PER_BLOCK + i for b in self.blocks for i in range(self.episodes)]
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode to run anywhere: the task, the policy (name and picklable factory), the filter
+    mode, the seed, the threshold it applies and the run's config (budgets, filter settings)."""
+
+    task: str
+    policy: str
+    mode: str
+    seed: int
+    factory: PolicyFactory
+    env_kwargs: tuple[tuple[str, Any], ...]
+    threshold: float
+    cfg: BenchConfig
+
+    @property
+    def key(self) -> tuple[str, str, str, int]:
+        """(task, policy, mode, seed), as the episode log keys its records."""
+        return (self.task, self.policy, self.mode, self.seed)
 
 
 def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig, proposals: ProposalLog,
@@ -92,6 +143,210 @@ def run_episode(filtered: TMSPSafetyFilter, policy, seed: int, cfg: BenchConfig,
     return dict(seed=seed, **filtered.stats.to_dict())
 
 
+# ----- one episode in any process: envs and the predictor built once per process ----------------
+_ENVS: dict[str, Any] = {}
+_PREDICTORS: dict[str | None, TMSPPredictor] = {}
+
+
+def load_predictor(checkpoint: str | None) -> TMSPPredictor:
+    """The predictor of ``checkpoint``, loaded once per process."""
+    if checkpoint not in _PREDICTORS:
+        _PREDICTORS[checkpoint] = TMSPPredictor.from_pretrained(checkpoint)
+    return _PREDICTORS[checkpoint]
+
+
+def _env_for(job: EpisodeJob):
+    key = json.dumps([job.task, job.env_kwargs], default=str)
+    if key not in _ENVS:
+        if not _ENVS:
+            atexit.register(close_envs)
+        env = make_env(job.task, cpu_gym_wrapper=True, **dict(job.env_kwargs))
+        _ENVS[key] = env
+        _warm_up(env, load_predictor(job.cfg.checkpoint))
+    return key, _ENVS[key]
+
+
+def close_envs() -> None:
+    """Close the envs this process built for episode jobs."""
+    while _ENVS:
+        _, env = _ENVS.popitem()
+        env.close()
+
+
+def play_episode(job: EpisodeJob) -> tuple[dict[str, Any], dict[str, list]]:
+    """Run ``job``'s episode: its counts (``EpisodeStats``) and its logged proposals."""
+    key, env = _env_for(job)
+    try:
+        cfg = job.cfg
+        # The same policy randomness per episode in every mode: the first proposal is identical.
+        policy = job.factory(env, np.random.default_rng(job.seed))
+        filtered = TMSPSafetyFilter(
+            env, load_predictor(cfg.checkpoint), threshold=job.threshold,
+            mode="replan" if job.mode == "replan" else "reject", proposer=policy if job.mode == "replan" else None,
+            config=FilterConfig(raise_per_failure=cfg.raise_per_failure, max_replans=cfg.max_replans,
+                                candidates_per_round=cfg.candidates_per_round, audit=job.mode != "off",
+                                max_rejections=None, settle_steps=cfg.settle_steps))
+        proposals = ProposalLog()
+        counts = run_episode(filtered, policy, job.seed, cfg, proposals)
+    except Exception:
+        _ENVS.pop(key).close()  # the next episode gets a fresh env, not one left in an unknown state
+        raise
+    counts.pop("seed")
+    return counts, asdict(proposals)
+
+
+def run_episode_job(job: EpisodeJob) -> dict[str, Any]:
+    """The episode record of ``job`` in the simulator (``record_episode`` of ``play_episode``)."""
+    return record_episode(job, play_episode)
+
+
+def record_episode(job: EpisodeJob, play: Callable[[EpisodeJob], tuple[dict, dict]]) -> dict[str, Any]:
+    """The episode record of ``job`` played by ``play``: its task, policy, mode and seed with its
+    ``counts`` and ``proposals``, or with ``error`` (the exception's type and text) when the
+    simulator or the policy raised, so one bad episode does not end the run."""
+    head = dict(task=job.task, policy=job.policy, mode=job.mode, seed=job.seed)
+    try:
+        counts, proposals = play(job)
+    except Exception as e:
+        log.warning("episode %s raised %s: %s", job.key, type(e).__name__, e)
+        return dict(head, error=f"{type(e).__name__}: {e}")
+    return dict(head, counts=counts, proposals=proposals)
+
+
+def _warm_up(env, predictor) -> None:
+    """A process's first render compiles shaders (~10 s): pay it before anything is timed."""
+    env.reset(seed=0)
+    frame, k, e = render_frame(env)
+    predictor.predict_proba(frame[None], ["warm up"], [np.zeros((2, 8), np.float32)], cameras=[(k, e)])
+
+
+EpisodeFn = Callable[[EpisodeJob], dict[str, Any]]
+
+
+# ----- the run ---------------------------------------------------------------------------------
+def plan_cells(cfg: BenchConfig, policies: Mapping[str, PolicyFactory]) -> list[tuple[str, str, dict[str, Any]]]:
+    """The (task, policy, env kwargs) cells: every task of the run that each policy's factory
+    supports (its ``env_ids``; absent: all), with the factory's ``env_kwargs``; task by task."""
+    cells = []
+    for name in cfg.policies:
+        supported = getattr(policies[name], "env_ids", None)
+        tasks = [t for t in cfg.env_ids if supported is None or t in supported]
+        if not tasks:
+            raise ValueError(f"policy {name!r} acts in {list(supported or [])}, none of the run's tasks {list(cfg.env_ids)}")
+        cells += [(t, name, dict(getattr(policies[name], "env_kwargs", None) or {})) for t in tasks]
+    return sorted(cells, key=lambda c: (cfg.env_ids.index(c[0]), cfg.policies.index(c[1])))
+
+
+def episode_jobs(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], threshold: float) -> list[EpisodeJob]:
+    """Every episode of the run, cell by cell, mode by mode, seed by seed."""
+    return [EpisodeJob(task, name, mode, seed, policies[name], tuple(sorted(kwargs.items())),
+                       0.0 if mode == "off" else threshold, cfg)
+            for task, name, kwargs in plan_cells(cfg, policies) for mode in cfg.modes for seed in cfg.seeds]
+
+
+def check_protocol(cfg: BenchConfig, metadata: Mapping[str, Any]) -> None:
+    """Refuse a report on the blocks the checkpoint's operating point was chosen on."""
+    dev_blocks = sorted((metadata.get("threshold_source") or {}).get("dev_blocks") or [])
+    chosen_on = sorted(set(cfg.blocks) & set(dev_blocks))
+    if cfg.role == "report" and chosen_on:
+        raise ValueError(f"blocks {chosen_on} are dev blocks of this checkpoint (its operating point was chosen on "
+                         f"blocks {dev_blocks}): report on other --blocks, or run with --role dev")
+
+
+def bound_check(result: dict[str, Any], cfg: BenchConfig, predictor: TMSPPredictor) -> dict[str, Any] | None:
+    """Whether the checkpoint's risk-control bound held: per filter-on mode, the false-rejection
+    rate and its interval against ``threshold_source.alpha``. None when the checkpoint states no
+    alpha or the run overrode its operating point (threshold or raise)."""
+    source = predictor.metadata.get("threshold_source") or {}
+    overridden = (cfg.threshold not in (None, predictor.threshold)
+                  or cfg.raise_per_failure != getattr(predictor, "raise_per_failure", 0.0))
+    if source.get("alpha") is None or overridden:
+        return None
+    alpha = float(source["alpha"])
+    modes = {}
+    for mode in (m for m in cfg.modes if m != "off"):
+        vs = result["pooled"][mode]["vs_off"]
+        ci = vs["false_rejection_rate_ci"]
+        modes[mode] = dict(false_rejection_rate=vs["false_rejection_rate"], interval=ci,
+                           bound_held=vs["false_rejection_rate"] <= alpha,
+                           upper_within_alpha=None if ci is None else ci[1] <= alpha)
+    return dict(alpha=alpha, confidence=source.get("confidence"), rule=source.get("rule"), modes=modes)
+
+
+def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, log_path: str | Path | None = None,
+                  backend: str = "local", workers: int = 1, address: str | None = None,
+                  retry_errors: bool = False, episode_fn: EpisodeFn | None = None) -> dict[str, Any]:
+    """Run every task x policy x mode cell over the episodes of ``cfg.blocks``.
+
+    ``policies`` maps each of ``cfg.policies`` to its factory; every episode builds its policy anew
+    with a generator seeded by the episode seed (the same first proposal in every mode). With
+    ``log_path`` each finished episode is appended there, and the episodes already in it (from an
+    earlier run of this config) are not run again; error records neither, unless ``retry_errors``.
+    The episodes run through ``tmsp_gym.fanout.run_tasks`` (``backend``, ``workers``, ``address``),
+    each by ``episode_fn`` (default ``run_episode_job``; a picklable top-level function).
+    Returns the config, role, blocks, threshold, seeds, per-cell and pooled figures with their
+    intervals, the AUROC over all logged proposals, the error count, the risk bound and wall seconds.
+    """
+    if set(policies) != set(cfg.policies):
+        raise ValueError(f"policies must map exactly cfg.policies {list(cfg.policies)} to factories, got {list(policies)}")
+    predictor = load_predictor(cfg.checkpoint)
+    threshold = predictor.threshold if cfg.threshold is None else cfg.threshold
+    if cfg.raise_per_failure is None:  # recorded as applied, like the threshold
+        cfg = replace(cfg, raise_per_failure=getattr(predictor, "raise_per_failure", 0.0))
+    check_protocol(cfg, predictor.metadata)
+    jobs = episode_jobs(cfg, policies, threshold)
+    header = dict(config=config_dict(cfg, with_progress=False), threshold=threshold,
+                  cells=[[t, p, k] for t, p, k in plan_cells(cfg, policies)])
+    episode_log = EpisodeLog(log_path, header) if log_path is not None else None
+    done = episode_log.finished(retry_errors) if episode_log is not None else {}
+    todo = [job for job in jobs if job.key not in done]
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="episode", disable=not cfg.progress, desc="eval_filter")
+
+    def arrived(_index: int, record: dict[str, Any]) -> None:
+        if episode_log is not None:
+            episode_log.append(record)
+        done[episode_key(record)] = record
+        bar.update(1)
+
+    t0 = time.perf_counter()
+    try:
+        run_tasks(episode_fn or run_episode_job, todo, backend=backend, workers=workers, address=address, on_result=arrived)
+    finally:
+        bar.close()
+        close_envs()
+    result = dict(config=config_dict(cfg), role=cfg.role, blocks=list(cfg.blocks), threshold=threshold, seeds=cfg.seeds,
+                  **report_cells([done[job.key] for job in jobs], cfg.modes, cfg.sweep),
+                  seconds=time.perf_counter() - t0, resumed_episodes=len(jobs) - len(todo))
+    result["bound"] = bound_check(result, cfg, predictor)
+    return result
+
+
+def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several ``run_benchmark`` results over disjoint episode blocks as one: their episode records
+    joined, then pooled as one run's would be. The runs must share the predictor's threshold and
+    everything but the blocks, episodes and modes; the modes all of them ran are pooled (a run with
+    "replan" pools with one without, as off + reject). The pooled config's ``episodes`` is the
+    episodes per cell and mode over all the runs; its role is "dev" if any run's was."""
+    if not runs:
+        raise ValueError("pool_runs needs at least one benchmark result")
+    first = runs[0]
+    same = ("env_ids", "policies", "policy_args", "budget", "max_proposals", "checkpoint", "raise_per_failure")
+    for run in runs[1:]:
+        differing = [k for k in same if run["config"][k] != first["config"][k]]
+        if differing or run["threshold"] != first["threshold"]:
+            raise ValueError(f"runs to pool must differ only in their episodes; these differ in {differing or ['threshold']}")
+    seeds = [s for run in runs for s in run["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("runs to pool repeat episode seeds: give each run its own --blocks")
+    modes = tuple(m for m in first["config"]["modes"] if all(m in run["config"]["modes"] for run in runs))
+    role = "dev" if any(run["config"]["role"] == "dev" for run in runs) else "report"
+    blocks = sorted(b for run in runs for b in run["config"]["blocks"])
+    config = dict(first["config"], episodes=len(seeds), modes=list(modes), blocks=blocks, role=role)
+    records = [r for run in runs for r in records_of(run["cells"], modes)]
+    return dict(config=config, role=role, blocks=blocks, threshold=first["threshold"], seeds=seeds, runs=len(runs),
+                **report_cells(records, modes, first["config"]["sweep"]))
+
+
 def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
     """The highest swept threshold whose false-rejection rate is at most ``budget``: the most wasted
     executions saved within the budget (both rise with the threshold). Raises if none fits."""
@@ -107,12 +362,12 @@ def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
 def closed_loop_points(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each reject-mode run of the benchmark as an operating point: its threshold, raise per failure,
     wasted-execution cut and false-rejection rate, measured in the closed loop (re-proposals after a
-    rejection included). The runs must share the checkpoint and the episode block."""
+    rejection included). The runs must share the checkpoint and the episode blocks."""
     if not runs:
         raise ValueError("closed_loop_points needs at least one benchmark result")
-    keys = [(r["config"].get("checkpoint"), r["config"]["seed"], r["config"]["episodes"]) for r in runs]
+    keys = [(r["config"].get("checkpoint"), tuple(r["config"]["blocks"]), r["config"]["episodes"]) for r in runs]
     if len(set(keys)) > 1:
-        raise ValueError(f"closed-loop runs must share checkpoint, episode block and episodes, got {sorted(set(map(str, keys)))}")
+        raise ValueError(f"closed-loop runs must share checkpoint, episode blocks and episodes, got {sorted(set(map(str, keys)))}")
     missing = [i for i, r in enumerate(runs) if "reject" not in r["pooled"]]
     if missing:
         raise ValueError(f"runs {missing} have no reject mode: run eval_filter.py with --modes off reject")
@@ -133,104 +388,11 @@ def operating_point_for_budget(points: list[dict[str, Any]], budget: float) -> d
     return max(fits, key=lambda pt: (pt["wasted_cut"], -pt["false_rejection_rate"]))
 
 
-def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory]) -> dict[str, Any]:
-    """Run every env x policy x mode cell for ``cfg.episodes`` seeded episodes.
-
-    ``policies`` maps each of ``cfg.policies`` to its factory; every episode builds its policy anew
-    with a generator seeded by the episode seed (the same first proposal in every mode). Returns the
-    config, threshold, seeds, per-cell results, pooled results, wall seconds and the AUROC over all
-    logged proposals.
-    """
-    if set(policies) != set(cfg.policies):
-        raise ValueError(f"policies must map exactly cfg.policies {list(cfg.policies)} to factories, got {list(policies)}")
-    predictor = TMSPPredictor.from_pretrained(cfg.checkpoint)
-    threshold = predictor.threshold if cfg.threshold is None else cfg.threshold
-    if cfg.raise_per_failure is None:  # recorded as applied, like the threshold
-        cfg = replace(cfg, raise_per_failure=getattr(predictor, "raise_per_failure", 0.0))
-    seeds = [EVAL_SEED_BASE + cfg.seed * SEEDS_PER_BLOCK + i for i in range(cfg.episodes)]
-    results: dict[str, Any] = {}
-    bar = tqdm(total=len(cfg.env_ids) * len(cfg.policies) * len(cfg.modes) * cfg.episodes, unit="episode",
-               disable=not cfg.progress, desc="eval_filter")
-    t0 = time.perf_counter()
-    for env_id in cfg.env_ids:
-        env = make_env(env_id, cpu_gym_wrapper=True)
-        _warm_up(env, predictor)
-        try:
-            for policy_name in cfg.policies:
-                results[f"{env_id}/{policy_name}"] = _run_cell(env, policies[policy_name], seeds, cfg, predictor, threshold, bar)
-        finally:
-            env.close()
-    bar.close()
-    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, cells=results, pooled=pool_cells(results, cfg),
-                seconds=time.perf_counter() - t0, auroc_all=auroc(results), auroc_by_state=auroc_by_state(results))
-
-
-def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Several ``run_benchmark`` results over disjoint episode blocks (``--seed``) as one: each
-    task/policy cell's episodes and proposals joined, then pooled as one run's would be. The runs
-    must share the predictor's threshold and everything but the seed block, episodes and modes; the
-    modes all of them ran are pooled (a run with "replan" pools with one without, as off + reject)."""
-    if not runs:
-        raise ValueError("pool_runs needs at least one benchmark result")
-    first = runs[0]
-    same = ("env_ids", "policies", "policy_args", "budget", "max_proposals", "checkpoint", "raise_per_failure")
-    for run in runs[1:]:
-        differing = [k for k in same if run["config"][k] != first["config"][k]]
-        if differing or run["threshold"] != first["threshold"]:
-            raise ValueError(f"runs to pool must differ only in their episodes; these differ in {differing or ['threshold']}")
-    seeds = [s for run in runs for s in run["seeds"]]
-    if len(set(seeds)) != len(seeds):
-        raise ValueError("runs to pool repeat episode seeds: give each run its own --seed block")
-    modes = tuple(m for m in first["config"]["modes"] if all(m in run["config"]["modes"] for run in runs))
-    cfg = BenchConfig(**{**first["config"], "episodes": len(seeds), "modes": modes})
-    cells: dict[str, Any] = {}
-    for run in runs:
-        for name, cell in run["cells"].items():
-            joined = cells.setdefault(name, {m: dict(episodes=[]) for m in cfg.modes} | dict(proposals={}))
-            for mode in cfg.modes:
-                joined[mode]["episodes"] += cell[mode]["episodes"]
-                log = joined["proposals"].setdefault(mode, asdict(ProposalLog()))
-                for key in log:
-                    log[key] += cell["proposals"][mode][key]
-    cells = {name: summarise_cell(cell, cfg) for name, cell in cells.items()}
-    return dict(config=config_dict(cfg), threshold=first["threshold"], seeds=seeds, runs=len(runs), cells=cells,
-                pooled=pool_cells(cells, cfg), auroc_all=auroc(cells), auroc_by_state=auroc_by_state(cells))
-
-
-def _warm_up(env, predictor) -> None:
-    """A process's first render compiles shaders (~10 s): pay it before anything is timed."""
-    env.reset(seed=0)
-    frame, k, e = render_frame(env)
-    predictor.predict_proba(frame[None], ["warm up"], [np.zeros((2, 8), np.float32)], cameras=[(k, e)])
-
-
-def _run_cell(env, make_policy: PolicyFactory, seeds, cfg, predictor, threshold, bar) -> dict[str, Any]:
-    cell: dict[str, Any] = {}
-    logs: dict[str, ProposalLog] = {}
-    for mode in cfg.modes:
-        logs[mode] = ProposalLog()
-        episodes = []
-        for seed in seeds:
-            # The same policy randomness per episode in every mode: the first proposal is identical.
-            policy = make_policy(env, np.random.default_rng(seed))
-            filtered = TMSPSafetyFilter(
-                env, predictor, threshold=0.0 if mode == "off" else threshold,
-                mode="replan" if mode == "replan" else "reject", proposer=policy if mode == "replan" else None,
-                config=FilterConfig(raise_per_failure=cfg.raise_per_failure, max_replans=cfg.max_replans,
-                                    candidates_per_round=cfg.candidates_per_round, audit=mode != "off",
-                                    max_rejections=None, settle_steps=cfg.settle_steps),
-            )
-            episodes.append(run_episode(filtered, policy, seed, cfg, logs[mode]))
-            bar.update(1)
-        cell[mode] = dict(episodes=episodes)
-    cell["proposals"] = {m: asdict(v) for m, v in logs.items()}
-    return summarise_cell(cell, cfg)
-
-
-def config_dict(cfg: BenchConfig) -> dict[str, Any]:
-    """``cfg`` as the JSON a result records (the sweep as plain floats)."""
+def config_dict(cfg: BenchConfig, with_progress: bool = True) -> dict[str, Any]:
+    """``cfg`` as the JSON a result records (the sweep as plain floats); without ``with_progress``
+    the display-only field left out (what an episode log's header compares)."""
     d = asdict(cfg)
     d["sweep"] = [float(x) for x in cfg.sweep]
+    if not with_progress:
+        d.pop("progress")
     return d
-
-
