@@ -1,10 +1,12 @@
 """Pool several eval_filter runs over disjoint episode blocks into one result (more episodes, one table).
 
-    python scripts/eval_filter.py --seed 0 --modes off reject --json runs/b0.json   # and --seed 1, 2, 3
-    python scripts/pool_eval_filter.py runs/b0.json runs/b1.json runs/b2.json runs/b3.json --json runs/pooled.json
+    python scripts/eval_filter.py --blocks 4 --modes off reject --json runs/b4.json   # and --blocks 5, 6, 7
+    python scripts/pool_eval_filter.py runs/b4.json runs/b5.json runs/b6.json runs/b7.json --json runs/pooled.json
 
-The runs must share the checkpoint, threshold, tasks, policies, modes and budgets; their episode
-seeds must not repeat. Prints the same markdown table as eval_filter.py over all their episodes.
+(One run of ``eval_filter.py --blocks 4 5 6 7`` gives the same figures.) The runs must share the
+checkpoint, threshold, tasks, policies and budgets; the modes they all ran are pooled; their
+episode seeds must not repeat. The pool is a "dev" result if any run was. Prints the same markdown
+table as eval_filter.py over all their episodes, every rate with its 95 % interval.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ def main(argv=None) -> int:
     setup_logging(a.verbose)
     prepare_outputs(a.json)
     from tmsp.storage import write_json_atomic
-    from tmsp_gym.bench_report import markdown_table, percent
+    from tmsp_gym.bench_report import markdown_table, rate
     from tmsp_gym.benchmark import pool_runs
     from tmsp_gym.provenance import provenance
 
@@ -35,11 +37,12 @@ def main(argv=None) -> int:
     write_json_atomic(a.json, dict(**pooled, inputs=a.runs, **provenance()))
     print(markdown_table(pooled))
     line = [f"pool_eval_filter: {len(runs)} runs, {len(pooled['seeds'])} episodes per task and policy"]
-    for mode, r in pooled["pooled"].items():
-        if mode not in ("off", "sweep"):
+    for mode in pooled["config"]["modes"]:
+        if mode != "off":
+            r = pooled["pooled"][mode]
             vs = r["vs_off"]
-            line.append(f"{mode}: wasted cut {percent(vs['wasted_execution_reduction'])}, "
-                        f"false rejections {percent(vs['false_rejection_rate'])}")
+            line.append(f"{mode}: wasted cut {rate(vs['wasted_execution_reduction'], vs['wasted_execution_reduction_ci'])}, "
+                        f"false rejections {rate(vs['false_rejection_rate'], vs['false_rejection_rate_ci'])}")
     print("; ".join(line) + f" -> {a.json}")
     return 0
 

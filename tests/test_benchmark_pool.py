@@ -214,3 +214,24 @@ def test_the_dev_blocks_of_a_pooled_run_are_read_from_its_seeds():
 
     assert dev_blocks(dict(seeds=[710_000, 710_007, 730_002], config=dict(seed=1))) == [1, 3]
     assert dev_blocks(dict(config=dict(seed=2))) == [2]  # no seeds recorded: the run's own block
+
+
+def test_pool_eval_filter_writes_the_pool_and_checks_the_bound_again(tmp_path, capsys):
+    import json
+
+    from scripts.pool_eval_filter import main
+
+    paths = []
+    for i, result in enumerate((run([10, 11, 12], 0), run([20, 21], 1))):
+        result["bound"] = dict(alpha=0.1, confidence=0.9, rule="test", modes={})
+        paths.append(tmp_path / f"b{i}.json")
+        paths[-1].write_text(json.dumps(result))
+    assert main([*map(str, paths), "--json", str(tmp_path / "pooled.json")]) == 0
+    pooled = json.loads((tmp_path / "pooled.json").read_text())
+    whole = json.loads(json.dumps(run([10, 11, 12, 20, 21], 0)))
+    assert pooled["pooled"] == whole["pooled"] and pooled["inputs"] == list(map(str, paths))
+    vs = whole["pooled"]["reject"]["vs_off"]
+    assert pooled["bound"]["modes"]["reject"] == dict(
+        false_rejection_rate=vs["false_rejection_rate"], interval=vs["false_rejection_rate_ci"],
+        bound_held=vs["false_rejection_rate"] <= 0.1, upper_within_alpha=vs["false_rejection_rate_ci"][1] <= 0.1)
+    assert "pool_eval_filter: 2 runs, 5 episodes" in capsys.readouterr().out

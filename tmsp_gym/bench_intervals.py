@@ -8,6 +8,7 @@ stay together); pooled, it resamples episodes within each cell, so every cell ke
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -123,9 +124,9 @@ def add_bootstrap(target: dict[str, Any], a: EpisodeArrays, modes: Sequence[str]
     for mode in modes:
         if mode != "off":
             vs = target[mode]["vs_off"]
-            vs["wasted_execution_reduction_ci"] = boot(lambda rows, m=mode: wasted_cut(a, m, rows))
-            vs["success_rate_change_ci"] = boot(lambda rows, m=mode: success_change(a, m, rows))
-    return boot(lambda rows: weighted_auroc(a, rows))
+            vs["wasted_execution_reduction_ci"] = boot(functools.partial(wasted_cut, a, mode))
+            vs["success_rate_change_ci"] = boot(functools.partial(success_change, a, mode))
+    return boot(functools.partial(weighted_auroc, a))
 
 
 def add_intervals(cells: dict[str, dict[str, Any]], pooled: dict[str, Any], modes: Sequence[str]) -> Interval:

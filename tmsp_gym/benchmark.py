@@ -29,6 +29,7 @@ from tqdm import tqdm
 
 from tmsp import TMSPPredictor
 from tmsp_gym.bench_log import EpisodeLog, episode_key
+from tmsp_gym.bench_protocol import bound_check, bound_figures, check_protocol
 from tmsp_gym.bench_report import ProposalLog, records_of, report_cells
 from tmsp_gym.fanout import run_tasks
 from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
@@ -244,35 +245,6 @@ def episode_jobs(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], thresh
             for task, name, kwargs in plan_cells(cfg, policies) for mode in cfg.modes for seed in cfg.seeds]
 
 
-def check_protocol(cfg: BenchConfig, metadata: Mapping[str, Any]) -> None:
-    """Refuse a report on the blocks the checkpoint's operating point was chosen on."""
-    dev_blocks = sorted((metadata.get("threshold_source") or {}).get("dev_blocks") or [])
-    chosen_on = sorted(set(cfg.blocks) & set(dev_blocks))
-    if cfg.role == "report" and chosen_on:
-        raise ValueError(f"blocks {chosen_on} are dev blocks of this checkpoint (its operating point was chosen on "
-                         f"blocks {dev_blocks}): report on other --blocks, or run with --role dev")
-
-
-def bound_check(result: dict[str, Any], cfg: BenchConfig, predictor: TMSPPredictor) -> dict[str, Any] | None:
-    """Whether the checkpoint's risk-control bound held: per filter-on mode, the false-rejection
-    rate and its interval against ``threshold_source.alpha``. None when the checkpoint states no
-    alpha or the run overrode its operating point (threshold or raise)."""
-    source = predictor.metadata.get("threshold_source") or {}
-    overridden = (cfg.threshold not in (None, predictor.threshold)
-                  or cfg.raise_per_failure != getattr(predictor, "raise_per_failure", 0.0))
-    if source.get("alpha") is None or overridden:
-        return None
-    alpha = float(source["alpha"])
-    modes = {}
-    for mode in (m for m in cfg.modes if m != "off"):
-        vs = result["pooled"][mode]["vs_off"]
-        ci = vs["false_rejection_rate_ci"]
-        modes[mode] = dict(false_rejection_rate=vs["false_rejection_rate"], interval=ci,
-                           bound_held=vs["false_rejection_rate"] <= alpha,
-                           upper_within_alpha=None if ci is None else ci[1] <= alpha)
-    return dict(alpha=alpha, confidence=source.get("confidence"), rule=source.get("rule"), modes=modes)
-
-
 def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, log_path: str | Path | None = None,
                   backend: str = "local", workers: int = 1, address: str | None = None,
                   retry_errors: bool = False, episode_fn: EpisodeFn | None = None) -> dict[str, Any]:
@@ -317,7 +289,7 @@ def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, lo
     result = dict(config=config_dict(cfg), role=cfg.role, blocks=list(cfg.blocks), threshold=threshold, seeds=cfg.seeds,
                   **report_cells([done[job.key] for job in jobs], cfg.modes, cfg.sweep),
                   seconds=time.perf_counter() - t0, resumed_episodes=len(jobs) - len(todo))
-    result["bound"] = bound_check(result, cfg, predictor)
+    result["bound"] = bound_check(result["pooled"], cfg, predictor)
     return result
 
 
@@ -326,7 +298,8 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     joined, then pooled as one run's would be. The runs must share the predictor's threshold and
     everything but the blocks, episodes and modes; the modes all of them ran are pooled (a run with
     "replan" pools with one without, as off + reject). The pooled config's ``episodes`` is the
-    episodes per cell and mode over all the runs; its role is "dev" if any run's was."""
+    episodes per cell and mode over all the runs; its role is "dev" if any run's was. The bound is
+    checked again on the pool when every run checked the same alpha."""
     if not runs:
         raise ValueError("pool_runs needs at least one benchmark result")
     first = runs[0]
@@ -343,8 +316,12 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     blocks = sorted(b for run in runs for b in run["config"]["blocks"])
     config = dict(first["config"], episodes=len(seeds), modes=list(modes), blocks=blocks, role=role)
     records = [r for run in runs for r in records_of(run["cells"], modes)]
-    return dict(config=config, role=role, blocks=blocks, threshold=first["threshold"], seeds=seeds, runs=len(runs),
-                **report_cells(records, modes, first["config"]["sweep"]))
+    pooled = dict(config=config, role=role, blocks=blocks, threshold=first["threshold"], seeds=seeds, runs=len(runs),
+                  **report_cells(records, modes, first["config"]["sweep"]))
+    bounds = [run.get("bound") or {} for run in runs]
+    alphas = {b.get("alpha") for b in bounds}
+    pooled["bound"] = bound_figures(pooled["pooled"], modes, bounds[0]) if len(alphas) == 1 and None not in alphas else None
+    return pooled
 
 
 def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
