@@ -226,3 +226,15 @@ def test_the_table_shows_every_rate_with_its_interval(fake_predictor):
     row = next(line for line in markdown_table(result).splitlines() if line.startswith("| all | reject |"))
     assert expected in row and row.count("[") == 6  # success, its change, cut, false rejections, precision, recall
     assert rate(None) == "-" and rate(0.5) == "50 %"
+
+
+def test_a_second_driver_on_the_same_log_is_refused(fake_predictor, tmp_path):
+    import socket
+
+    from tmsp_gym.fanout import LockHeldError
+
+    path = tmp_path / "r.json.episodes.jsonl"
+    Path(f"{path}.lock").write_text(json.dumps(dict(pid=os.getpid(), host=socket.gethostname())))  # a live driver
+    with pytest.raises(LockHeldError, match="being written by another driver"):
+        run(log_path=path)
+    assert not path.exists()

@@ -16,6 +16,7 @@ still recorded), so all three modes share one code path and one accounting.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import logging
 import time
@@ -31,7 +32,7 @@ from tmsp import TMSPPredictor
 from tmsp_gym.bench_log import EpisodeLog, episode_key
 from tmsp_gym.bench_protocol import bound_check, bound_figures, check_protocol
 from tmsp_gym.bench_report import ProposalLog, records_of, report_cells
-from tmsp_gym.fanout import run_tasks
+from tmsp_gym.fanout import driver_lock, run_tasks
 from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 from tmsp_gym.make import make_env
 from tmsp_gym.policy import PolicyFactory
@@ -269,10 +270,24 @@ def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, lo
     jobs = episode_jobs(cfg, policies, threshold)
     header = dict(config=config_dict(cfg, with_progress=False), threshold=threshold,
                   cells=[[t, p, k] for t, p, k in plan_cells(cfg, policies)])
-    episode_log = EpisodeLog(log_path, header) if log_path is not None else None
+    t0 = time.perf_counter()
+    with driver_lock(f"{log_path}.lock") if log_path is not None else contextlib.nullcontext():
+        records, resumed = _run_jobs(jobs, EpisodeLog(log_path, header) if log_path is not None else None,
+                                     retry_errors, cfg.progress, episode_fn or run_episode_job,
+                                     dict(backend=backend, workers=workers, address=address))
+    result = dict(config=config_dict(cfg), role=cfg.role, blocks=list(cfg.blocks), threshold=threshold, seeds=cfg.seeds,
+                  **report_cells(records, cfg.modes, cfg.sweep), seconds=time.perf_counter() - t0, resumed_episodes=resumed)
+    result["bound"] = bound_check(result["pooled"], cfg, predictor)
+    return result
+
+
+def _run_jobs(jobs: list[EpisodeJob], episode_log: EpisodeLog | None, retry_errors: bool, progress: bool,
+              episode_fn: EpisodeFn, fan_out: dict[str, Any]) -> tuple[list[dict[str, Any]], int]:
+    """The records of ``jobs`` in job order: those the log holds, and the rest run (and logged as
+    each arrives); with the number taken from the log."""
     done = episode_log.finished(retry_errors) if episode_log is not None else {}
     todo = [job for job in jobs if job.key not in done]
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="episode", disable=not cfg.progress, desc="eval_filter")
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), unit="episode", disable=not progress, desc="eval_filter")
 
     def arrived(_index: int, record: dict[str, Any]) -> None:
         if episode_log is not None:
@@ -280,17 +295,12 @@ def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, lo
         done[episode_key(record)] = record
         bar.update(1)
 
-    t0 = time.perf_counter()
     try:
-        run_tasks(episode_fn or run_episode_job, todo, backend=backend, workers=workers, address=address, on_result=arrived)
+        run_tasks(episode_fn, todo, on_result=arrived, **fan_out)
     finally:
         bar.close()
         close_envs()
-    result = dict(config=config_dict(cfg), role=cfg.role, blocks=list(cfg.blocks), threshold=threshold, seeds=cfg.seeds,
-                  **report_cells([done[job.key] for job in jobs], cfg.modes, cfg.sweep),
-                  seconds=time.perf_counter() - t0, resumed_episodes=len(jobs) - len(todo))
-    result["bound"] = bound_check(result["pooled"], cfg, predictor)
-    return result
+    return [done[job.key] for job in jobs], len(jobs) - len(todo)
 
 
 def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
