@@ -2,7 +2,9 @@
 
 The data engine, the benchmark and the soak never build a policy themselves: their caller passes a
 ``PolicyFactory`` (env, rng) -> ``ChunkPolicy``, the project's own or a user's, named on
-a command line as ``package.module:factory`` and loaded by ``load_policy_factory``.
+a command line as ``package.module:factory`` and loaded by ``load_policy_factory``. A factory may
+carry ``env_ids`` (the tasks its policy acts in) and ``env_kwargs`` (how to build their envs);
+the benchmark runs it in those tasks only, with those envs (see ``PolicyFactory``).
 """
 
 from __future__ import annotations
@@ -65,6 +67,10 @@ class ChunkPolicy(Protocol):
 
 # Builds a policy bound to ``env``, drawing its randomness from ``rng`` only (so runs repeat by seed).
 # Workflows that fan out to processes pickle it: use a module-level function or a picklable object.
+# Two optional attributes of the factory tell the benchmark (tmsp_gym.benchmark) where to run it:
+#   env_ids: tuple[str, ...]  the tasks the policy can act in (absent: every task of the run);
+#   env_kwargs: dict           extra make_env keyword arguments for its cells (e.g.
+#                              control_mode="pd_joint_pos", max_episode_steps=600).
 PolicyFactory = Callable[[gym.Env, np.random.Generator], ChunkPolicy]
 
 
