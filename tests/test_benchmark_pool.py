@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tmsp_gym.bench_report import markdown_table, report_cells
-from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK, BenchConfig, config_dict, pool_runs
+from tmsp_gym.benchmark import BenchConfig, config_dict, pool_runs
 
 MODES = ("off", "reject")
 
@@ -111,109 +111,6 @@ def test_runs_that_cannot_be_pooled_are_refused(second, message):
         pool_runs([run([1, 2], 0), second])
     with pytest.raises(ValueError, match="at least one"):
         pool_runs([])
-
-
-SWEEP = [dict(threshold=t, wasted_saved=w, false_rejection_rate=f)
-         for t, w, f in ((0.3, 0.5, 0.0), (0.4, 0.6, 0.06), (0.5, 0.7, 0.10), (0.6, 0.8, 0.25))]
-
-
-def test_the_threshold_for_a_budget_is_the_highest_within_it():
-    from tmsp_gym.benchmark import threshold_for_budget
-
-    assert threshold_for_budget(SWEEP, 0.10) == 0.5
-    assert threshold_for_budget(SWEEP, 0.05) == 0.3
-    assert threshold_for_budget(SWEEP, 0.5) == 0.6
-    with pytest.raises(ValueError, match="no swept threshold"):
-        threshold_for_budget([dict(threshold=0.1, wasted_saved=0.1, false_rejection_rate=0.2)], 0.1)
-    with pytest.raises(ValueError, match="fraction"):
-        threshold_for_budget(SWEEP, 10)
-
-
-def test_choose_threshold_writes_it_into_the_checkpoint_it_was_measured_on(tmp_path):
-    import json
-    import shutil
-
-    from scripts.choose_threshold import main as choose
-    from tmsp.cli import run_main
-    from tmsp.predictor import DEFAULT_CHECKPOINT, TMSPPredictor
-
-    ckpt = tmp_path / "ckpt"
-    shutil.copytree(DEFAULT_CHECKPOINT / "members" / "0", ckpt)  # a single checkpoint: config.json
-    before = json.loads((ckpt / "config.json").read_text())["threshold"]
-    dev = tmp_path / "dev.json"
-    dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=str(ckpt), seed=1))))
-    assert choose(["--dev", str(dev), "--budget", "0.1"]) == 0  # no --write: nothing changes
-    assert json.loads((ckpt / "config.json").read_text())["threshold"] == before
-    assert choose(["--dev", str(dev), "--budget", "0.1", "--checkpoint", str(ckpt), "--write"]) == 0
-    meta = json.loads((ckpt / "config.json").read_text())
-    assert meta["threshold"] == 0.5 and meta["threshold_validation"] == before
-    assert meta["threshold_source"]["dev_blocks"] == [1] and meta["threshold_source"]["budget"] == 0.1
-    assert TMSPPredictor.from_pretrained(ckpt).threshold == 0.5
-    assert choose(["--dev", str(dev), "--budget", "0.05", "--checkpoint", str(ckpt), "--write"]) == 0
-    assert json.loads((ckpt / "config.json").read_text())["threshold_validation"] == before  # kept, not overwritten
-    dev.write_text(json.dumps(dict(pooled=dict(sweep=SWEEP), config=dict(checkpoint=None, seed=1))))
-    assert run_main(choose, ["--dev", str(dev), "--checkpoint", str(ckpt), "--write"]) == 2  # it scored the shipped one
-    assert json.loads((ckpt / "config.json").read_text())["threshold"] == 0.3
-
-
-def closed_loop_run(threshold: float, raise_per_failure: float, cut: float, false_rate: float, block: int = 1,
-                    checkpoint: str | None = None) -> dict:
-    """A reject-mode result with the given pooled figures (what closed_loop_points reads)."""
-    return dict(threshold=threshold, seeds=[EVAL_SEED_BASE + block * SEEDS_PER_BLOCK + i for i in range(8)],
-                config=dict(checkpoint=checkpoint, blocks=[block], episodes=8,
-                                                 raise_per_failure=raise_per_failure),
-                pooled=dict(reject=dict(vs_off=dict(wasted_execution_reduction=cut, false_rejection_rate=false_rate))))
-
-
-CLOSED = [closed_loop_run(0.5, 0.0, 0.50, 0.08), closed_loop_run(0.4, 1.0, 0.66, 0.09),
-          closed_loop_run(0.5, 1.0, 0.75, 0.14), closed_loop_run(0.3, 1.0, 0.66, 0.04)]
-
-
-def test_the_closed_loop_point_for_a_budget_cuts_most_within_it():
-    from tmsp_gym.benchmark import closed_loop_points, operating_point_for_budget
-
-    points = closed_loop_points(CLOSED)
-    best = operating_point_for_budget(points, 0.10)
-    assert (best["threshold"], best["raise_per_failure"]) == (0.3, 1.0)  # ties on the cut: fewer false rejections
-    assert operating_point_for_budget(points, 0.2)["threshold"] == 0.5
-    with pytest.raises(ValueError, match="no closed-loop run keeps false rejections within 1%"):
-        operating_point_for_budget(points, 0.01)
-    with pytest.raises(ValueError, match="must share checkpoint, episode blocks"):
-        closed_loop_points([CLOSED[0], closed_loop_run(0.5, 0.0, 0.5, 0.1, block=2)])
-    off_only = dict(CLOSED[0], pooled={})
-    with pytest.raises(ValueError, match=r"runs \[1\] have no reject mode"):
-        closed_loop_points([CLOSED[0], off_only])
-
-
-def test_choose_threshold_closed_loop_writes_threshold_and_raise_together(tmp_path):
-    import json
-    import shutil
-
-    from scripts.choose_threshold import main as choose
-    from tmsp.cli import run_main
-    from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE, TMSPPredictor
-
-    ckpt = tmp_path / "ckpt"
-    shutil.copytree(DEFAULT_CHECKPOINT, ckpt)  # the shipped ensemble: ensemble.json
-    devs = []
-    for i, r in enumerate(CLOSED):
-        path = tmp_path / f"dev{i}.json"
-        path.write_text(json.dumps(dict(r, config=dict(r["config"], checkpoint=str(ckpt)))))
-        devs.append(str(path))
-    assert run_main(choose, ["--dev", *devs]) == 2  # several runs need --closed-loop
-    assert choose(["--dev", *devs, "--closed-loop", "--checkpoint", str(ckpt), "--write"]) == 0
-    meta = json.loads((ckpt / ENSEMBLE_FILE).read_text())
-    assert meta["threshold"] == 0.3 and meta["raise_per_failure"] == 1.0
-    assert meta["threshold_source"]["dev_wasted_cut"] == 0.66 and len(meta["threshold_source"]["candidates"]) == 4
-    loaded = TMSPPredictor.from_pretrained(ckpt)
-    assert loaded.threshold == 0.3 and loaded.raise_per_failure == 1.0
-
-
-def test_the_dev_blocks_of_a_pooled_run_are_read_from_its_seeds():
-    from scripts.choose_threshold import dev_blocks
-
-    assert dev_blocks(dict(seeds=[710_000, 710_007, 730_002], config=dict(seed=1))) == [1, 3]
-    assert dev_blocks(dict(config=dict(seed=2))) == [2]  # no seeds recorded: the run's own block
 
 
 def test_pool_eval_filter_writes_the_pool_and_checks_the_bound_again(tmp_path, capsys):

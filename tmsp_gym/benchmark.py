@@ -334,47 +334,6 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return pooled
 
 
-def threshold_for_budget(sweep: list[dict[str, float]], budget: float) -> float:
-    """The highest swept threshold whose false-rejection rate is at most ``budget``: the most wasted
-    executions saved within the budget (both rise with the threshold). Raises if none fits."""
-    if not 0.0 <= budget < 1.0:
-        raise ValueError(f"a false-rejection budget is a fraction in [0, 1), got {budget}")
-    fits = [row["threshold"] for row in sweep if row["false_rejection_rate"] <= budget]
-    if not fits:
-        raise ValueError(f"no swept threshold keeps false rejections within {budget:.0%} "
-                         f"(lowest: {min(r['false_rejection_rate'] for r in sweep):.0%})")
-    return float(max(fits))
-
-
-def closed_loop_points(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Each reject-mode run of the benchmark as an operating point: its threshold, raise per failure,
-    wasted-execution cut and false-rejection rate, measured in the closed loop (re-proposals after a
-    rejection included). The runs must share the checkpoint and the episode blocks."""
-    if not runs:
-        raise ValueError("closed_loop_points needs at least one benchmark result")
-    keys = [(r["config"].get("checkpoint"), tuple(r["config"]["blocks"]), r["config"]["episodes"]) for r in runs]
-    if len(set(keys)) > 1:
-        raise ValueError(f"closed-loop runs must share checkpoint, episode blocks and episodes, got {sorted(set(map(str, keys)))}")
-    missing = [i for i, r in enumerate(runs) if "reject" not in r["pooled"]]
-    if missing:
-        raise ValueError(f"runs {missing} have no reject mode: run eval_filter.py with --modes off reject")
-    return [dict(threshold=float(r["threshold"]), raise_per_failure=float(r["config"]["raise_per_failure"]),
-                 wasted_cut=r["pooled"]["reject"]["vs_off"]["wasted_execution_reduction"],
-                 false_rejection_rate=r["pooled"]["reject"]["vs_off"]["false_rejection_rate"]) for r in runs]
-
-
-def operating_point_for_budget(points: list[dict[str, Any]], budget: float) -> dict[str, Any]:
-    """The closed-loop point with the largest wasted-execution cut whose false-rejection rate is at
-    most ``budget`` (ties: fewer false rejections). Raises if none fits."""
-    if not 0.0 <= budget < 1.0:
-        raise ValueError(f"a false-rejection budget is a fraction in [0, 1), got {budget}")
-    fits = [pt for pt in points if pt["false_rejection_rate"] <= budget and pt["wasted_cut"] is not None]
-    if not fits:
-        raise ValueError(f"no closed-loop run keeps false rejections within {budget:.0%} "
-                         f"(lowest: {min(pt['false_rejection_rate'] for pt in points):.0%})")
-    return max(fits, key=lambda pt: (pt["wasted_cut"], -pt["false_rejection_rate"]))
-
-
 def config_dict(cfg: BenchConfig, with_progress: bool = True) -> dict[str, Any]:
     """``cfg`` as the JSON a result records (the sweep as plain floats); without ``with_progress``
     the display-only field left out (what an episode log's header compares)."""
