@@ -8,14 +8,18 @@ import sys
 
 import pytest
 
+from tmsp_gym.bench_log import log_path_for
+
 pytestmark = pytest.mark.sim
 
 
-def run_benchmark(out, curve=None):
-    cmd = [sys.executable, "scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "noisy_expert", "bc",
-           "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--json", str(out), "--no-progress"]
-    run = subprocess.run(cmd + (["--curve", str(curve)] if curve else []), capture_output=True, text=True,
-                         stdin=subprocess.DEVNULL, timeout=900)
+COMMAND = [sys.executable, "scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "noisy_expert", "bc",
+           "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--role", "dev", "--no-progress"]
+
+
+def run_benchmark(out, curve=None, extra=()):
+    run = subprocess.run([*COMMAND, "--json", str(out), *(["--curve", str(curve)] if curve else []), *extra],
+                         capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=900)
     assert run.returncode == 0, run.stderr[-2000:]
     return run
 
@@ -35,12 +39,15 @@ def counts(result: dict) -> dict:
 
 def test_eval_filter_smoke(first_run):
     run, out, curve = first_run
-    assert "| task / policy | mode |" in run.stdout and "eval_filter:" in run.stdout
+    assert "| task / policy | mode |" in run.stdout and "eval_filter (dev, blocks [0]):" in run.stdout
     result = json.loads(out.read_text())
+    assert result["role"] == "dev" and result["blocks"] == [0] and result["errors"] == 0
+    assert len(log_path_for(out).read_text().splitlines()) == 1 + 2 * 3 * 2  # header + one line per episode
     assert curve.stat().st_size > 1000
     for mode in ("reject", "replan"):
         vs = result["pooled"][mode]["vs_off"]
-        assert set(vs) >= {"wasted_execution_reduction", "false_rejection_rate"}
+        assert set(vs) >= {"wasted_execution_reduction", "false_rejection_rate", "wasted_execution_reduction_ci",
+                           "false_rejection_rate_ci", "success_rate_change_ci"}
     off = result["pooled"]["off"]["summary"]
     assert off["rejected"] == 0 and off["executed"] >= 4  # filter off: every proposal runs
     for cell in result["cells"].values():  # the same seeds in every mode
@@ -63,6 +70,30 @@ def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):
     first, second = json.loads(out.read_text()), json.loads(again.read_text())
     assert counts(first) == counts(second)
     assert first["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"] == second["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"]
+
+
+def test_a_run_cut_short_resumes_to_the_same_counts(first_run, tmp_path):
+    _, out, _ = first_run
+    cut = tmp_path / "cut.json"
+    lines = log_path_for(out).read_text().splitlines(keepends=True)
+    log_path_for(cut).write_text("".join(lines[:6]) + lines[6][:40])  # 5 episodes kept, a torn sixth
+    run = run_benchmark(cut)
+    resumed, whole = json.loads(cut.read_text()), json.loads(out.read_text())
+    assert resumed["resumed_episodes"] == 5 and counts(resumed) == counts(whole)
+    assert resumed["pooled"]["off"]["summary"]["wasted_executions"] == whole["pooled"]["off"]["summary"]["wasted_executions"]
+    assert "eval_filter (dev, blocks [0])" in run.stdout
+
+
+def test_a_report_on_the_checkpoints_dev_blocks_is_refused():
+    from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
+
+    dev_blocks = json.loads((DEFAULT_CHECKPOINT / ENSEMBLE_FILE).read_text()).get("threshold_source", {}).get("dev_blocks")
+    if not dev_blocks:
+        pytest.skip("the shipped checkpoint records no dev blocks")
+    cmd = [c for c in COMMAND if c not in ("--role", "dev")] + ["--blocks", str(dev_blocks[0]), "99"]
+    run = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert f"error: blocks [{dev_blocks[0]}] are dev blocks of this checkpoint" in run.stderr
 
 
 def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):
