@@ -138,7 +138,7 @@ def test_the_log_resumes_skips_errors_and_retries_them_on_request(fake_predictor
 def test_a_log_of_another_config_is_refused(fake_predictor, tmp_path):
     path = tmp_path / "r.json.episodes.jsonl"
     run(tiny_config(episodes=2), log_path=path)
-    with pytest.raises(ValueError, match=r"written by another run \(its config differs in \['config'\]\)"):
+    with pytest.raises(ValueError, match=r"written by another run \(its header differs in \['config'\]\)"):
         run(tiny_config(episodes=3), log_path=path)
     with pytest.raises(ValueError, match="differs in"):
         EpisodeLog(path, dict(config={}))
@@ -238,3 +238,11 @@ def test_a_second_driver_on_the_same_log_is_refused(fake_predictor, tmp_path):
     with pytest.raises(LockHeldError, match="being written by another driver"):
         run(log_path=path)
     assert not path.exists()
+
+
+def test_a_log_of_other_code_is_refused(fake_predictor, tmp_path, monkeypatch):
+    path = tmp_path / "r.json.episodes.jsonl"
+    run(tiny_config(episodes=2), log_path=path)
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "0" * 40)
+    with pytest.raises(ValueError, match=r"differs in \['commit'\]"):
+        run(tiny_config(episodes=2), log_path=path)

@@ -59,8 +59,9 @@ class EpisodeLog:
         found = json.loads(lines[0]).get("header")
         if found != header:
             differ = sorted(k for k in set(found or {}) | set(header) if (found or {}).get(k) != header.get(k))
-            raise ValueError(f"episode log {self.path} was written by another run (its config differs in {differ}); "
-                             "rerun with that run's options, or give another --json")
+            raise ValueError(f"episode log {self.path} was written by another run (its header differs in {differ}): "
+                             f"rerun with that run's options and code, give another --json, or delete {self.path} "
+                             "to start over")
         for number, line in enumerate(lines[1:], start=2):
             try:
                 self.records.append(json.loads(line))

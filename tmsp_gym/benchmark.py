@@ -36,6 +36,7 @@ from tmsp_gym.fanout import driver_lock, run_tasks
 from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 from tmsp_gym.make import make_env
 from tmsp_gym.policy import PolicyFactory
+from tmsp_gym.provenance import git_commit
 from tmsp_gym.sim import render_frame
 
 log = logging.getLogger(__name__)
@@ -268,7 +269,8 @@ def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, lo
         cfg = replace(cfg, raise_per_failure=getattr(predictor, "raise_per_failure", 0.0))
     check_protocol(cfg, predictor.metadata)
     jobs = episode_jobs(cfg, policies, threshold)
-    header = dict(config=config_dict(cfg, with_progress=False), threshold=threshold,
+    # The code's commit too: episodes of other code are not pooled with these.
+    header = dict(config=config_dict(cfg, with_progress=False), threshold=threshold, commit=git_commit(),
                   cells=[[t, p, k] for t, p, k in plan_cells(cfg, policies)])
     t0 = time.perf_counter()
     with driver_lock(f"{log_path}.lock") if log_path is not None else contextlib.nullcontext():
