@@ -37,7 +37,7 @@ class EpisodeLog:
 
     def __init__(self, path: str | Path, header: dict[str, Any]):
         self.path = Path(path)
-        header = json.loads(json.dumps(header, sort_keys=True))  # as it reads back (tuples as lists)
+        header = json.loads(json.dumps(header, sort_keys=True, default=str))  # as it reads back (tuples as lists)
         self.records: list[dict[str, Any]] = []
         if self.path.exists() and self.path.stat().st_size > 0:
             self._read(header)
