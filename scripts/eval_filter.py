@@ -80,6 +80,9 @@ def plot_curve(result: dict, path: str) -> None:
     os.replace(tmp, path)
 
 
+HELD = {True: "held", False: "NOT held", None: "not measured (no proposal would have succeeded)"}
+
+
 def summary_line(result: dict) -> str:
     """The run's one-line summary: the operating point, each mode's figures with their intervals,
     the errors and whether the checkpoint's bound held."""
@@ -94,7 +97,7 @@ def summary_line(result: dict) -> str:
         parts.append(f"{m}: {figures}")
     bound = result["bound"]
     held = "" if bound is None else "; bound alpha {:g}: {}".format(bound["alpha"], ", ".join(
-        f"{m} {'held' if b['bound_held'] else 'NOT held'}" for m, b in bound["modes"].items()))
+        f"{m} {HELD[b['bound_held']]}" for m, b in bound["modes"].items()))
     point = f"threshold {result['threshold']:.2f}, raise {result['config']['raise_per_failure']:g} per failure"
     return (f"eval_filter ({result['role']}, blocks {result['blocks']}): {result['seconds']:.0f} s at {point}; "
             + "; ".join(parts) + f"; {result['errors']} errors" + held)

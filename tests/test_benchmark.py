@@ -246,3 +246,23 @@ def test_a_log_of_other_code_is_refused(fake_predictor, tmp_path, monkeypatch):
     monkeypatch.setattr(benchmark, "git_commit", lambda: "0" * 40)
     with pytest.raises(ValueError, match=r"differs in \['commit'\]"):
         run(tiny_config(episodes=2), log_path=path)
+
+
+def test_a_bound_with_nothing_measured_is_not_called_held():
+    from tmsp_gym.bench_protocol import bound_figures
+
+    pooled = {"reject": {"vs_off": dict(false_rejection_rate=0.0, false_rejection_rate_ci=None, would_succeed=0)}}
+    assert bound_figures(pooled, ("off", "reject"), {"alpha": 0.1})["modes"]["reject"] == dict(
+        false_rejection_rate=0.0, interval=None, bound_held=None, upper_within_alpha=None)
+
+
+def test_the_summary_line_gives_role_blocks_intervals_errors_and_the_bound(fake_predictor):
+    from scripts.eval_filter import summary_line
+
+    result = run(tiny_config(blocks=(0, 2)))
+    vs = result["pooled"]["reject"]["vs_off"]
+    line = summary_line(result)
+    assert line.startswith("eval_filter (report, blocks [0, 2]): ")
+    assert f"false rejections {rate(vs['false_rejection_rate'], vs['false_rejection_rate_ci'])}" in line
+    held = "held" if result["bound"]["modes"]["reject"]["bound_held"] else "NOT held"
+    assert line.endswith(f"; 4 errors; bound alpha 0.1: reject {held}")

@@ -37,13 +37,14 @@ def bound_check(pooled: dict[str, Any], cfg: BenchConfig, predictor: SuccessPred
 
 def bound_figures(pooled: dict[str, Any], modes: Sequence[str], source: Mapping[str, Any]) -> dict[str, Any]:
     """Per filter-on mode, the false-rejection rate and its interval against ``source["alpha"]``:
-    ``bound_held`` (rate <= alpha) and ``upper_within_alpha`` (the interval's upper end <= alpha)."""
+    ``bound_held`` (rate <= alpha; None when no proposal would have succeeded, so nothing was
+    measured) and ``upper_within_alpha`` (the interval's upper end <= alpha)."""
     alpha = float(source["alpha"])
     checked = {}
     for mode in (m for m in modes if m != "off"):
         vs = pooled[mode]["vs_off"]
         ci = vs["false_rejection_rate_ci"]
         checked[mode] = dict(false_rejection_rate=vs["false_rejection_rate"], interval=ci,
-                             bound_held=vs["false_rejection_rate"] <= alpha,
+                             bound_held=None if not vs["would_succeed"] else vs["false_rejection_rate"] <= alpha,
                              upper_within_alpha=None if ci is None else ci[1] <= alpha)
     return dict(alpha=alpha, confidence=source.get("confidence"), rule=source.get("rule"), modes=checked)
