@@ -5,36 +5,34 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp_gym.bench_report import markdown_table, pool_cells, summarise_cell
+from tmsp_gym.bench_report import markdown_table, report_cells
 from tmsp_gym.benchmark import BenchConfig, config_dict, pool_runs
 
 MODES = ("off", "reject")
 
 
 def episode(seed: int, mode: str) -> dict:
-    """A made-up episode whose counts depend on its seed and mode."""
+    """A made-up episode record whose counts depend on its seed and mode."""
     rng = np.random.default_rng(seed + (0 if mode == "off" else 1))
     executed = int(rng.integers(1, 4))
     wasted = int(rng.integers(0, executed + 1))
     rejected = 0 if mode == "off" else int(rng.integers(0, 3))
     false = int(rng.integers(0, rejected + 1))
-    return dict(seed=seed, proposals=executed + rejected, decisions=executed + rejected, executed=executed,
-                rejected=rejected, wasted_executions=wasted, executed_steps=40 * executed, wasted_steps=40 * wasted,
-                execution_time_s=0.3 * executed, wasted_time_s=0.3 * wasted, decision_time_s=0.05,
-                true_rejections=rejected - false, false_rejections=false, replans=0,
-                attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
+    counts = dict(proposals=executed + rejected, decisions=executed + rejected, executed=executed,
+                  rejected=rejected, wasted_executions=wasted, executed_steps=40 * executed, wasted_steps=40 * wasted,
+                  execution_time_s=0.3 * executed, wasted_time_s=0.3 * wasted, decision_time_s=0.05,
+                  true_rejections=rejected - false, false_rejections=false, replans=0,
+                  attempts_to_first_success=1 if wasted < executed else None, success=wasted < executed)
+    proposals = dict(p=[seed / 1000 % 1], success=[seed % 2 == 0], failures_before=[seed % 3], rejections_before=[seed % 2])
+    return dict(task="TMSPPick-v1", policy="noisy_expert", mode=mode, seed=seed, counts=counts, proposals=proposals)
 
 
 def run(seeds: list[int], block: int, threshold: float = 0.7, modes: tuple[str, ...] = MODES) -> dict:
     """A benchmark result shaped as run_benchmark's, for one task/policy cell."""
-    cfg = BenchConfig(modes=modes, episodes=len(seeds), seed=block, policies=("noisy_expert",), env_ids=("TMSPPick-v1",),
-                      raise_per_failure=0.0)
-    cell: dict = {m: dict(episodes=[episode(s, m) for s in seeds]) for m in modes}
-    cell["proposals"] = {m: dict(p=[s / 1000 % 1 for s in seeds], success=[s % 2 == 0 for s in seeds],
-                                 failures_before=[s % 3 for s in seeds], rejections_before=[s % 2 for s in seeds])
-                         for m in modes}
-    cells = {"TMSPPick-v1/noisy_expert": summarise_cell(cell, cfg)}
-    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, cells=cells, pooled=pool_cells(cells, cfg))
+    cfg = BenchConfig(modes=modes, episodes=len(seeds), blocks=(block,), policies=("noisy_expert",),
+                      env_ids=("TMSPPick-v1",), raise_per_failure=0.0)
+    report = report_cells([episode(s, m) for s in seeds for m in modes], modes, cfg.sweep)
+    return dict(config=config_dict(cfg), threshold=threshold, seeds=seeds, **report)
 
 
 def test_pooling_blocks_equals_one_run_over_all_their_episodes():
@@ -43,6 +41,8 @@ def test_pooling_blocks_equals_one_run_over_all_their_episodes():
     assert pooled["seeds"] == whole["seeds"] and pooled["runs"] == 2
     assert pooled["pooled"] == whole["pooled"]
     assert pooled["cells"] == whole["cells"]
+    assert pooled["auroc_all"] == whole["auroc_all"] and pooled["auroc_all_ci"] == whole["auroc_all_ci"]
+    assert pooled["config"]["blocks"] == [0, 1] and pooled["role"] == "report"
     assert "| all | reject |" in markdown_table(pooled)
 
 
@@ -69,6 +69,19 @@ def test_runs_of_other_policies_are_refused(key, value):
     other["config"][key] = value
     with pytest.raises(ValueError, match=key):
         pool_runs([run([10, 11], 0), other])
+
+
+def test_a_dev_run_makes_the_pool_a_dev_result():
+    dev = run([20, 21], 1)
+    dev["config"]["role"] = "dev"
+    assert pool_runs([run([10, 11], 0), dev])["role"] == "dev"
+
+
+def test_runs_whose_proposals_carry_no_seeds_are_refused():
+    bare = run([10, 11], 0)
+    del bare["cells"]["TMSPPick-v1/noisy_expert"]["proposals"]["off"]["seed"]
+    with pytest.raises(ValueError, match="carry no episode seeds"):
+        pool_runs([bare])
 
 
 def test_auroc_by_state_splits_first_proposals_from_those_after_a_failure():
@@ -98,3 +111,24 @@ def test_runs_that_cannot_be_pooled_are_refused(second, message):
         pool_runs([run([1, 2], 0), second])
     with pytest.raises(ValueError, match="at least one"):
         pool_runs([])
+
+
+def test_pool_eval_filter_writes_the_pool_and_checks_the_bound_again(tmp_path, capsys):
+    import json
+
+    from scripts.pool_eval_filter import main
+
+    paths = []
+    for i, result in enumerate((run([10, 11, 12], 0), run([20, 21], 1))):
+        result["bound"] = dict(alpha=0.1, confidence=0.9, rule="test", modes={})
+        paths.append(tmp_path / f"b{i}.json")
+        paths[-1].write_text(json.dumps(result))
+    assert main([*map(str, paths), "--json", str(tmp_path / "pooled.json")]) == 0
+    pooled = json.loads((tmp_path / "pooled.json").read_text())
+    whole = json.loads(json.dumps(run([10, 11, 12, 20, 21], 0)))
+    assert pooled["pooled"] == whole["pooled"] and pooled["inputs"] == list(map(str, paths))
+    vs = whole["pooled"]["reject"]["vs_off"]
+    assert pooled["bound"]["modes"]["reject"] == dict(
+        false_rejection_rate=vs["false_rejection_rate"], interval=vs["false_rejection_rate_ci"],
+        bound_held=vs["false_rejection_rate"] <= 0.1, upper_within_alpha=vs["false_rejection_rate_ci"][1] <= 0.1)
+    assert "pool_eval_filter: 2 runs, 5 episodes" in capsys.readouterr().out
