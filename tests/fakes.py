@@ -38,6 +38,8 @@ class FakeChunkEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.max_steps = max_steps
         self.steps, self.success = 0, False
+        self.sticky = True  # False: success is this step's action only (an object dropped again)
+        self.terminate_on_success = False  # True: terminated while successful, as ManiSkill's tasks
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -49,9 +51,10 @@ class FakeChunkEnv(gym.Env):
 
     def step(self, action):
         self.steps += 1
-        self.success = self.success or float(action[0]) > 0.5
+        self.success = (self.success and self.sticky) or float(action[0]) > 0.5
         info = {"success": self.success, "echo": np.asarray(action).copy()}
-        return self._obs(float(action[0])), float(self.success), False, self.steps >= self.max_steps, info
+        terminated = self.success and self.terminate_on_success
+        return self._obs(float(action[0])), float(self.success), terminated, self.steps >= self.max_steps, info
 
 
 class FakeAdapter:
@@ -157,6 +160,7 @@ class FakeBatchedEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (num_envs, 1), np.float32)
         self.received: list[np.ndarray] = []
         self.resets: list = []
+        self.sticky = True  # False: success is the current action's only (an object dropped again)
 
     def reset(self, *, seed=None, options=None):
         env_idx = None if options is None else options.get("env_idx")
@@ -174,7 +178,7 @@ class FakeBatchedEnv(gym.Env):
         self.received.append(action.copy())
         obs = torch.full((self.num_envs, 1), float(len(self.received)))
         done = torch.as_tensor(action[:, 1] > 0.9)  # a sub-env terminates when its action[1] is high
-        self.success |= torch.as_tensor(action[:, 0] > 0.5)  # ... and succeeds once its action[0] is
+        self.success = (self.success & self.sticky) | torch.as_tensor(action[:, 0] > 0.5)  # ... succeeds once its action[0] is
         truncated = torch.zeros(self.num_envs, dtype=torch.bool)
         return obs, torch.ones(self.num_envs), done, truncated, {"success": self.success.clone()}
 

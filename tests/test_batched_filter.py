@@ -44,14 +44,29 @@ def test_one_batched_call_and_per_env_masks():
     assert reward.tolist() == [4.0, -1.0, 4.0]
 
 
-def test_a_sub_env_that_terminates_holds_for_the_rest_of_the_chunk():
+def test_a_sub_env_that_terminates_mid_chunk_runs_its_whole_chunk_and_reports_its_last_steps_flag():
     f, env = make()
-    c0 = chunk(0.8, 4)
-    c0[1, 1] = 1.0  # sub-env 0 terminates after its second action
-    _, reward, terminated, _, info = f.step(np.stack([c0, chunk(0.7, 4), chunk(0.7, 4)]))
-    assert info["tmsp"]["steps"].tolist() == [2, 4, 4] and terminated.tolist() == [True, False, False]
-    np.testing.assert_allclose(env.received[2][0], [-0.5, -0.5])
-    assert reward[0] == 2.0
+    c0, c1 = chunk(0.8, 4), chunk(0.7, 4)
+    c0[1, 1] = 1.0  # sub-env 0 terminates after its second action only
+    c1[-1, 1] = 1.0  # sub-env 1 terminates at its last action
+    _, reward, terminated, _, info = f.step(np.stack([c0, c1, chunk(0.7, 4)]))
+    assert info["tmsp"]["steps"].tolist() == [4, 4, 4] and terminated.tolist() == [False, True, False]
+    np.testing.assert_allclose([a[0] for a in env.received], c0)  # not stopped by its termination
+    assert reward.tolist() == [4.0, 4.0, 4.0]
+
+
+def test_each_sub_envs_success_is_read_at_its_own_last_plan_step():
+    f, env = make(settle_steps=1, adapter=FakeBatchedAdapter(3, steps_left=[3, 10, 10]))
+    env.sticky = False  # success is the current action's: a sub-env that holds afterwards fails again
+    early = chunk(0.9, 4)  # cut to 2 actions and 1 settle step: succeeds at its end, then holds at -0.5 (fails)
+    drops = chunk(0.0, 4)
+    drops[0, 0] = 0.9  # succeeds at its first action, then drops: a failure at its last step
+    _, _, _, _, info = f.step(np.stack([early, drops, chunk(0.8, 4)]))
+    rec = info["tmsp"]
+    assert rec["steps"].tolist() == [3, 5, 5] and len(env.received) == 5
+    assert rec["chunk_success"].tolist() == [True, False, True]
+    assert info["success"].tolist() == [False, False, True]  # the batch's last step: sub-env 0 held since
+    assert f.failures.tolist() == [0, 1, 0]
 
 
 def test_a_failed_execution_raises_that_sub_envs_threshold_until_its_episode_ends():
@@ -194,6 +209,13 @@ def test_chunks_are_cut_to_each_sub_envs_remaining_steps():
     assert rec["steps"].tolist() == [2, 5, 3] and rec["dropped_steps"].tolist() == [3, 0, 2]
     assert len(env.received) == 5 and reward.tolist() == [2.0, 5.0, 3.0]
     np.testing.assert_allclose(env.received[3][[0, 2]], [[-0.5, -0.5], [-0.5, -0.5]])  # past their limits: hold
+    f, env = make(adapter=FakeBatchedAdapter(3, steps_left=[4, 10, 2]), settle_steps=2)  # room for the settling
+    _, reward, _, _, info = f.step(np.stack([chunk(0.8, 5)] * 3))
+    rec = info["tmsp"]
+    assert rec["steps"].tolist() == [2 + 2, 5 + 2, 0] and rec["dropped_steps"].tolist() == [3, 0, 0]
+    assert rec["candidate_reasons"][2] == ("episode_over: 2 steps left, fewer steps left than the settle steps (2) "
+                                           "plus one action; call reset()")
+    assert len(env.received) == 7 and reward.tolist() == [4.0, 7.0, -1.0]
 
 
 def test_steps_left_per_env_reads_a_batched_time_limit():
@@ -273,11 +295,13 @@ def test_settle_steps_hold_each_accepted_chunks_last_action():
     c = chunk(0.8, 3)
     c[-1, 1] = 0.3
     ends = chunk(0.7, 3)
-    ends[0, 1] = 1.0  # sub-env 2 terminates on its first action: no settling after that
-    _, reward, _, _, info = f.step(np.stack([c, chunk(0.1, 3), ends]))
-    assert info["tmsp"]["steps"].tolist() == [5, 0, 1] and len(env.received) == 5 and reward.tolist() == [5.0, -1.0, 1.0]
+    ends[0, 1] = 1.0  # sub-env 2 terminates on its first action: it settles all the same
+    _, reward, terminated, _, info = f.step(np.stack([c, chunk(0.1, 3), ends]))
+    assert info["tmsp"]["steps"].tolist() == [5, 0, 5] and len(env.received) == 5 and reward.tolist() == [5.0, -1.0, 5.0]
     np.testing.assert_allclose([a[0] for a in env.received], [c[0], c[1], c[2], c[2], c[2]])
-    np.testing.assert_allclose(env.received[1][2], [-0.5, -0.5])  # sub-env 2 is done: it holds
+    np.testing.assert_allclose([a[2] for a in env.received], [ends[0], ends[1], ends[2], ends[2], ends[2]])
+    np.testing.assert_allclose([a[1] for a in env.received], [[-0.5, -0.5]] * 5)  # rejected: it holds
+    assert terminated.tolist() == [False, False, False]
 
 
 def test_max_rejections_truncates_the_sub_env_and_its_next_episode_starts_from_zero():

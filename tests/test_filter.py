@@ -164,24 +164,49 @@ def test_a_chunk_on_the_bounds_or_of_another_real_dtype_is_scored_and_run(value,
     assert info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"] == ["scored"] and env.steps == 3 + 2
 
 
-def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run():
-    f, env = make(threshold=0.5, audit=True, time_limit=10)  # 10 steps per episode
-    f.step(chunk(0.8, 6))  # 6 steps and 2 of settling: 2 left
+def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run_with_its_settle_steps():
+    f, env = make(threshold=0.5, audit=True, time_limit=14)  # 14 steps per episode
+    f.step(chunk(0.8, 6))  # 6 steps and 2 of settling: 6 left, room for 4 actions and their settling
     late = chunk(0.3, 6)
-    late[2:, 0] = 0.9  # the part that cannot run would succeed (and would score 0.9)
+    late[4:, 0] = 0.9  # the part that cannot run would succeed (and would score 0.9)
     _, _, _, truncated, info = f.step(late)
     rec = info["tmsp"]
     assert rec["p_success"] == pytest.approx(0.3) and not rec["executed"]  # what can run was scored: rejected
     assert rec["audit"]["would_succeed"] == [False] and not truncated  # ... and audited: it would fail
     _, _, _, truncated, info = f.step(chunk(0.8, 6))
-    assert info["tmsp"]["executed"] and info["tmsp"]["steps"] == 2 and info["tmsp"]["dropped_steps"] == 4
-    assert env.steps == 10 and truncated and info["tmsp"]["episode"]["executed"] == 2
+    assert info["tmsp"]["executed"] and info["tmsp"]["steps"] == 4 + 2 and info["tmsp"]["dropped_steps"] == 2
+    assert env.steps == 14 and truncated and info["tmsp"]["episode"]["executed"] == 2
     _, _, _, _, info = f.step(chunk(0.8, 6))  # stepped past the end without a reset
-    assert not info["tmsp"]["executed"] and env.steps == 10
-    assert info["tmsp"]["candidate_reasons"][0].startswith("episode_over: the episode has no steps left")
+    assert not info["tmsp"]["executed"] and env.steps == 14
+    assert info["tmsp"]["candidate_reasons"][0].startswith("episode_over: 0 steps left, fewer steps left than the settle")
     f.reset(seed=1)
     _, _, _, _, info = f.step(chunk(0.8, 6))
     assert info["tmsp"]["steps"] == 8 and info["tmsp"]["dropped_steps"] == 0
+
+
+@pytest.mark.parametrize("left", [1, 2])
+def test_no_chunk_runs_when_only_the_settle_steps_or_fewer_are_left(left):
+    f, env = make(threshold=0.0, time_limit=8 + left)
+    f.step(chunk(0.8, 6))  # 6 steps and 2 of settling
+    _, _, _, truncated, info = f.step(chunk(0.8, 6))
+    rec = info["tmsp"]
+    assert not rec["executed"] and env.steps == 8 and not truncated
+    assert rec["candidate_reasons"] == [f"episode_over: {left} steps left, fewer steps left than the settle steps "
+                                        "(2) plus one action; call reset()"]
+
+
+def test_execution_runs_past_a_terminated_step_and_reads_success_after_the_settle_steps():
+    f, env = make(threshold=0.0)
+    env.terminate_on_success, env.sticky = True, False  # ManiSkill: success terminates; dropping undoes it
+    drop = chunk(0.0, 4)
+    drop[1, 0] = 0.9  # succeeds (and terminates) at its second action, then fails again
+    _, _, terminated, truncated, info = f.step(drop)
+    rec = info["tmsp"]
+    assert env.steps == 4 + 2 and rec["steps"] == 6  # every action and every settle step ran
+    assert rec["chunk_success"] is False and not terminated and not truncated and info["is_success"] is False
+    assert info["success"] is False and np.array_equal(info["echo"], drop[-1])  # the last step's info
+    _, _, terminated, _, info = f.step(chunk(0.9, 3))  # succeeds at its end: terminated at its last step
+    assert info["tmsp"]["chunk_success"] is True and terminated and env.steps == 6 + 5
 
 
 BLACK, WHITE = np.zeros((8, 8, 3), np.uint8), np.full((8, 8, 3), 255, np.uint8)

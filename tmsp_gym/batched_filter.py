@@ -8,7 +8,7 @@ All N chunks are checked and scored as in ``TMSPSafetyFilter`` (the same ``Filte
 fail-closed or -open predictor errors, cutting at the time limit, the start frame, the threshold
 raised per failed execution, the ``max_rejections`` truncation), one predictor call per step, and
 each sub-env gets its own accept mask. A batched simulator steps every sub-env together, so a
-sub-env whose chunk is rejected (or which is done with its chunk and settling, or terminated) holds
+sub-env whose chunk is rejected (or which is done with its chunk and settling) holds
 its robot where it is (``ChunkConverter.hold_actions``) while the accepted chunks run; its reward is
 ``reject_reward``. Reject mode only, and no audit: replanning needs a proposer that can re-sample for
 a subset of sub-envs, auditing a snapshot of one sub-env. A batch whose shape is not
@@ -39,7 +39,7 @@ from tmsp_gym.filter_core import (
     check_mode,
 )
 from tmsp_gym.protocol import SuccessPredictor
-from tmsp_gym.sim import sensor_cameras, sensor_frames
+from tmsp_gym.sim import chunk_plan, sensor_cameras, sensor_frames
 
 
 class ManiSkillBatchedAdapter:
@@ -167,8 +167,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         accept = np.array([d.accepted for d in decisions]) | opened
         reasons = ["predictor_error_fail_open" if o else d.reason for o, d in zip(opened, decisions)]
         decision_time = time.perf_counter() - t0
-        obs, reward, terminated, truncated, info, steps = self._execute(cands.runs, accept)
-        success = _as_numpy(info["success"]).reshape(-1).astype(bool) if "success" in info else None
+        obs, reward, terminated, truncated, info, steps, success = self._execute(cands.runs, accept)
         truncated |= self.core.record_steps(accept, accept if success is None else success)  # no success: no failure
         self.core.new_episodes(np.flatnonzero(terminated | truncated))
         info = dict(info)
@@ -195,18 +194,22 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return cast(Scene, (self.adapter.frames(), self.adapter.instructions(), self.adapter.cameras()))
 
     def _execute(self, runs: list[np.ndarray | None], accept: np.ndarray):
-        """Step every sub-env together: an accepted sub-env runs its actions then holds the last one
-        ``settle_steps`` times; the others, and each once done, hold still."""
+        """Step every sub-env together: an accepted sub-env runs its chunk by the success rule
+        (``tmsp_gym.sim.chunk_plan``: its actions then ``settle_steps`` holds of the last one, not
+        stopped by a termination on the way) and its success and terminated flag are read at ITS
+        last plan step; the others, and each once done, hold still. Only truncation stops a plan.
+        Returns (obs, rewards, terminated, truncated, info, steps, success (N,) or None when the
+        env reports no success)."""
         n, settle = self.num_envs, self.config.settle_steps
-        plans = [np.concatenate([r, np.repeat(r[-1:], settle, 0)]) if a and r is not None else None
-                 for a, r in zip(accept, runs)]
+        plans = [chunk_plan(r, settle) if a and r is not None else None for a, r in zip(accept, runs)]
         running = accept.copy()
         total, steps = np.zeros(n), np.zeros(n, dtype=np.int64)
-        terminated_any, truncated_any = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        terminated_at_end, truncated_any = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        success = np.zeros(n, dtype=bool)
         if not running.any():  # nothing runs: no sim step, the last observation and info come back
             total[:] = self.config.reject_reward
             obs, info = copy.deepcopy(self._last_obs), copy.deepcopy(self._last_info)
-            return obs, total, terminated_any, truncated_any, info, steps
+            return obs, total, terminated_at_end, truncated_any, info, steps, None
         hold = self.adapter.hold_actions()
         t = 0
         while running.any():
@@ -216,11 +219,16 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             obs, reward, terminated, truncated, info = self.env.step(torch.as_tensor(action, device=self.device))
             total += np.where(running, _as_numpy(reward).reshape(n), 0.0)
             steps += running
-            terminated_any |= _as_numpy(terminated).reshape(n).astype(bool)
+            terminated_now = _as_numpy(terminated).reshape(n).astype(bool)
             truncated_any |= _as_numpy(truncated).reshape(n).astype(bool)
             t += 1
-            running &= ~(terminated_any | truncated_any) & np.array([p is not None and t < len(p) for p in plans])
+            ends = running & (truncated_any | np.array([p is not None and t >= len(p) for p in plans]))
+            if "success" in info:
+                success[ends] = _as_numpy(info["success"]).reshape(n).astype(bool)[ends]
+            terminated_at_end = np.where(running, terminated_now, terminated_at_end)  # rejected: the last step's
+            running &= ~ends
+        terminated_at_end |= ~accept & terminated_now
         total[~accept] = self.config.reject_reward
         self.core.refuse_key_collision(info)
         self._last_obs, self._last_info = obs, copy.deepcopy(info)
-        return obs, total, terminated_any, truncated_any, info, steps
+        return obs, total, terminated_at_end, truncated_any, info, steps, success if "success" in info else None

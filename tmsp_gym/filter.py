@@ -8,8 +8,11 @@ robot moves.
 
 One ``step`` is one chunk: it is converted to the planned end-effector trajectory, scored against
 the current camera frame and the instruction, and either executed step by step on the wrapped env
-(reward summed, stopping at termination) or not executed at all. In "replan" mode a proposer is
-asked for new candidates, up to ``max_replans`` rounds, each round scored in one batch.
+(reward summed), followed by ``settle_steps`` holds of its last action, or not executed at all.
+The chunk's outcome is the task's success after the last of those steps: execution does not stop
+when the env reports success or termination on the way (``tmsp_gym.sim.run_plan``, the rule the
+audit and the data labels follow too). In "replan" mode a proposer is asked for new candidates,
+up to ``max_replans`` rounds, each round scored in one batch.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from tmsp_gym.filter_core import (
     chunk_actions,
 )
 from tmsp_gym.protocol import SuccessPredictor
+from tmsp_gym.sim import run_plan
 
 __all__ = ["TMSPSafetyFilter", "FilterConfig", "chunk_actions"]
 
@@ -67,12 +71,13 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Bad input never runs (``tmsp_gym.filter_core`` lists the checks; ``candidate_reasons`` says why,
     as ``"kind: expected ..., got ..."``): bad_shape (not (1..chunk_len, A), empty included),
     bad_dtype, non_finite, out_of_bounds, no_trajectory (the adapter cannot convert it),
-    episode_over (no steps left: reset), bad_frame (not uint8 (H, W, 3) of the predictor's size),
+    episode_over (fewer steps left than one action plus the settle steps: reset), bad_frame (not uint8 (H, W, 3) of the predictor's size),
     blank_frame (every pixel the same: the camera failed; warned once in the log), bad_instruction.
     These are refused whatever ``on_predictor_error`` says: fail-open is for the predictor, not for
     inputs. A chunk longer than the episode has left (``tmsp_gym.adapter.episode_steps_left``) is
-    cut to the part that can run, and that part is scored, audited and executed; ``dropped_steps``
-    counts what was cut. Exceptions raised by the env or the adapter propagate (nothing is executed).
+    cut to the part that can run with its settle steps before the time limit, and that part is
+    scored, audited and executed; ``dropped_steps`` counts what was cut (episode_over when not even
+    one action and the settle steps fit). Exceptions raised by the env or the adapter propagate (nothing is executed).
     Instructions longer than the text encoder's window are truncated by it, with a warning; unknown
     words are scored (the tokenizer splits them into word pieces). Args:
         env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
@@ -263,22 +268,20 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return dict(would_succeed=outcomes)
 
     def _execute(self, actions: np.ndarray, record: dict):
+        """Run the chunk by the success rule (``tmsp_gym.sim.run_plan``) through the wrapped env:
+        its actions then the settle steps, whatever the env reports on the way; the chunk's success
+        is the last step's ``info["success"]`` and ``terminated`` the last step's. Only truncation
+        ends it early, which the cut to the steps left (``FilterCore``) keeps from happening."""
         t0 = time.perf_counter()
-        total, steps = 0.0, 0
-        steps_to_run = list(actions) + [actions[-1]] * self.config.settle_steps
-        info: dict[str, Any]
-        obs, terminated, truncated, info = self._last_obs, False, False, {}
-        for a in steps_to_run:
-            obs, reward, terminated, truncated, info = self.env.step(a)
-            total += float(np.asarray(reward).sum())
-            steps += 1
-            if np.asarray(terminated).any() or np.asarray(truncated).any():
-                break
+        outputs = run_plan(self.env.step, actions, self.config.settle_steps,
+                           stop=lambda out: bool(np.asarray(out[3]).any()))
         seconds = time.perf_counter() - t0
+        obs, _, terminated, truncated, info = outputs[-1]
+        total = sum(float(np.asarray(out[1]).sum()) for out in outputs)
         self.core.refuse_key_collision(info)
         success = bool(np.asarray(info.get("success", False)).any())
-        self.stats.record_execution(steps, seconds, success)
+        self.stats.record_execution(len(outputs), seconds, success)
         self._remember(obs, info)
         self._last_success = self._last_success or success
-        record.update(execution_time_s=seconds, steps=steps, chunk_success=success, replan_wanted=not success)
+        record.update(execution_time_s=seconds, steps=len(outputs), chunk_success=success, replan_wanted=not success)
         return obs, total, bool(np.asarray(terminated).any()), bool(np.asarray(truncated).any()), info

@@ -4,7 +4,7 @@ start frame and the failure memory. ``TMSPSafetyFilter`` (one env) and ``TMSPBat
 
 A candidate is scored in this order, and the first problem found is its reason (``tmsp_gym.checks``
 for the kinds): its shape, dtype and bounds, the episode's steps left (the chunk is cut to what can
-run, and that part is scored), its conversion to a trajectory by the adapter, its slot's frame and
+run with its ``settle_steps`` before the time limit, and that part is scored), its conversion to a trajectory by the adapter, its slot's frame and
 instruction, then the predictor's output. A candidate with a problem is never executed; a predictor
 that raises or returns bad output fails closed or open as ``on_predictor_error`` says.
 """
@@ -240,7 +240,8 @@ class FilterCore:
     def _runnable(self, proposal: Any, left: int | None, trajectory: Callable[[np.ndarray, int], np.ndarray],
                   slot: int) -> tuple[str | None, np.ndarray | None, int, np.ndarray | None]:
         """(problem, the float32 actions that would run, how many were cut, their planned trajectory):
-        the chunk cut to the steps its episode has left; a problem and Nones when it cannot be scored."""
+        the chunk cut so that it and its settle steps fit in the steps its episode has left (its
+        outcome is read after them: ``tmsp_gym.sim.run_plan``); a problem and Nones when it cannot be scored."""
         try:
             actions = chunk_actions(proposal)
         except (TypeError, ValueError) as error:  # ragged lists, objects numpy cannot read
@@ -248,9 +249,11 @@ class FilterCore:
         problem = chunk_problem(actions, self.low, self.high)
         if problem:
             return problem, None, 0, None
-        if left is not None and left < 1:
-            return "episode_over: the episode has no steps left (truncated); call reset()", None, 0, None
-        run = actions[:left].astype(np.float32)
+        settle = self.config.settle_steps
+        if left is not None and left - settle < 1:  # an executed chunk needs its settle steps too
+            return (f"episode_over: {left} steps left, fewer steps left than the settle steps ({settle}) plus one "
+                    "action; call reset()"), None, 0, None
+        run = (actions if left is None else actions[:left - settle]).astype(np.float32)
         try:
             traj = trajectory(run, slot)
         except ValueError as error:

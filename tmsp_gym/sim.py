@@ -1,11 +1,16 @@
-"""Simulator helpers shared by the collector, the experts and the filter: snapshots that include
-the step counter, executing a chunk with a settle period, and the base camera's frame."""
+"""Simulator helpers shared by the collector, the experts and the filters: the one success rule
+(``run_plan``: a chunk's actions, then settle steps, success read after the last), full-state
+snapshots, and the base camera's frame."""
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
+import torch
 
 from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
 
@@ -27,32 +32,109 @@ def render_frame(env, sensor: str = "base_camera") -> tuple[np.ndarray, np.ndarr
     return sensor_frames(env, sensor)[0], k[0], e[0]
 
 
+def chunk_plan(actions: np.ndarray, settle_steps: int) -> np.ndarray:
+    """(T + settle_steps, A): the chunk's actions, then its last action held ``settle_steps`` times."""
+    actions = np.asarray(actions)
+    return np.concatenate([actions, np.repeat(actions[-1:], settle_steps, axis=0)])
+
+
+def run_plan(step: Callable[[np.ndarray], Any], actions: np.ndarray, settle_steps: int,
+             stop: Callable[[Any], bool] | None = None) -> list[Any]:
+    """The project's one success rule, as executed: every step of ``chunk_plan(actions, settle_steps)``
+    through ``step``, never ending early on success or termination (a chunk that succeeds for a
+    moment and then drops the object is a failure). The chunk's outcome is the task's success after
+    the last of these steps. ``stop(output)`` may end it after a step (the filter: truncation).
+    Returns each step's output. The filters step the outermost env (every wrapper sees each step);
+    audits and labels step the base env (``run_chunk``); both read the same success."""
+    outputs = []
+    for action in chunk_plan(actions, settle_steps):
+        outputs.append(step(action))
+        if stop is not None and stop(outputs[-1]):
+            break
+    return outputs
+
+
 def run_chunk(env, actions: np.ndarray, settle_steps: int) -> tuple[np.ndarray, bool]:
-    """Execute ``actions`` then hold the last one ``settle_steps`` times; (executed (T, 8), success)."""
+    """The success rule (``run_plan``) on the base env, as audits and data labels use it:
+    (executed (T, 8) TCP state after each action, the task's ``evaluate()`` success after the
+    settle steps). The collected datasets were labelled by exactly this rule, so they and the
+    checkpoints trained on them agree with what the filter executes."""
     base = env.unwrapped
-    executed = []
-    for a in actions:
-        base.step(a)
-        executed.append(read_tcp_state(env))
-    for _ in range(settle_steps):
-        base.step(actions[-1])
-    executed = np.stack(executed)
-    executed[:, 3:7] = canonical_quaternions(executed[:, 3:7])
-    return executed, bool(base.evaluate()["success"][0])
+    executed: list[np.ndarray] = []
+
+    def step(action: np.ndarray) -> None:
+        base.step(action)
+        if len(executed) < len(actions):  # the TCP after each of the chunk's own actions, not the holds
+            executed.append(read_tcp_state(env))
+
+    run_plan(step, actions, settle_steps)
+    states = np.stack(executed)
+    states[:, 3:7] = canonical_quaternions(states[:, 3:7])
+    return states, bool(base.evaluate()["success"][0])
+
+
+CONTROLLER_FIELDS = ("_target_qpos", "_target_pose", "_start_qpos", "_step_size", "_step")  # ManiSkill's PD controllers
+
+
+def _copy(value: Any) -> Any:
+    """A copy that later in-place updates cannot reach (tensors and ManiSkill Poses are cloned)."""
+    if isinstance(value, torch.Tensor):
+        return value.clone()
+    if hasattr(value, "raw_pose"):  # mani_skill.utils.structs.Pose
+        return type(value).create(value.raw_pose.clone())
+    if isinstance(value, dict):
+        return {k: _copy(v) for k, v in value.items()}
+    return copy.deepcopy(value)
+
+
+def _controllers(base) -> list[Any]:
+    """The agent's active controllers (each part of a CombinedController)."""
+    controller = base.agent.controller
+    return list(controller.controllers.values()) if hasattr(controller, "controllers") else [controller]
+
+
+def _time_limits(env) -> list[gym.wrappers.TimeLimit]:
+    """Gymnasium TimeLimit wrappers around the env: each counts its own steps."""
+    out, e = [], env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.wrappers.TimeLimit):
+            out.append(e)
+        e = e.env
+    return out
 
 
 class Snapshot:
-    """The sim state plus the step counter (not part of ManiSkill's state dict)."""
+    """The full state a chunk's outcome depends on, restorable any number of times.
+
+    ManiSkill's state dict (actors and articulations; copied: its controller entries are the live
+    tensors, and ``set_state_dict`` does not restore controllers), plus what it misses: each
+    controller's targets and interpolation state (``CONTROLLER_FIELDS``: the target pose of the
+    pd_ee_* controllers, the target and start joint positions of pd_joint_pos and the gripper,
+    the interpolation step), the robot's joint drive targets, the base env's step counter and the
+    step counters of Gymnasium ``TimeLimit`` wrappers around it."""
 
     def __init__(self, env):
         self.env = env.unwrapped
-        self.state = self.env.get_state_dict()
+        self.time_limits = _time_limits(env)
+        self.state = _copy(self.env.get_state_dict())
         self.elapsed = self.env._elapsed_steps.clone()
+        self.limit_counts = [w._elapsed_steps for w in self.time_limits]
+        self.controllers = [{f: _copy(vars(c)[f]) for f in CONTROLLER_FIELDS if vars(c).get(f) is not None}
+                            for c in _controllers(self.env)]
+        robot = self.env.agent.robot
+        self.drive_targets = robot.get_drive_targets().clone()
 
     def restore(self) -> None:
-        """Put back the sim state and the step counter."""
+        """Put back the sim state, the controllers' state, the drive targets and the step counters."""
         self.env.set_state_dict(self.state)
+        for controller, fields in zip(_controllers(self.env), self.controllers):
+            for name, value in fields.items():
+                setattr(controller, name, _copy(value))
+        robot = self.env.agent.robot
+        robot.set_joint_drive_targets(self.drive_targets.clone(), robot.get_active_joints())
         self.env._elapsed_steps = self.elapsed.clone()
+        for wrapper, count in zip(self.time_limits, self.limit_counts):
+            wrapper._elapsed_steps = count
 
 
 def require_rebuildable(manifest: dict[str, Any]) -> None:
