@@ -11,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from tests.fakes import FakePredictor, fake_frame
 
@@ -186,3 +187,37 @@ def test_the_collectors_labels_are_the_filters_outcomes(env_of):
             executed.append(f.step(sample.actions)[4]["tmsp"]["chunk_success"])
             labels.append(bool(sample.label))
     assert labels == executed and len(labels) == len(TMSP_TASKS) * len(cfg.candidates)
+
+
+@pytest.mark.parametrize("env_id, control_mode", [("TMSPPick-v1", "pd_ee_delta_pose"), ("TMSPPick-v1", "pd_ee_pose"),
+                                                  ("PickCube-v1", "pd_joint_pos")])
+def test_a_snapshot_restores_the_controllers_and_a_branch_from_it_repeats_exactly(env_of, env_id, control_mode):
+    from tmsp_gym.sim import CONTROLLER_FIELDS, Snapshot, _controllers
+
+    env = env_of(env_id, control_mode=control_mode)
+    env.reset(seed=3)
+    base = env.unwrapped
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        env.step(env.action_space.sample())
+    snapshot = Snapshot(env)
+    def controller_state():  # every field as a float64 tensor (a Pose by its raw pose), copied
+        return [{f: torch.as_tensor(getattr(v, "raw_pose", v), dtype=torch.float64).clone()
+                 for f, v in vars(c).items() if f in CONTROLLER_FIELDS and v is not None} for c in _controllers(base)]
+
+    def same(a, b):
+        return all(x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x) for x, y in zip(a, b))
+
+    fields = controller_state()
+    assert all("_target_qpos" in c for c in fields)
+    drive = base.agent.robot.get_drive_targets().clone()
+    actions = rng.uniform(env.action_space.low, env.action_space.high, (6, *env.action_space.shape)).astype(np.float32)
+    qpos = []
+    for _ in range(2):
+        snapshot.restore()
+        assert same(controller_state(), fields)
+        assert torch.equal(base.agent.robot.get_drive_targets(), drive) and int(base._elapsed_steps[0]) == 3
+        for a in actions:
+            env.step(a)
+        qpos.append(base.agent.robot.get_qpos().clone())
+    assert torch.equal(qpos[0], qpos[1])
