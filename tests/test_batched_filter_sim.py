@@ -37,7 +37,8 @@ def test_batched_filter_scores_and_runs_on_the_real_env(sim_env_factory):
     _, reward, terminated, _, info = f.step(proposal.actions[None])
     rec = info["tmsp"]
     assert rec["accepted"].tolist() == [True] and 0.0 <= rec["p_success"][0] <= 1.0
-    assert rec["steps"][0] == len(proposal) or terminated[0]
+    assert rec["steps"][0] == len(proposal) and rec["chunk_success"].tolist() == [True]  # not stopped by success
+    assert terminated.tolist() == [True]  # ManiSkill terminates on success: read at the chunk's last step
     assert bool(env.unwrapped.evaluate()["success"][0])
 
 

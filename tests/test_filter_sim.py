@@ -59,7 +59,7 @@ def test_accepted_expert_chunk_executes_and_succeeds(env, predictor):
     )[0]
     _, reward, terminated, truncated, info = f.step(proposal)
     rec = info["tmsp"]
-    assert rec["executed"] and rec["steps"] <= len(proposal) + 10
+    assert rec["executed"] and rec["steps"] == len(proposal) + 10  # every action and settle step, success or not
     assert rec["chunk_success"] and info["is_success"] and info["success"]
     assert rec["p_success"] == pytest.approx(expected, abs=1e-6)  # the frame before execution was scored
     # The filter's planned trajectory for pd_ee_pose is the policy's own plan.
@@ -174,13 +174,13 @@ def test_a_chunk_longer_than_the_episode_has_left_runs_only_what_fits(env, predi
     f.reset(seed=5)
     assert f.adapter.steps_left() == 200  # TMSPPick-v1's time limit, read through ManiSkill's wrapper
     proposal = ScriptedExpert(env).propose()
-    env.unwrapped._elapsed_steps[:] = 195  # 5 steps left
+    env.unwrapped._elapsed_steps[:] = 185  # 15 steps left: 5 actions and the 10 settle steps
     a = f.adapter
     fits = np.asarray(proposal.actions, np.float32)[:5]
     expected = predictor.predict_proba(a.frame()[None], [a.instruction()], [a.trajectory(fits)], cameras=[a.camera()])[0]
     _, _, _, truncated, info = f.step(proposal)
     rec = info["tmsp"]
-    assert rec["executed"] and rec["steps"] == 5 and rec["dropped_steps"] == len(proposal) - 5 and truncated
+    assert rec["executed"] and rec["steps"] == 5 + 10 and rec["dropped_steps"] == len(proposal) - 5 and truncated
     assert rec["p_success"] == pytest.approx(expected, abs=1e-6)  # the part that runs is what was scored
     _, _, _, _, info = f.step(proposal)
     assert not info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"][0].startswith("episode_over")

@@ -101,8 +101,9 @@ class ManiSkillAdapter:
     """The hooks for a (single-env) ManiSkill env.
 
     ``instruction``: a fixed string, a callable ``env -> str``, or None for the task's own
-    (``tmsp_gym.make.get_instruction``); a sequence (one per sub-env, for the batched filter) is refused. ``settle_steps``: how long an audit holds the last action
-    before reading success, as the collector did when it labelled the training data.
+    (``tmsp_gym.make.get_instruction``); a sequence (one per sub-env, for the batched filter) is refused.
+    ``settle_steps``: how long an audit holds the last action before reading success, as the filter
+    executes a chunk and the collector labels one (the filter passes its own).
     """
 
     can_audit = True
@@ -167,7 +168,9 @@ class ManiSkillAdapter:
         return self._convert(self.env, actions)
 
     def audit(self, actions: np.ndarray) -> bool:
-        """Run the chunk (plus settle steps) from a restored snapshot, restore again, return its success."""
+        """The chunk's outcome by the project's one success rule (``tmsp_gym.sim.run_chunk``: its
+        actions, then the settle steps, success read after the last), run from a restored snapshot
+        of the full state; the state is restored again afterwards."""
         from tmsp_gym.sim import Snapshot, run_chunk
 
         snapshot = Snapshot(self.env)
