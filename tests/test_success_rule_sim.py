@@ -160,13 +160,26 @@ def test_the_motion_planner_has_one_outcome_executed_audited_and_labelled(env_of
     check_agree(outcomes)
 
 
-def test_the_rules_cases_occurred(all_outcomes):
-    """Across the policies: both outcomes, and chunks that succeeded for a moment then failed (the
-    case an early stop at success would have counted a success)."""
+def test_both_outcomes_occurred_across_the_policies(all_outcomes):
     outcomes = [o for per_policy in all_outcomes.values() for o in per_policy]
     assert len(all_outcomes) == 5, sorted(all_outcomes)
     assert {o["executed"] for o in outcomes} == {True, False}
-    assert any(o["transient"] for o in outcomes), "no chunk succeeded for a moment and then failed"
+
+
+def test_a_mid_air_release_that_succeeded_for_a_moment_is_a_failure_every_way(env_of):
+    """The case an early stop at the first success counted a success when executed."""
+    from agents.failures import FailureInjector
+
+    class Releases:
+        def __init__(self, env, rng):
+            self.injector = FailureInjector(env, rng)
+
+        def propose(self, obs=None, feedback=None):
+            return self.injector.propose(obs, feedback, mode="midair_release")
+
+    outcomes = three_ways(env_of("TMSPPick-v1"), Releases, range(300, 350), 6)
+    assert all(o["executed"] == o["audited"] == o["labelled"] for o in outcomes), outcomes
+    assert any(o["transient"] for o in outcomes), "no mid-air release succeeded for a moment and then failed"
 
 
 def test_the_collectors_labels_are_the_filters_outcomes(env_of):
