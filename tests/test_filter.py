@@ -164,7 +164,7 @@ def test_a_chunk_on_the_bounds_or_of_another_real_dtype_is_scored_and_run(value,
     assert info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"] == ["scored"] and env.steps == 3 + 2
 
 
-def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run_with_its_settle_steps():
+def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run():  # with room for its settle steps
     f, env = make(threshold=0.5, audit=True, time_limit=14)  # 14 steps per episode
     f.step(chunk(0.8, 6))  # 6 steps and 2 of settling: 6 left, room for 4 actions and their settling
     late = chunk(0.3, 6)
