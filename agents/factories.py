@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -18,8 +18,11 @@ import numpy as np
 from agents.bc import BCNet, BCPolicy, load_bc
 from agents.expert import ScriptedExpert
 from agents.failures import FAILURE_MODES, MODES_BY_FAMILY, FailureInjector
+from agents.motion_planning import MAX_PLAN_STEPS, STOCK_TASKS, MotionPlanningExpert
 from tmsp.encoders import ImageEncoder, TextEncoder
+from tmsp_gym.benchmark import BenchConfig
 from tmsp_gym.collect import CollectConfig
+from tmsp_gym.envs import TASK_FAMILIES
 from tmsp_gym.make import get_instruction
 from tmsp_gym.policy import Chunk, ChunkPolicy, PolicyFactory, load_policy_factory
 from tmsp_gym.sim import render_frame
@@ -28,7 +31,11 @@ from tmsp_gym.sim import render_frame
 NOISY_EXPERT_WEIGHTS = {"expert": 1.0, "noise": 2.0, "missed_grasp_offset": 0.3, "missed_grasp_high": 0.3,
                         "wrong_object": 0.3, "early_close": 0.3, "midair_release": 0.3, "misplacement": 0.3,
                         "truncated": 0.3}
-PROJECT_POLICIES = ("noisy_expert", "bc", "expert")  # the benchmark's and the soak's named policies
+# The motion planner: the clean plan and each planner error per proposal, so that 30-50 % of a
+# task's proposals fail (measured per task on 20 reset states).
+PLANNER_ERROR_WEIGHTS = {"expert": 3.0, "noisy_goal": 2.0, "grasp_offset": 2.0, "truncated": 1.0}
+PROJECT_POLICIES = ("noisy_expert", "bc", "expert", "motion_planner")  # the benchmark's and the soak's named policies
+TMSP_TASKS = tuple(TASK_FAMILIES.values())  # the tasks the project's own policies act in
 LEAD_INS = ("noisy_expert", "bc")  # policies whose failed chunk can precede a collected scene's frame
 LEAD_IN_TRIES = 4  # lead-in draws from the reset state before an injected failure mode is forced
 BC_SLOTS = ("bc", "bc_sample")  # candidates proposed by the behaviour-cloned policy
@@ -36,14 +43,47 @@ CANDIDATE_SLOTS = ("expert", "failure", *FAILURE_MODES, *BC_SLOTS)
 DEFAULT_CANDIDATES = CollectConfig.candidates  # the data engine's default slots, written once there
 
 
-def expert(env: gym.Env, rng: np.random.Generator) -> ScriptedExpert:
+@dataclass(frozen=True)
+class ExpertFactory:
     """The scripted expert (deterministic: ``rng`` is not used)."""
-    return ScriptedExpert(env)
+
+    env_ids: ClassVar[tuple[str, ...]] = TMSP_TASKS
+
+    def __call__(self, env: gym.Env, rng: np.random.Generator) -> ScriptedExpert:
+        """The expert bound to ``env``."""
+        return ScriptedExpert(env)
 
 
-def noisy_expert(env: gym.Env, rng: np.random.Generator) -> FailureInjector:
+@dataclass(frozen=True)
+class NoisyExpertFactory:
     """The failure injector drawing its mode by ``NOISY_EXPERT_WEIGHTS`` per proposal."""
-    return FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
+
+    env_ids: ClassVar[tuple[str, ...]] = TMSP_TASKS
+
+    def __call__(self, env: gym.Env, rng: np.random.Generator) -> FailureInjector:
+        """The noisy expert bound to ``env``, drawing from ``rng``."""
+        return FailureInjector(env, rng, NOISY_EXPERT_WEIGHTS)
+
+
+expert = ExpertFactory()
+noisy_expert = NoisyExpertFactory()
+
+
+@dataclass(frozen=True)
+class MotionPlannerFactory:
+    """ManiSkill's motion-planning solutions on the stock tasks, each proposal's error drawn by
+    ``PLANNER_ERROR_WEIGHTS`` (``agents.motion_planning``). Its cells run in ``pd_joint_pos`` with a
+    time limit that holds the benchmark's default budget of the longest plans, each with its settle
+    steps (the filter keeps them inside the limit)."""
+
+    env_ids: ClassVar[tuple[str, ...]] = tuple(STOCK_TASKS)
+    env_kwargs: ClassVar[dict[str, Any]] = dict(
+        control_mode=MotionPlanningExpert.control_mode,
+        max_episode_steps=BenchConfig.budget * (MAX_PLAN_STEPS + BenchConfig.settle_steps))
+
+    def __call__(self, env: gym.Env, rng: np.random.Generator) -> MotionPlanningExpert:
+        """The planner bound to ``env``, drawing its errors from ``rng``."""
+        return MotionPlanningExpert(env, rng, PLANNER_ERROR_WEIGHTS)
 
 
 @functools.cache
@@ -56,6 +96,7 @@ def _bc_parts(checkpoint: str | None) -> tuple[BCNet, ImageEncoder, TextEncoder]
 class BCFactory:
     """The behaviour-cloned policy of ``checkpoint`` (None: the shipped agents/checkpoints/bc-default)."""
 
+    env_ids: ClassVar[tuple[str, ...]] = TMSP_TASKS
     checkpoint: str | None = None
 
     def __call__(self, env: gym.Env, rng: np.random.Generator) -> BCPolicy:
@@ -72,6 +113,8 @@ def project_policy(name: str, bc_checkpoint: str | None = None) -> PolicyFactory
         return noisy_expert
     if name == "bc":
         return BCFactory(bc_checkpoint)
+    if name == "motion_planner":
+        return MotionPlannerFactory()
     raise ValueError(f"project policies are {PROJECT_POLICIES}, got {name!r}")
 
 
