@@ -61,7 +61,8 @@ def test_each_error_changes_the_plan_and_is_named(pick_env, error, recorded):
     assert wrong.mode == error and wrong.info["error"] == error and set(wrong.info) == {"planner", "error", *recorded}
     if error == "truncated":
         assert len(wrong) == wrong.info["kept"] < len(clean)
-        np.testing.assert_array_equal(wrong.actions, clean.actions[: len(wrong)])
+        # The same plan, cut (two plans from one state differ by the planner's numerics, ~1e-5 rad).
+        np.testing.assert_allclose(wrong.actions, clean.actions[: len(wrong)], rtol=0, atol=1e-4)
     else:  # the plan reaches where the planner believed things were: it differs from the clean one
         assert np.linalg.norm(wrong.info["shift"]) > 0.005
         n = min(len(clean), len(wrong))
