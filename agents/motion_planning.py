@@ -26,6 +26,7 @@ import sapien
 from transforms3d.euler import euler2quat
 from transforms3d.quaternions import qmult
 
+from tmsp_gym.filter_core import FilterConfig
 from tmsp_gym.kinematics import TCPKinematics, pd_joint_pos_to_trajectory
 from tmsp_gym.policy import Chunk
 from tmsp_gym.sim import Snapshot
@@ -34,7 +35,7 @@ PLANNER = "mani_skill.motionplanning"
 PLANNER_ERRORS = ("noisy_goal", "grasp_offset", "truncated")
 GOAL_SCALE = (0.5, 2.0)  # a noisy goal is displaced by this many times the task's goal tolerance
 KEEP = (0.5, 0.95)  # a truncated plan keeps this fraction of its steps
-MAX_PLAN_STEPS = 256  # a longer plan is cut here: the safety filter's default longest chunk
+MAX_PLAN_STEPS = FilterConfig.chunk_len  # a longer plan is cut here: the safety filter's longest chunk
 
 
 @dataclass(frozen=True)
