@@ -3,7 +3,8 @@
 The collector, the benchmark, the soak and the grounding-scene collector take a
 ``tmsp_gym.policy.PolicyFactory`` from their caller; the scripts build the project's here, by name
 (``project_policy``), and a user's with ``tmsp_gym.policy.load_policy_factory``. Every factory is a
-picklable object, so the collector can hand it to its worker processes.
+picklable object, so the collector can hand it to its worker processes. The benchmark's policies
+name the tasks they act in (``env_ids``) and the env options their cells need (``env_kwargs``).
 """
 
 from __future__ import annotations
