@@ -10,7 +10,8 @@ loop, re-proposals after a rejection included), or a run's filter-off proposals 
 mode. Learn-then-Test (tmsp_gym/risk_control.py) keeps the points of a threshold x raise grid whose
 false-rejection rate is shown to be at most --alpha at --confidence, and takes the one rejecting
 the most calibration failures. The guarantee holds for episodes exchangeable with the dev episodes
-(the same policies and task mix): report on other blocks (eval_filter.py refuses the dev blocks
+(the same policies and task mix; the tasks are recorded, and the filter warns in any other task):
+report on other blocks (eval_filter.py refuses the dev blocks
 stored here). Runs marked ``role: "report"`` are refused. The threshold fitted on validation is
 kept as ``threshold_validation``.
 """
@@ -80,7 +81,8 @@ def run_calibration(dev: dict) -> tuple[dict[str, list], dict[str, Any]]:
     mode = "reject" if cells and all("reject" in cell["proposals"] for cell in cells) else "off"
     logs = [cell["proposals"][mode] for cell in cells]
     joined = {key: [x for log in logs for x in log[key]] for key in ("p", "success", "failures_before")}
-    source = dict(blocks=dev_blocks(dev), mode=mode, proposals=len(joined["p"]), threshold=dev.get("threshold"),
+    source = dict(blocks=dev_blocks(dev), tasks=sorted({cell["task"] for cell in cells}), mode=mode,
+                  proposals=len(joined["p"]), threshold=dev.get("threshold"),
                   raise_per_failure=dev["config"].get("raise_per_failure"))
     return joined, source
 
@@ -98,7 +100,8 @@ def threshold_source(result: RiskControlResult, config: RiskControlConfig, sourc
     evidence = {k: v for k, v in result.to_dict().items() if k not in ("threshold", "raise_per_failure", "alpha",
                                                                       "confidence", "method")}
     return dict(rule=RULE, method=result.method, alpha=config.alpha, confidence=config.confidence,
-                dev_blocks=sorted(b for s in sources for b in s["blocks"]), calibration=sources,
+                dev_blocks=sorted(b for s in sources for b in s["blocks"]),
+                tasks=sorted({t for s in sources for t in s["tasks"]}), calibration=sources,
                 grid=dict(thresholds=list(config.thresholds), raises=list(config.raises)), evidence=evidence)
 
 

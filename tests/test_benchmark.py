@@ -104,6 +104,18 @@ def test_the_bound_is_checked_against_the_checkpoints_alpha(fake_predictor):
     assert run()["bound"] is None
 
 
+def test_the_bound_covers_only_the_tasks_it_was_chosen_on(fake_predictor):
+    fake_predictor.metadata["threshold_source"]["tasks"] = ["TMSPPush-v1"]
+    result = run()
+    push = [cell["reject"] for name, cell in result["cells"].items() if name.startswith("TMSPPush-v1/")]
+    false_rejections = sum(c["summary"]["false_rejections"] for c in push)
+    would_succeed = sum(c["vs_off"]["would_succeed"] for c in push)
+    bound = result["bound"]
+    assert bound["tasks"] == ["TMSPPush-v1"] and bound["tasks_outside"] == ["TMSPPick-v1"]
+    assert bound["modes"]["reject"]["false_rejection_rate"] == pytest.approx(false_rejections / would_succeed)
+    assert bound["modes"]["reject"]["false_rejection_rate"] != result["pooled"]["reject"]["vs_off"]["false_rejection_rate"]
+
+
 def test_an_episode_that_raises_is_an_error_and_the_run_goes_on(fake_predictor):
     result = run()
     cell = result["cells"]["TMSPPick-v1/a"]
@@ -248,11 +260,12 @@ def test_a_log_of_other_code_is_refused(fake_predictor, tmp_path, monkeypatch):
         run(tiny_config(episodes=2), log_path=path)
 
 
-def test_a_bound_with_nothing_measured_is_not_called_held():
-    from tmsp_gym.bench_protocol import bound_figures
+def test_a_bound_with_nothing_measured_is_not_called_held(monkeypatch):
+    from tmsp_gym import bench_protocol
 
     pooled = {"reject": {"vs_off": dict(false_rejection_rate=0.0, false_rejection_rate_ci=None, would_succeed=0)}}
-    assert bound_figures(pooled, ("off", "reject"), {"alpha": 0.1})["modes"]["reject"] == dict(
+    monkeypatch.setattr(bench_protocol, "calibrated_pool", lambda *_: pooled)
+    assert bench_protocol.bound_figures({}, ("off", "reject"), {"alpha": 0.1})["modes"]["reject"] == dict(
         false_rejection_rate=0.0, interval=None, bound_held=None, upper_within_alpha=None)
 
 

@@ -29,7 +29,7 @@ def dev_run(blocks: list[int], checkpoint: str | None, modes=("off", "reject"), 
     """An eval_filter result with what choose_threshold reads: role, config, seeds and proposal logs."""
     rng = np.random.default_rng(blocks[0])
     seeds = [EVAL_SEED_BASE + b * SEEDS_PER_BLOCK + i for b in blocks for i in range(3)]
-    cells = {name: dict(proposals={m: proposals(n, rng) for m in modes}) for name in CELLS}
+    cells = {name: dict(task=name.split("/")[0], proposals={m: proposals(n, rng) for m in modes}) for name in CELLS}
     run = dict(config=dict(checkpoint=checkpoint, seed=blocks[0], modes=list(modes), raise_per_failure=1.5),
                threshold=0.22, seeds=seeds, cells=cells)
     return run if role is None else dict(run, role=role)
@@ -70,9 +70,11 @@ def test_the_choice_is_risk_control_on_the_reject_proposals_of_all_runs(tmp_path
     assert meta["threshold_validation"] == before["threshold"]
     source = meta["threshold_source"]
     assert source["dev_blocks"] == [1, 2, 3] and source["alpha"] == 0.1 and source["confidence"] == 0.9
+    assert source["tasks"] == ["TMSPPick-v1", "TMSPPush-v1"]  # the bound covers these tasks only
     assert source["method"] == METHOD and "learn-then-test" in source["rule"]
     assert [s["mode"] for s in source["calibration"]] == ["reject", "reject"]
-    assert source["calibration"][0] == dict(blocks=[1, 2], mode="reject", proposals=800, threshold=0.22,
+    assert source["calibration"][0] == dict(blocks=[1, 2], tasks=["TMSPPick-v1", "TMSPPush-v1"], mode="reject",
+                                            proposals=800, threshold=0.22,
                                             raise_per_failure=1.5)
     assert source["grid"]["raises"] == [0.0, 0.5, 1.0, 1.5, 2.0] and len(source["grid"]["thresholds"]) == 99
     evidence = source["evidence"]

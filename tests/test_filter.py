@@ -360,6 +360,22 @@ def test_the_raise_per_failure_defaults_to_the_predictors():
     assert f.raise_per_failure == 0.0
 
 
+def test_the_predictors_operating_point_in_a_task_it_was_not_chosen_on_is_warned_about(caplog):
+    predictor = FakePredictor()
+    predictor.metadata = {"threshold_source": {"tasks": ["TMSPPick-v1"], "alpha": 0.1}}
+    for task, warned in (("PickCube-v1", True), ("TMSPPick-v1", False)):
+        env = FakeChunkEnv()
+        env.spec = gym.envs.registration.EnvSpec(task)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="tmsp_gym.filter_core"):
+            TMSPSafetyFilter(env, predictor, adapter=FakeAdapter())
+            TMSPSafetyFilter(env, predictor, threshold=0.3, adapter=FakeAdapter())  # the caller's own: no warning
+        messages = [r.getMessage() for r in caplog.records]
+        assert messages == ([f"the predictor's operating point was chosen on TMSPPick-v1, not {task}: its "
+                             "false-rejection bound (alpha 0.1) does not hold here; choose one for this task "
+                             "(docs/BENCHMARKS.md)"] if warned else [])
+
+
 def test_info_key_collision_is_refused():
     env = FakeChunkEnv()
     f = TMSPSafetyFilter(env, FakePredictor(), adapter=FakeAdapter(), config=FilterConfig(info_key="echo", chunk_len=8))

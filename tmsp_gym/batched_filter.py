@@ -37,6 +37,7 @@ from tmsp_gym.filter_core import (
     as_filter_config,
     check_frame_size,
     check_mode,
+    warn_if_uncalibrated,
 )
 from tmsp_gym.protocol import SuccessPredictor
 from tmsp_gym.sim import chunk_plan, sensor_cameras, sensor_frames
@@ -123,6 +124,7 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.action_space = gym.spaces.Box(np.stack([low] * self.num_envs), np.stack([high] * self.num_envs),
                                            dtype=low.dtype)
         self.core = FilterCore(predictor, threshold, config, self.num_envs, low, high)
+        warn_if_uncalibrated(self.core.predictor, threshold, env)
         self.predictor, self.threshold, self.raise_per_failure = self.core.predictor, self.core.threshold, \
             self.core.raise_per_failure
         check_frame_size(self.adapter, self.core.image_size)

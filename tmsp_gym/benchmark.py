@@ -279,7 +279,7 @@ def run_benchmark(cfg: BenchConfig, policies: Mapping[str, PolicyFactory], *, lo
                                      dict(backend=backend, workers=workers, address=address))
     result = dict(config=config_dict(cfg), role=cfg.role, blocks=list(cfg.blocks), threshold=threshold, seeds=cfg.seeds,
                   **report_cells(records, cfg.modes, cfg.sweep), seconds=time.perf_counter() - t0, resumed_episodes=resumed)
-    result["bound"] = bound_check(result["pooled"], cfg, predictor)
+    result["bound"] = bound_check(result["cells"], cfg, predictor)
     return result
 
 
@@ -332,7 +332,7 @@ def pool_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
                   **report_cells(records, modes, first["config"]["sweep"]))
     bounds = [run.get("bound") or {} for run in runs]
     alphas = {b.get("alpha") for b in bounds}
-    pooled["bound"] = bound_figures(pooled["pooled"], modes, bounds[0]) if len(alphas) == 1 and None not in alphas else None
+    pooled["bound"] = bound_figures(pooled["cells"], modes, bounds[0]) if len(alphas) == 1 and None not in alphas else None
     return pooled
 
 

@@ -37,6 +37,7 @@ from tmsp_gym.filter_core import (
     check_frame_size,
     check_mode,
     chunk_actions,
+    warn_if_uncalibrated,
 )
 from tmsp_gym.protocol import SuccessPredictor
 from tmsp_gym.sim import run_plan
@@ -117,6 +118,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.adapter, self.config, self.mode, self.proposer = adapter, config, mode, proposer
         self.action_space = chunk_space(env.action_space, config.chunk_len)
         self.core = FilterCore(predictor, threshold, config, 1, self.action_space.low, self.action_space.high)
+        warn_if_uncalibrated(self.core.predictor, threshold, env)
         self.predictor, self.threshold = self.core.predictor, self.core.threshold
         self.raise_per_failure, self.image_size = self.core.raise_per_failure, self.core.image_size
         check_frame_size(adapter, self.image_size)

@@ -149,6 +149,18 @@ def load_default_predictor() -> SuccessPredictor:
     return TMSPPredictor.from_pretrained()
 
 
+def warn_if_uncalibrated(predictor: SuccessPredictor, threshold: float | None, env: Any) -> None:
+    """Warn when the predictor's own operating point is used in a task it was not chosen on: the
+    false-rejection bound of its ``threshold_source`` (its ``tasks``) does not cover that task."""
+    spec = getattr(getattr(env, "unwrapped", env), "spec", None)
+    source = (getattr(predictor, "metadata", None) or {}).get("threshold_source") or {}
+    tasks = source.get("tasks")
+    if threshold is None and spec is not None and tasks and spec.id not in tasks:
+        log.warning("the predictor's operating point was chosen on %s, not %s: its false-rejection bound "
+                    "(alpha %s) does not hold here; choose one for this task (docs/BENCHMARKS.md)",
+                    ", ".join(tasks), spec.id, source.get("alpha"))
+
+
 class FilterCore:
     """Scoring and per-slot memory shared by both filters.
 
