@@ -22,7 +22,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: setup
-	mkdir -p runs && $(PY) scripts/eval_filter.py --json runs/eval_filter.json --curve runs/filter_tradeoff.png < /dev/null
+	mkdir -p runs && $(PY) scripts/eval_filter.py --env-ids TMSPPick-v1 TMSPPlace-v1 TMSPPush-v1 --policies noisy_expert bc \
+		--workers 2 --json runs/eval_filter.json --curve runs/filter_tradeoff.png < /dev/null
 
 test: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests

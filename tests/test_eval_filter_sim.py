@@ -87,9 +87,8 @@ def test_a_run_cut_short_resumes_to_the_same_counts(first_run, tmp_path):
 def test_a_report_on_the_checkpoints_dev_blocks_is_refused():
     from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
 
-    dev_blocks = json.loads((DEFAULT_CHECKPOINT / ENSEMBLE_FILE).read_text()).get("threshold_source", {}).get("dev_blocks")
-    if not dev_blocks:
-        pytest.skip("the shipped checkpoint records no dev blocks")
+    dev_blocks = json.loads((DEFAULT_CHECKPOINT / ENSEMBLE_FILE).read_text())["threshold_source"]["dev_blocks"]
+    assert dev_blocks, "the shipped checkpoint records the blocks its operating point was chosen on"
     cmd = [c for c in COMMAND if c not in ("--role", "dev")] + ["--blocks", str(dev_blocks[0]), "99"]
     run = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
     assert run.returncode == 2 and "Traceback" not in run.stderr
