@@ -12,7 +12,8 @@ false-rejection rate is shown to be at most --alpha at --confidence, and takes t
 the most calibration failures. The guarantee holds for episodes exchangeable with the dev episodes
 (the same policies and task mix; the tasks are recorded, and the filter warns in any other task):
 report on other blocks (eval_filter.py refuses the dev blocks
-stored here). Runs marked ``role: "report"`` are refused. The threshold fitted on validation is
+stored here, with ``--analysed-blocks``: blocks the checkpoint's design looked at, which are not
+exchangeable with fresh ones). Runs marked ``role: "report"`` are refused. The threshold fitted on validation is
 kept as ``threshold_validation``.
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -95,12 +97,15 @@ def calibration_from_runs(devs: list[tuple[str, dict]]) -> tuple[Calibration, li
     return Calibration(**proposals), [r[1] for r in runs]
 
 
-def threshold_source(result: RiskControlResult, config: RiskControlConfig, sources: list[dict[str, Any]]) -> dict:
-    """The metadata's record of how the operating point was chosen (interfaces: rule, dev_blocks, alpha, confidence)."""
+def threshold_source(result: RiskControlResult, config: RiskControlConfig, sources: list[dict[str, Any]],
+                     analysed_blocks: Sequence[int] = ()) -> dict:
+    """The metadata's record of how the operating point was chosen: rule, method, alpha, confidence,
+    the tasks, and as ``dev_blocks`` every block calibrated on or otherwise analysed (never to report)."""
     evidence = {k: v for k, v in result.to_dict().items() if k not in ("threshold", "raise_per_failure", "alpha",
                                                                       "confidence", "method")}
     return dict(rule=RULE, method=result.method, alpha=config.alpha, confidence=config.confidence,
-                dev_blocks=sorted(b for s in sources for b in s["blocks"]),
+                dev_blocks=sorted({b for s in sources for b in s["blocks"]} | set(analysed_blocks)),
+                analysed_blocks=sorted(analysed_blocks),
                 tasks=sorted({t for s in sources for t in s["tasks"]}), calibration=sources,
                 grid=dict(thresholds=list(config.thresholds), raises=list(config.raises)), evidence=evidence)
 
@@ -139,6 +144,8 @@ def main(argv=None) -> int:
     p.add_argument("--confidence", type=float, default=0.90, help="probability the target holds (1 - delta)")
     p.add_argument("--raises", type=float, nargs="+", default=list(DEFAULT_RAISES),
                    help="raises per failure (logit units) to choose among")
+    p.add_argument("--analysed-blocks", type=int, nargs="*", default=[], metavar="B",
+                   help="blocks the checkpoint was designed or analysed on, not calibrated on: recorded as dev blocks")
     p.add_argument("--checkpoint", default=None, help="checkpoint folder the dev runs scored (checked)")
     p.add_argument("--write", action="store_true", help="store the choice in the checkpoint's config")
     a = p.parse_args(argv)
@@ -151,7 +158,7 @@ def main(argv=None) -> int:
     result = choose_operating_point(calibration, config)
     print(describe(result, sources))
     if a.write:
-        path = write_operating_point(a.checkpoint, devs, result, threshold_source(result, config, sources))
+        path = write_operating_point(a.checkpoint, devs, result, threshold_source(result, config, sources, a.analysed_blocks))
         print(f"wrote threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} into {path}")
     return 0
 

@@ -71,6 +71,7 @@ def test_the_choice_is_risk_control_on_the_reject_proposals_of_all_runs(tmp_path
     source = meta["threshold_source"]
     assert source["dev_blocks"] == [1, 2, 3] and source["alpha"] == 0.1 and source["confidence"] == 0.9
     assert source["tasks"] == ["TMSPPick-v1", "TMSPPush-v1"]  # the bound covers these tasks only
+    assert source["analysed_blocks"] == []
     assert source["method"] == METHOD and "learn-then-test" in source["rule"]
     assert [s["mode"] for s in source["calibration"]] == ["reject", "reject"]
     assert source["calibration"][0] == dict(blocks=[1, 2], tasks=["TMSPPick-v1", "TMSPPush-v1"], mode="reject",
@@ -147,3 +148,11 @@ def test_the_dev_blocks_of_a_pooled_run_are_read_from_its_seeds():
     assert dev_blocks(dict(seeds=[710_000, 710_007, 730_002], config=dict(seed=1))) == [1, 3]
     assert dev_blocks(dict(blocks=[3, 2], config=dict(seed=2))) == [2, 3]  # no seeds: its blocks
     assert dev_blocks(dict(config=dict(seed=2))) == [2]  # neither: the run's own --seed block
+
+
+def test_analysed_blocks_are_recorded_as_dev_blocks_without_being_calibrated_on(tmp_path, ckpt):
+    devs = [write(tmp_path, "dev.json", dev_run([5], str(ckpt)))]
+    assert choose(["--dev", *devs, "--analysed-blocks", "0", "1", "--checkpoint", str(ckpt), "--write"]) == 0
+    source = json.loads((ckpt / ENSEMBLE_FILE).read_text())["threshold_source"]
+    assert source["dev_blocks"] == [0, 1, 5] and source["analysed_blocks"] == [0, 1]
+    assert [s["blocks"] for s in source["calibration"]] == [[5]]  # calibrated on block 5 only

@@ -172,4 +172,4 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path):
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     p_success, reason, executed = run.stdout.split()[-3:]
-    assert float(p_success) < 0.23 and reason == "replans_exhausted" and executed == "False", run.stdout
+    assert float(p_success) < 0.03 and reason == "replans_exhausted" and executed == "False", run.stdout

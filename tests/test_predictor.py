@@ -113,9 +113,9 @@ def test_the_shipped_checkpoint_loads_and_scores():
 
     predictor = TMSPPredictor.from_pretrained()
     assert (DEFAULT_CHECKPOINT / ENSEMBLE_FILE).is_file() and len(predictor.members) == 4
-    # The operating point chosen by risk control on benchmark blocks 0-3 (docs/RESULTS.md).
-    assert predictor.threshold == 0.23 and predictor.raise_per_failure == 1.0
-    assert predictor.metadata["threshold_source"]["dev_blocks"] == [0, 1, 2, 3]
+    # The operating point chosen by risk control on benchmark blocks 40-43 (docs/RESULTS.md).
+    assert predictor.threshold == 0.03 and predictor.raise_per_failure == 1.5
+    assert predictor.metadata["threshold_source"]["dev_blocks"] == [0, 1, 2, 3, 40, 41, 42, 43]
     assert predictor.head is not None  # the grounding head (tmsp.head), with its locator
     starts = []
     for member in predictor.metadata["members"]:
