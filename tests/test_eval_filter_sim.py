@@ -13,8 +13,9 @@ from tmsp_gym.bench_log import log_path_for
 pytestmark = pytest.mark.sim
 
 
-COMMAND = [sys.executable, "scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "noisy_expert", "bc",
-           "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--role", "dev", "--no-progress"]
+BASE = [sys.executable, "scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "noisy_expert", "bc",
+        "--episodes", "2", "--budget", "2", "--max-proposals", "3", "--no-progress"]
+COMMAND = [*BASE, "--role", "dev", "--blocks", "0"]
 
 
 def run_benchmark(out, curve=None, extra=()):
@@ -89,7 +90,7 @@ def test_a_report_on_the_checkpoints_dev_blocks_is_refused():
 
     dev_blocks = json.loads((DEFAULT_CHECKPOINT / ENSEMBLE_FILE).read_text())["threshold_source"]["dev_blocks"]
     assert dev_blocks, "the shipped checkpoint records the blocks its operating point was chosen on"
-    cmd = [c for c in COMMAND if c not in ("--role", "dev")] + ["--blocks", str(dev_blocks[0]), "99"]
+    cmd = [*BASE, "--blocks", str(dev_blocks[0]), "99"]  # role report, the default
     run = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert f"error: blocks [{dev_blocks[0]}] are dev blocks of this checkpoint" in run.stderr

@@ -27,7 +27,7 @@ def run(args: list[str]) -> subprocess.CompletedProcess:
 def test_eval_filter_runs_a_user_policy_beside_a_project_one(tmp_path):
     out = tmp_path / "bench.json"
     run(["scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "expert", "--policy", SPEC,
-         "--episodes", "1", "--budget", "1", "--max-proposals", "2", "--modes", "off", "reject",
+         "--episodes", "1", "--budget", "1", "--max-proposals", "2", "--modes", "off", "reject", "--blocks", "50",
          "--json", str(out), "--no-progress"])
     result = json.loads(out.read_text())
     assert result["config"]["policies"] == ["expert", SPEC]
