@@ -126,6 +126,12 @@ def test_the_shipped_checkpoint_loads_and_scores():
     assert starts == [None, None, "checkpoints/tmsp-default/members/0", "checkpoints/tmsp-default/members/1"]
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
+    # words outside the training vocabulary are read as their concepts (tmsp.vocabulary)
+    images, _, trajs = inputs(b=1)
+    read = predictor.predict_proba(images, ["hoist the cobalt canister"], trajs)
+    assert read == predictor.predict_proba(images, ["pick up the blue cylinder"], trajs)
+    predictor.vocabulary = None
+    assert predictor.predict_proba(images, ["hoist the cobalt canister"], trajs) != read
 
 
 def test_the_instruction_cache_is_bounded_and_changes_no_value(monkeypatch):

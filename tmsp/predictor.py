@@ -27,6 +27,7 @@ import torch
 from tmsp.checkpoint import load_checkpoint, read_versioned_json
 from tmsp.encoders import IMAGE_FEATURES
 from tmsp.features import trajectory_features, validate_trajectory
+from tmsp.vocabulary import Canonicalizer, read_vocabulary
 
 # Package data: found the same way in a repository checkout and in an installed wheel. A Path (not a
 # Traversable): the weights load by file name, and wheels install unzipped.
@@ -40,10 +41,11 @@ class TMSPPredictor:
     """p(success) of proposed end-effector trajectories, from the frame before manipulation and the
     instruction. ``threshold`` is the decision threshold calibrated on the validation split.
     ``device``: where the models, encoders, head and inputs live (a torch device string); outputs
-    are numpy either way."""
+    are numpy either way. ``vocabulary``: rewrites words outside the training vocabulary into the
+    concepts it knows before anything reads the instruction (``tmsp.vocabulary``); None: words as given."""
 
     def __init__(self, model, metadata: dict, image_encoder=None, text_encoder=None, members=None, head=None,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", vocabulary: Canonicalizer | None = None):
         from tmsp.encoders import ImageEncoder, TextEncoder
 
         self.device = _check_device(device)
@@ -67,6 +69,7 @@ class TMSPPredictor:
         self.head = head
         if head is not None:
             head.locator.to(self.device)
+        self.vocabulary = vocabulary
 
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, device: str | torch.device = "cpu", **kwargs) -> TMSPPredictor:
@@ -75,6 +78,7 @@ class TMSPPredictor:
         ``device``: where it runs ("cpu", "cuda", "cuda:1", ...)."""
         kwargs["device"] = device
         folder = Path(DEFAULT_CHECKPOINT if path is None else path)
+        kwargs.setdefault("vocabulary", read_vocabulary(folder))
         if (folder / ENSEMBLE_FILE).is_file():
             meta = read_ensemble(folder)
             loaded = [load_checkpoint(folder / m) for m in meta["members"]]
@@ -118,6 +122,10 @@ class TMSPPredictor:
             if not isinstance(text, str) or not text.strip():
                 raise ValueError(f"instruction {i} must be a non-empty string, got {text!r}")
         return list(instructions)
+
+    def read_instructions(self, instructions: list[str]) -> list[str]:
+        """The instructions as the model reads them: rewritten by the checkpoint's vocabulary, if any."""
+        return instructions if self.vocabulary is None else [self.vocabulary(t) for t in instructions]
 
     # ----- encoding with caches ----------------------------------------------------------------------
     def _encode_images(self, images: np.ndarray) -> dict[str, torch.Tensor]:
@@ -186,7 +194,7 @@ class TMSPPredictor:
             start_images = self._check_images(start_images)
             if start_images.shape != images.shape:
                 raise ValueError(f"start_images must match images {images.shape}, got {start_images.shape}")
-        instructions = self._check_instructions(instructions, batch)
+        instructions = self.read_instructions(self._check_instructions(instructions, batch))
         if len(trajectories) != batch:
             raise ValueError(f"expected {batch} trajectories (one per image), got {len(trajectories)}")
         if self.needs_camera or self.head is not None:

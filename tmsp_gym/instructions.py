@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from tmsp.vocabulary import words_of
 from tmsp_gym.envs.objects import COLORS, SHAPES, ObjectSpec
 
 PICK_TEMPLATES = (
@@ -137,3 +138,13 @@ def builtin_instruction(env_id: str, rng: np.random.Generator) -> str:
     if env_id not in BUILTIN_INSTRUCTIONS:
         raise KeyError(f"no instructions for {env_id!r}; known: {sorted(BUILTIN_INSTRUCTIONS)}")
     return _choice(rng, BUILTIN_INSTRUCTIONS[env_id])
+
+
+def instruction_vocabulary() -> set[str]:
+    """Every word these templates, synonyms and stock paraphrases can produce: the training
+    vocabulary of a predictor trained on instructions made here (``tmsp.vocabulary``)."""
+    texts = [*PICK_TEMPLATES, *PLACE_ON_TEMPLATES, *PLACE_NEXT_TO_TEMPLATES, *PUSH_TEMPLATES, *PAD_WORDS,
+             *REGION_WORDS, *(t for paraphrases in BUILTIN_INSTRUCTIONS.values() for t in paraphrases),
+             *(w for _, words in COLORS.values() for w in words), *(w for words in SHAPES.values() for w in words),
+             "one object"]  # refer_to's colour-only phrases
+    return words_of(t.replace("{obj}", "").replace("{ref}", "") for t in texts)

@@ -1,0 +1,97 @@
+"""Words the predictor never saw: accuracy and AUROC of the same samples under their own instructions
+and under instructions whose colour, shape, verb or place words are replaced by held-out lexicon words.
+
+    python scripts/eval_vocabulary.py --data data/vocab_report --json docs/bench/vocabulary.json
+
+Per word class: "as given" scores the reworded instructions with no vocabulary (what the model makes
+of the new words), "read" with a vocabulary built from the other half of the lexicon only (so it
+holds none of the test words either). Drops carry a 95 % paired bootstrap interval over scenes.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+
+from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
+
+ACCURACY_THRESHOLD = 0.5
+
+
+def _metrics(p: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    from tmsp.metrics import auroc
+
+    return {"accuracy": float(np.mean((p >= ACCURACY_THRESHOLD) == y)), "auroc": auroc(p, y)}
+
+
+def _drop(base: np.ndarray, new: np.ndarray, y: np.ndarray, scene: np.ndarray, key: str) -> dict[str, Any]:
+    """base - new of metric ``key``, with a bootstrap interval resampling scenes."""
+    from tmsp_gym.intervals import bootstrap_interval
+
+    scenes = np.unique(scene)
+    members = [np.flatnonzero(scene == s) for s in scenes]
+
+    def stat(idx: np.ndarray) -> float | None:
+        rows = np.concatenate([members[i] for i in idx])
+        if len(set(y[rows].tolist())) < 2:
+            return None
+        return _metrics(base[rows], y[rows])[key] - _metrics(new[rows], y[rows])[key]
+
+    point = stat(np.arange(len(scenes)))
+    return {"drop": point, "ci95": bootstrap_interval(stat, len(scenes))}
+
+
+def class_report(result: dict[str, Any], cls: str) -> dict[str, Any]:
+    """Metrics and drops of one word class's samples."""
+    part = result[cls]
+    rows = part["samples"]
+    y, scene, base = result["labels"][rows], result["scene"][rows], result["in_vocabulary"][rows]
+    report: dict[str, Any] = {"n": int(len(rows)), "scenes": int(len(np.unique(scene))),
+                              "in_vocabulary": _metrics(base, y), "examples": part["instructions"][:5:]}
+    for setting in ("as_given", "read"):
+        report[setting] = {**_metrics(part[setting], y),
+                           **{f"{k}_drop": _drop(base, part[setting], y, scene, k) for k in ("accuracy", "auroc")}}
+    return report
+
+
+def main(argv=None) -> int:
+    p = make_parser(__doc__)
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split")
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the shipped one)")
+    p.add_argument("--test-part", default="b", choices=("a", "b"), help="the lexicon half the test words come from")
+    p.add_argument("--seed", type=int, default=0, help="seed of the word draws")
+    p.add_argument("--json", required=True, help="where to write the figures")
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    from tmsp.data import TMSPDataset
+    from tmsp.lexicon import CLASSES
+    from tmsp.predictor import TMSPPredictor
+    from tmsp.storage import write_json_atomic
+    from tmsp.vocabulary_eval import heldout_scores
+    from tmsp_gym.instructions import instruction_vocabulary
+    from tmsp_gym.provenance import provenance
+
+    prepare_outputs(a.json)
+    predictor = TMSPPredictor.from_pretrained(a.checkpoint)
+    known = predictor.vocabulary.known_words if predictor.vocabulary else instruction_vocabulary()
+    result = heldout_scores(predictor, TMSPDataset(a.data, a.split), known, test_part=a.test_part, seed=a.seed)
+    out: dict[str, Any] = {"data": a.data, "split": a.split, "checkpoint": a.checkpoint, "test_part": a.test_part,
+                           "seed": a.seed, "accuracy_threshold": ACCURACY_THRESHOLD,
+                           "all": {"n": int(len(result["labels"])), **_metrics(result["in_vocabulary"], result["labels"])},
+                           "classes": {c: class_report(result, c) for c in CLASSES}, **provenance()}
+    write_json_atomic(a.json, out)
+    print(f"all n={out['all']['n']} accuracy {out['all']['accuracy']:.3f} AUROC {out['all']['auroc']:.3f}")
+    for c, r in out["classes"].items():
+        line = f"  {c:<7} n={r['n']:<4} in-vocabulary {r['in_vocabulary']['accuracy']:.3f}/{r['in_vocabulary']['auroc']:.3f}"
+        for s in ("as_given", "read"):
+            line += (f"  {s} {r[s]['accuracy']:.3f}/{r[s]['auroc']:.3f} (drop {r[s]['accuracy_drop']['drop']:+.3f}, "
+                     f"{r[s]['auroc_drop']['drop']:+.3f})")
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_main(main))

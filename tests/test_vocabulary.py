@@ -1,0 +1,127 @@
+"""The training vocabulary, the lexicon and the rewrite of words outside it (tmsp.vocabulary, tmsp.lexicon)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+
+import matplotlib.colors as mcolors
+import numpy as np
+import pytest
+
+from tmsp.lexicon import LEXICON, entries, lexicon_part
+from tmsp.predictor import DEFAULT_CHECKPOINT
+from tmsp.vocabulary import VOCABULARY_FILE, Canonicalizer, read_vocabulary, tokenize, write_vocabulary
+from tmsp.vocabulary_eval import concept_spans, pools_of, reword, unseen_phrases
+from tmsp_gym.instructions import instruction_vocabulary
+
+KNOWN = instruction_vocabulary()
+
+
+@pytest.fixture(scope="module")
+def reader() -> Canonicalizer:
+    return Canonicalizer(KNOWN)
+
+
+@pytest.mark.parametrize("text", ["pick up the red cube", "Could you pick up the crimson block?",
+                                  "push the orb towards the navy zone until it is inside"])
+def test_an_instruction_of_known_words_comes_back_unchanged(reader, text):
+    assert reader(text) is text
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("hoist the cobalt canister", "pick up the blue cylinder"),
+    ("deposit the vermilion brick atop the jade tile", "put the red cube onto the green square"),
+    ("Scoop up the onyx marble.", "pick up the black ball."),
+    ("propel the sky-blue globe into the amethyst patch", "push the blue ball into the purple square"),
+    ("place the square block alongside the lime dowel", "place the square block next to the green cylinder"),
+    ("please grab the ruby sphere", "please grab the red sphere"),  # "please" is neither known nor in the lexicon
+])
+def test_unknown_lexicon_words_are_read_as_their_concepts(reader, text, read):
+    assert reader(text) == read
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("lift the sea-green canisters", "lift the green cylinder"),
+    ("grab the cherry-toned orb", "grab the red orb"),
+    ("push the bluey ball to the reddish tiles", "push the blue ball to the red square"),
+    ("take the blood-red box", "take the red box"),
+    ("lift the sky-ish cube", "lift the sky-ish cube"),  # "sky" names no colour in the lexicon
+])
+def test_words_made_from_lexicon_words_are_read_as_their_concepts(reader, text, read):
+    assert reader(text) == read
+
+
+def test_a_word_outside_vocabulary_and_lexicon_stays_and_a_phrase_is_read_whole(reader):
+    assert reader("lift the wooden block") == "lift the wooden block"  # "wooden": no lexicon entry
+    assert reader("lift the toy block") == "lift the cube"  # "toy block": a phrase of the lexicon
+
+
+def test_every_phrase_names_one_concept():
+    concepts = defaultdict(set)
+    for phrase, cls, concept in entries():
+        concepts[phrase].add((cls, concept))
+    assert {p: c for p, c in concepts.items() if len(c) > 1} == {}
+
+
+def test_every_concept_has_words_on_both_halves_outside_the_training_vocabulary():
+    for part in ("a", "b"):
+        pools = pools_of(unseen_phrases(KNOWN, part))
+        assert {cls: set(p) for cls, p in pools.items()} == {cls: set(c) for cls, c in LEXICON.items()}, part
+    assert {lexicon_part(p) for p, _, _ in entries()} == {"a", "b"}
+
+
+def _hue(rgb) -> tuple[float, float, float]:
+    """(lightness, chroma, hue in degrees) of an sRGB colour in CIELAB."""
+    lin = np.where(np.asarray(rgb) > 0.04045, ((np.asarray(rgb) + 0.055) / 1.055) ** 2.4, np.asarray(rgb) / 12.92)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = m @ lin / np.array([0.9505, 1.0, 1.089])
+    f = np.where(xyz > 0.008856, np.cbrt(xyz), 7.787 * xyz + 16 / 116)
+    lab = 116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])
+    return lab[0], float(np.hypot(lab[1], lab[2])), float(np.degrees(np.arctan2(lab[2], lab[1])) % 360)
+
+
+def test_colour_words_of_a_colour_table_have_the_hue_of_their_concept():
+    table = {k.removeprefix("xkcd:"): v for k, v in mcolors.XKCD_COLORS.items()}
+    hues = {c: _hue(mcolors.to_rgb(table[c]))[2] for c in ("red", "green", "blue", "yellow", "orange", "purple")}
+    checked = 0
+    for concept, (_, words) in LEXICON["colour"].items():
+        for word in words:
+            key = word.replace("-", " ")
+            if key not in table:
+                continue
+            lightness, chroma, hue = _hue(mcolors.to_rgb(table[key]))
+            checked += 1
+            if concept in ("white", "black"):
+                assert (lightness > 80) if concept == "white" else (lightness < 30), (word, lightness)
+            else:
+                nearest = min(hues, key=lambda c: min(abs(hue - hues[c]), 360 - abs(hue - hues[c])))
+                assert nearest == concept, (word, hue, nearest)
+    assert checked >= 60
+
+
+def test_reword_replaces_only_the_words_of_its_class():
+    pools = {"colour": {"red": ["vermilion"], "blue": ["cobalt"]}}
+    rng = np.random.default_rng(0)
+    assert reword("put the crimson cube on the navy pad", "colour", pools, rng) == "put the vermilion cube on the cobalt pad"
+    assert reword("lift the ball", "colour", pools, rng) is None
+    assert reword("lift the green ball", "colour", pools, rng) is None  # no held-out word for green
+    assert concept_spans(tokenize("set the orb down on top of the mat")) == [
+        (0, 1, "verb", "place"), (2, 1, "shape", "ball"), (4, 3, "place", "on"), (8, 1, "place", "area")]
+
+
+def test_vocabulary_round_trip_and_errors(tmp_path):
+    path = write_vocabulary(tmp_path, ["red", "cube", "red"])
+    assert json.loads(path.read_text())["words"] == ["cube", "red"]
+    assert read_vocabulary(tmp_path).known_words == {"cube", "red"}
+    assert read_vocabulary(tmp_path / "nothing") is None
+    path.write_text(json.dumps({"format_version": 1, "words": []}))
+    with pytest.raises(ValueError, match="'words' must list the training vocabulary's words, got \\[\\]"):
+        read_vocabulary(tmp_path)
+    with pytest.raises(ValueError, match="known_words must be non-empty lower-case strings"):
+        write_vocabulary(tmp_path, ["Red"])
+
+
+def test_the_shipped_checkpoint_records_the_instruction_vocabulary():
+    assert (DEFAULT_CHECKPOINT / VOCABULARY_FILE).is_file()
+    assert read_vocabulary(DEFAULT_CHECKPOINT).known_words == KNOWN
