@@ -89,7 +89,7 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
     for cls in CLASSES:
         reworded = _reword_scenes(original, scene, cls, pools, rng)
         samples = [i for i, t in enumerate(reworded) if t is not None]
-        texts = [reworded[i] for i in samples]
+        texts = [t for t in reworded if t is not None]
         out[cls] = {"samples": np.array(samples), "instructions": texts,
                     "as_given": _scores(predictor, ds, samples, texts, None, batch),
                     "read": _scores(predictor, ds, samples, texts, reader, batch)}
