@@ -5,6 +5,7 @@
     python scripts/collect_dataset.py --out data/paper --preset paper --shard 0/4   # machine 0 of 4
     python scripts/collect_dataset.py --out data/paper --preset paper --backend ray --address auto  # a Ray cluster
     python scripts/collect_dataset.py --out data/mine --scenes 20 --policy mypkg.policies:make_policy
+    python scripts/collect_dataset.py --out data/cam --scenes 200 --camera-jitter 15,15,0.10  # camera poses
 
 Re-running the same command resumes: complete shards are kept, the rest are collected (a folder
 collected with another config is refused; one driver at a time holds its collect.lock). With
@@ -22,6 +23,7 @@ import sys
 
 from agents.factories import LEAD_INS, CandidateSlotsFactory, is_spec, lead_in_factory
 from tmsp.cli import add_config_options, config_from_args, make_parser, run_main, setup_logging
+from tmsp_gym.camera import CameraJitter
 from tmsp_gym.collect import PRESETS, CollectConfig, collect
 from tmsp_gym.policy import PolicyFactory, load_policy_factory
 
@@ -31,7 +33,8 @@ SLOTS_HELP = ("candidate slots per scene: expert, failure (a drawn mode), a mode
 
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser(__doc__)
-    add_config_options(p, CollectConfig, skip=("split_scenes", "policy", "policy_args", "shard_index", "num_shards"),
+    add_config_options(p, CollectConfig, skip=("split_scenes", "policy", "policy_args", "shard_index", "num_shards",
+                                                   "camera_jitter"),
                        options=dict(candidates=dict(help=SLOTS_HELP), lead_in=dict(help=(
                            "start each scene after this policy's failed chunk (frames after a failure): one of "
                            f"{', '.join(LEAD_INS)} or package.module:factory"))))
@@ -42,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a user's policy factory, package.module:factory, proposes the candidates instead of the slots")
     p.add_argument("--num-candidates", type=int, default=len(p.get_default("candidates")),
                    help="with --policy: candidates per scene (the policy is asked this many times)")
+    p.add_argument("--camera-jitter", dest="camera_jitter_spec", default=None, metavar="YAW,PITCH,SHIFT",
+                   help="move the camera per scene: yaw and pitch (degrees) about its look-at point on the table and a "
+                        "shift (metres), each magnitude HIGH (in [0, HIGH]) or LOW:HIGH, with a random sign, e.g. "
+                        "15,15,0.10 or the band 15:20,15:20,0.10:0.13 (default: the fixed camera)")
     p.add_argument("--bc-checkpoint", default=None, help="BC policy for bc slots and lead-ins (default: agents/checkpoints/bc-default)")
     return p
 
@@ -73,6 +80,11 @@ def collect_config(p: argparse.ArgumentParser, a: argparse.Namespace) -> Collect
         i, n = (int(x) for x in a.shard.split("/"))
     except ValueError:
         p.error(f"--shard must look like i/n, got {a.shard!r}")
+    if a.camera_jitter_spec is not None:
+        try:
+            kwargs["camera_jitter"] = CameraJitter.parse(a.camera_jitter_spec)
+        except ValueError as e:
+            p.error(f"--camera-jitter: {e}")
     return config_from_args(CollectConfig, a, shard_index=i, num_shards=n,
                             policy_args=dict(bc_checkpoint=a.bc_checkpoint), **kwargs)
 

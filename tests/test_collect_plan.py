@@ -17,6 +17,7 @@ from scripts.collect_dataset import parse_args, policies_for
 from tests.test_storage import make_scenes
 from tmsp.storage import write_shard
 from tmsp.validate import validate_dataset
+from tmsp_gym.camera import CameraJitter
 from tmsp_gym.collect import PRESETS, CollectConfig, plan_shards, write_manifest
 from tmsp_gym.sim import DatasetEnvs
 
@@ -71,6 +72,17 @@ def test_cli_parses_scenes_shard_and_candidates(tmp_path):
     assert cfg.candidates == ("expert", "noise")
     with pytest.raises(SystemExit):
         parse_args(["--out", str(tmp_path), "--shard", "one"])
+
+
+def test_cli_parses_camera_jitter_and_the_manifest_records_it(tmp_path, capsys):
+    assert parse_args(["--out", str(tmp_path)]).camera_jitter is None  # the fixed camera by default
+    cfg = parse_args(["--out", str(tmp_path), "--camera-jitter", "15:20,15:20,0.10:0.13"])
+    assert cfg.camera_jitter == CameraJitter(yaw_deg=(15, 20), pitch_deg=(15, 20), shift_m=(0.10, 0.13))
+    recorded = write_manifest(cfg)["config"]["camera_jitter"]
+    assert json.loads(json.dumps(recorded)) == dict(yaw_deg=[15, 20], pitch_deg=[15, 20], shift_m=[0.10, 0.13])
+    with pytest.raises(SystemExit):
+        parse_args(["--out", str(tmp_path), "--camera-jitter", "15,15"])
+    assert "--camera-jitter: camera jitter must be YAW,PITCH,SHIFT" in capsys.readouterr().err
 
 
 def test_only_the_named_splits_are_collected_and_the_rest_stay_missing(tmp_path, monkeypatch):

@@ -37,6 +37,7 @@ from tmsp.storage import (
     write_json_atomic,
     write_shard,
 )
+from tmsp_gym.camera import CameraJitter, jitter_camera
 from tmsp_gym.envs import TASK_FAMILIES
 from tmsp_gym.fanout import BACKENDS, driver_lock, run_tasks
 from tmsp_gym.make import get_instruction, make_env
@@ -73,6 +74,7 @@ class CollectConfig:
     scenes_per_shard: int = 20  # scenes per HDF5 shard
     settle_steps: int = 10  # steps holding the last action before labelling
     camera_size: int = 128  # frame width = height in pixels
+    camera_jitter: CameraJitter | None = None  # None: the fixed camera; else each scene's pose drawn by its seed
     workers: int = 1  # parallel processes (local), or the CPUs of a local Ray (ray without --address)
     backend: str = field(default="local", metadata={"choices": BACKENDS})  # run the shards here or on Ray
     # with backend ray: the cluster to join ("auto": the one this machine is part of); unset: a local Ray
@@ -168,6 +170,8 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
     """
     t0 = time.perf_counter()
     env.reset(seed=scene_seed)
+    if cfg.camera_jitter is not None:  # before anything renders: policies that read the frame see this camera
+        jitter_camera(env, cfg.camera_jitter, scene_seed)
     rng = np.random.default_rng(scene_seed)
     t_reset = time.perf_counter()
     lead_steps = run_lead_in(env, lead_in(env, rng), cfg.settle_steps) if lead_in is not None else 0
