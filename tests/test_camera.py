@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import sapien
 from mani_skill.utils import sapien_utils
 
-from tmsp_gym.camera import CameraJitter, CameraOffset, draw_offset, look_at_point, offset_pose
+from tmsp_gym.camera import CameraJitter, CameraOffset, draw_offset, jitter_camera, look_at_point, offset_pose
 from tmsp_gym.envs.base import CAMERA_EYE, CAMERA_TARGET
 
 TRAIN = CameraJitter(yaw_deg=(0, 15), pitch_deg=(0, 15), shift_m=(0, 0.10))
@@ -145,3 +146,46 @@ def test_the_shift_translates_the_camera_keeping_its_direction():
 def test_a_pitch_past_straight_down_is_refused():
     with pytest.raises(ValueError, match=re.escape("pitch 50.0 deg takes the camera to 95.0 deg elevation")):
         offset_pose(BASE_POSE, CameraOffset(0, 50, (0, 0, 0)))
+
+
+class FakeEnv:
+    """What ``jitter_camera`` reads of a ManiSkill env: the sim backend and the sensors."""
+
+    def __init__(self, sensors: dict, gpu: bool = False):
+        self.unwrapped, self.gpu_sim_enabled, self._sensors = self, gpu, sensors
+
+
+class FakeCamera:
+    def __init__(self, entity=None):
+        self.entity, self.config = entity, SimpleNamespace(pose=SimpleNamespace(sp=BASE_POSE))
+        self.camera = SimpleNamespace(set_local_pose=self.record)
+        self.poses: list[sapien.Pose] = []
+
+    def record(self, pose: sapien.Pose) -> None:
+        self.poses.append(pose)
+
+
+def test_jitter_camera_sets_the_drawn_pose_from_the_configured_one():
+    camera = FakeCamera()
+    offset = jitter_camera(FakeEnv({"base_camera": camera}), TRAIN, 5)
+    assert offset == draw_offset(TRAIN, 5)
+    jitter_camera(FakeEnv({"base_camera": camera}), TRAIN, 5)  # from the configured pose, not the last one
+    assert len(camera.poses) == 2
+    for pose in camera.poses:
+        np.testing.assert_allclose(pose.to_transformation_matrix(),
+                                   offset_pose(BASE_POSE, offset).to_transformation_matrix(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        (FakeEnv({"base_camera": FakeCamera()}, gpu=True),
+         "camera jitter needs the CPU simulation (the GPU one caches camera poses)"),
+        (FakeEnv({"hand_camera": FakeCamera()}), "FakeEnv has no camera 'base_camera' to jitter; its sensors: ['hand_camera']"),
+        (FakeEnv({"base_camera": FakeCamera(entity="panda_hand")}),
+         "camera 'base_camera' is mounted on panda_hand; jitter moves fixed cameras only"),
+    ],
+)
+def test_jitter_camera_refuses_what_it_cannot_move(env, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        jitter_camera(env, TRAIN, 0)

@@ -120,8 +120,10 @@ def jitter_camera(env, jitter: CameraJitter, scene_seed: int, sensor: str = "bas
     base = env.unwrapped
     if base.gpu_sim_enabled:
         raise ValueError("camera jitter needs the CPU simulation (the GPU one caches camera poses)")
+    if sensor not in base._sensors:
+        raise ValueError(f"{type(base).__name__} has no camera {sensor!r} to jitter; its sensors: {sorted(base._sensors)}")
     camera = base._sensors[sensor]
-    if camera.config.mount is not None or camera.entity is not None:
+    if camera.entity is not None:  # a camera on a robot link or an actor moves with it
         raise ValueError(f"camera {sensor!r} is mounted on {camera.entity}; jitter moves fixed cameras only")
     offset = draw_offset(jitter, scene_seed)
     camera.camera.set_local_pose(offset_pose(camera.config.pose.sp, offset))
