@@ -7,6 +7,11 @@ OUT/last; run the same command again after a kill and training continues where i
 Data-parallel on N processes (gloo on CPU, nccl on N GPUs); --batch-size is the global batch:
 
     torchrun --nproc_per_node 2 scripts/train_tmsp.py --data data/paper --out runs/full-s0
+
+Fine-tuning a shipped member on a safety filter's decision log (``FilterConfig.log_dir``), whose
+train split is split by episode into train and val (``tmsp.holdout``):
+
+    python scripts/train_tmsp.py --init-from tmsp/checkpoints/tmsp-default/members/0 --data LOGS --out runs/ft
 """
 
 from __future__ import annotations
@@ -66,11 +71,16 @@ def main(argv=None) -> int:
         return 0
     results.update(provenance())
     write_json_atomic(f"{a.out}/results.json", results)
-    t = results["test"]["overall"]
-    print(f"{cfg.variant} seed {a.seed}: best epoch {results['best_epoch']}, test accuracy {t['accuracy']:.4f}, "
-          f"AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {results['threshold']:.2f}); "
-          f"checkpoint {results['checkpoint']}")
+    print(f"{cfg.variant} seed {a.seed}: best epoch {results['best_epoch']}, {_test_summary(results['test'])} "
+          f"(threshold {results['threshold']:.2f}); checkpoint {results['checkpoint']}")
     return 0
+
+
+def _test_summary(test: dict | None) -> str:
+    if test is None:
+        return "no test split in --data"
+    t = test["overall"]
+    return f"test accuracy {t['accuracy']:.4f}, AUROC {t['auroc']:.4f}, F1 {t['f1']:.4f}, ECE {t['ece']:.4f}"
 
 
 def model_for(p: argparse.ArgumentParser, a: argparse.Namespace) -> tuple[str, ModelConfig]:

@@ -1,7 +1,8 @@
 """The dataset format: HDF5 shards of scenes, each scene one frame and several labelled candidates.
 
 A shard holds whole scenes (one pre-manipulation frame, its camera, the instruction) and, per scene,
-K candidate trajectories with success labels. Variable-length trajectories are concatenated with
+K candidate trajectories with success labels. Optional arrays, read where present (shards without
+them read as before): ``start_frames`` and ``episode_seed`` per scene, ``p_success`` per sample. Variable-length trajectories are concatenated with
 offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
 with the final name is always complete. ``file_sha256`` gives the checksum a manifest records per
 shard, so a file changed after it was written is found (``tmsp.validate``).
@@ -37,6 +38,7 @@ class SampleRecord:
     label: bool
     mode: str
     candidate: int
+    p_success: float | None = None  # the predictor's p when the sample is a filter's decision (NaN: not scored)
 
 
 @dataclass
@@ -51,6 +53,10 @@ class SceneRecord:
     intrinsics: np.ndarray  # (3, 3) float32, OpenCV convention
     extrinsics: np.ndarray  # (3, 4) float32, world -> camera, OpenCV convention
     samples: list[SampleRecord] = field(default_factory=list)
+    # A filter's decision logs (tmsp_gym.decision_log) also keep the episode's start frame, which the
+    # predictor read as its start image, (H, W, 3) uint8, and the seed the episode was reset with.
+    start_frame: np.ndarray | None = None
+    episode_seed: int | None = None
 
 
 def _concat(arrays: list[np.ndarray], dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -70,6 +76,7 @@ def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, An
     if not scenes:
         raise ValueError("a shard needs at least one scene")
     samples = [(i, s) for i, scene in enumerate(scenes) for s in scene.samples]
+    optional = _optional_arrays(scenes, [s for _, s in samples])
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as f:
         f.attrs["format_version"] = FORMAT_VERSION
@@ -90,6 +97,8 @@ def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, An
             flat, offsets = _concat(arrays, arrays[0].shape[1] if arrays else TRAJ_DIM)
             f[key] = flat
             f[f"{key}_offsets"] = offsets
+        for key, array in optional.items():
+            f[key] = array
         f.attrs["num_scenes"] = len(scenes)
         f.attrs["num_samples"] = len(samples)
         f.attrs["complete"] = True  # written last: a file without it was cut short
@@ -97,6 +106,23 @@ def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, An
         os.fsync(f.id.get_vfd_handle())
     os.replace(tmp, path)
     return path
+
+
+def _optional_arrays(scenes: list[SceneRecord], samples: list[SampleRecord]) -> dict[str, np.ndarray]:
+    """The optional arrays (start frames, episode seeds, p) that every scene (sample) has; ValueError
+    when only some have one."""
+    columns: dict[str, list[Any]] = dict(start_frames=[s.start_frame for s in scenes],
+                                         episode_seed=[s.episode_seed for s in scenes],
+                                         p_success=[s.p_success for s in samples])
+    dtypes = dict(start_frames=np.uint8, episode_seed=np.int64, p_success=np.float64)
+    out = {}
+    for key, values in columns.items():
+        given = [v is not None for v in values]
+        if any(given) and not all(given):
+            raise ValueError(f"{key}: {sum(given)} of {len(values)} records have one; give it for all or none")
+        if values and all(given):
+            out[key] = np.stack([np.asarray(v) for v in values]).astype(dtypes[key])
+    return out
 
 
 def _strings(ds) -> list[str]:
@@ -120,14 +146,20 @@ def read_shard(path: str | Path) -> list[SceneRecord]:
             )
         ]
         parts = {key: _split(f[key][()], f[f"{key}_offsets"][()]) for key in ("planned", "executed", "actions")}
+        p = f["p_success"][()] if "p_success" in f else None
         for j, (si, label, cand, mode) in enumerate(
             zip(f["scene_index"][()], f["label"][()], f["candidate"][()], _strings(f["mode"]))
         ):
             scenes[si].samples.append(
                 SampleRecord(
-                    parts["planned"][j], parts["executed"][j], parts["actions"][j], bool(label), mode, int(cand)
+                    parts["planned"][j], parts["executed"][j], parts["actions"][j], bool(label), mode, int(cand),
+                    None if p is None else float(p[j]),
                 )
             )
+        for key, name in (("start_frames", "start_frame"), ("episode_seed", "episode_seed")):
+            if key in f:
+                for scene, value in zip(scenes, f[key][()]):
+                    setattr(scene, name, int(value) if key == "episode_seed" else value)
     return scenes
 
 
@@ -150,6 +182,15 @@ def shard_scene_seeds(path: str | Path) -> np.ndarray:
     check_shard(path)
     with h5py.File(path, "r") as f:
         return f["scene_seed"][()].astype(np.int64)
+
+
+def shard_episodes(path: str | Path) -> list[tuple[str, int]]:
+    """(env id, episode seed) of a shard's scenes in ``read_shard``'s order, without reading frames;
+    a shard without episode seeds (a collected one: each scene its own episode) gives its scene seeds."""
+    check_shard(path)
+    with h5py.File(path, "r") as f:
+        seeds = f["episode_seed"][()] if "episode_seed" in f else f["scene_seed"][()]
+        return [(env_id, int(s)) for env_id, s in zip(_strings(f["env_id"]), seeds)]
 
 
 def shard_meta(path: str | Path) -> dict[str, Any]:

@@ -47,6 +47,7 @@ from tmsp.features import (
     load_or_extract,
     with_counterfactuals,
 )
+from tmsp.holdout import episode_part, needs_holdout, split_samples
 from tmsp.metrics import (
     best_accuracy_threshold,
     binary_metrics,
@@ -88,16 +89,25 @@ def _shared_camera(roots) -> dict[str, list] | None:
 def _split_features(cfg: TrainConfig, split: str) -> dict:
     repeat = cfg.extra_repeat if split == "train" else 1  # validation stays as collected
     extra = [_dataset_features(cfg, d, split) for d in cfg.extra_data]
-    return concat_features([_dataset_features(cfg, cfg.data, split)] + extra * repeat)
+    parts = [p for p in [_dataset_features(cfg, cfg.data, split)] + extra * repeat if p is not None]
+    if not parts:
+        raise ValueError(f"no {split} samples in {(cfg.data,) + cfg.extra_data}")
+    return concat_features(parts)
 
 
-def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict:
-    """One dataset's cached features; the training split's with counterfactual negatives when asked
-    (validation stays as collected: the epoch and the threshold are picked on real outcomes)."""
-    feats = load_or_extract(root, split, cfg.model.traj_resample)
-    if split != "train" or not cfg.counterfactual:
-        return feats
-    return with_counterfactuals(feats, root, split)
+def _dataset_features(cfg: TrainConfig, root: str, split: str) -> dict | None:
+    """One dataset's cached features of ``split`` (None: it has none); the training split's with
+    counterfactual negatives when asked (validation stays as collected: the epoch and the threshold
+    are picked on real outcomes). A dataset without a val split (a decision log) gives its train
+    split's held-out episodes as val and the others as train (``tmsp.holdout``)."""
+    holdout = split in ("train", "val") and needs_holdout(root)
+    source = "train" if holdout else split
+    if split_samples(root, source) == 0:
+        return None
+    feats = load_or_extract(root, source, cfg.model.traj_resample)
+    if split == "train" and cfg.counterfactual:
+        feats = with_counterfactuals(feats, root, split)
+    return episode_part(feats, root, held_out=split == "val") if holdout else feats
 
 
 def set_normalisation(model: TMSPModel, feats: dict, cfg: ModelConfig) -> None:
@@ -182,7 +192,8 @@ def _batch_loss(model, batch: dict[str, torch.Tensor], loss_fn, n_global: int) -
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
-    """Train, early-stopped on validation loss; calibrate on validation; evaluate on test.
+    """Train, early-stopped on validation loss; calibrate on validation; evaluate on test (None
+    where the primary dataset has no test split).
 
     Every epoch also saves ``out/last`` (see ``tmsp.train_state``). With ``cfg.resume`` and a saved
     state, training continues after the state's epoch and ``log.csv`` keeps the rows of completed
@@ -235,10 +246,13 @@ def _train(cfg: TrainConfig, ctx: DistContext) -> dict[str, Any]:
 def _load_features(cfg: TrainConfig) -> tuple[dict[str, dict], dict[str, dict]]:
     """The train, val and test features, and each extra dataset's test features."""
     feats = {s: _split_features(cfg, s) for s in ("train", "val")}
-    feats["test"] = load_or_extract(cfg.data, "test", cfg.model.traj_resample)
-    if cfg.counterfactual:  # reported beside the test metrics: how often the words alone are read
-        feats["test_counterfactual"] = counterfactual_test(feats["test"], cfg.data)
-    return feats, {d: load_or_extract(d, "test", cfg.model.traj_resample) for d in cfg.extra_data}
+    test = _dataset_features(cfg, cfg.data, "test")  # None: the primary has no test split (no test metrics)
+    if test is not None:
+        feats["test"] = test
+        if cfg.counterfactual:  # reported beside the test metrics: how often the words alone are read
+            feats["test_counterfactual"] = counterfactual_test(test, cfg.data)
+    extra = {d: _dataset_features(cfg, d, "test") for d in cfg.extra_data}
+    return feats, {d: f for d, f in extra.items() if f is not None}
 
 
 def _fit(cfg: TrainConfig, ctx: DistContext, model: TMSPModel, feats: dict, opt, sched, gen: torch.Generator,
@@ -284,7 +298,7 @@ def _calibrate_and_test(model: TMSPModel, feats: dict, test_extra: dict[str, dic
         threshold=threshold,
         temperature=temperature,
         val=evaluate_features(model, feats["val"], threshold, temperature),
-        test=evaluate_features(model, feats["test"], threshold, temperature),
+        test=evaluate_features(model, feats["test"], threshold, temperature) if "test" in feats else None,
     )
     if "test_counterfactual" in feats:
         p = predict_features(model, feats["test_counterfactual"], temperature)
@@ -307,7 +321,7 @@ def _metadata(cfg: TrainConfig, state: TrainState, results: dict[str, Any]) -> d
         data_splits=load_manifest(cfg.data)["splits"],
         extra_data_manifest_sha256=[manifest_hash(d) for d in cfg.extra_data],
         camera=_shared_camera((cfg.data,) + cfg.extra_data) if cfg.model.camera_traj else None,
-        metrics=dict(val=results["val"]["overall"], test=results["test"]["overall"]),
+        metrics=dict(val=results["val"]["overall"], test=results["test"] and results["test"]["overall"]),
     )
 
 

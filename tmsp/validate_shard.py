@@ -160,7 +160,25 @@ def _check_arrays(f: h5py.File, name: str, expect: Expectations) -> tuple[ShardC
     problems += _check_scene_arrays(f, name, n_scenes, expect)
     problems += _check_sample_arrays(f, name, n_samples, n_scenes, expect)
     problems += _check_trajectories(f, name, n_samples, expect)
+    problems += _check_optional(f, name, n_scenes, n_samples, expect)
     return _count(f, name), problems
+
+
+def _check_optional(f: h5py.File, name: str, n_scenes: int, n_samples: int, expect: Expectations) -> list[Problem]:
+    """The arrays a filter's decision log adds, where present: start frames like the frames, an
+    episode seed per scene, a p per sample (NaN where the candidate was not scored, else in [0, 1])."""
+    frame = expect.frame_shape if expect.frame_shape and len(expect.frame_shape) == 3 else (None, None, 3)
+    problems = []
+    for key, shape, dtype in (("start_frames", (n_scenes, *frame), "uint8"), ("episode_seed", (n_scenes,), "int"),
+                              ("p_success", (n_samples,), "float64")):
+        if key in f:
+            problems += _check_array(f, name, key, shape, dtype)
+    if "p_success" in f and not problems:
+        p = f["p_success"][()]
+        if np.any((p < 0) | (p > 1)):
+            problems.append(Problem(name, "p_success holds values outside [0, 1]", "NaN or [0, 1]",
+                                    float(p[(p < 0) | (p > 1)][0])))
+    return problems
 
 
 def _check_scene_arrays(f: h5py.File, name: str, n: int, expect: Expectations) -> list[Problem]:

@@ -29,6 +29,7 @@ import torch
 from tmsp_gym.adapter import check_camera, episode_steps_left_per_env
 from tmsp_gym.chunks import ChunkConverter
 from tmsp_gym.decision import decide_each
+from tmsp_gym.decision_log import env_names
 from tmsp_gym.filter import chunk_space
 from tmsp_gym.filter_core import (
     FilterConfig,
@@ -104,7 +105,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     candidate_reasons (N,: "scored" or the problem, as ``TMSPSafetyFilter``'s), predictor_failed,
     steps, dropped_steps, chunk_success (N,) and decision_time_s. A step where no sub-env runs
     returns the last observation and the last env info with ``info[info_key]`` beside them.
-    Arguments as ``TMSPSafetyFilter``'s; ``adapter``: a ``ManiSkillBatchedAdapter``-like object."""
+    Arguments as ``TMSPSafetyFilter``'s; ``adapter``: a ``ManiSkillBatchedAdapter``-like object.
+    With ``FilterConfig.log_dir`` each sub-env's executed chunk is logged as its own decision
+    (``tmsp_gym.decision_log``; rejected chunks have no label here: there is no audit)."""
 
     def __init__(self, env: gym.Env, predictor: SuccessPredictor | None = None, threshold: float | None = None,
                  mode: str = "reject", *, config: FilterConfig | Mapping[str, Any] | None = None,
@@ -131,6 +134,8 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.device = torch.device(getattr(env.unwrapped, "device", "cpu"))
         self._last_obs: Any = None
         self._last_info: dict = {}
+        self._step_scene: Scene = ([], [], [])  # the frames, instructions and cameras this step scored
+        self._names = env_names(env)  # (env id, task family) in the decision log
 
     @property
     def failures(self) -> np.ndarray:
@@ -148,8 +153,13 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.core.refuse_key_collision(info)
         self._last_obs, self._last_info = obs, copy.deepcopy(info)
         env_idx = (options or {}).get("env_idx")
-        self.core.new_episodes(np.arange(self.num_envs) if env_idx is None else _as_numpy(env_idx))
+        self.core.new_episodes(np.arange(self.num_envs) if env_idx is None else _as_numpy(env_idx), seed)
         return obs, info
+
+    def close(self):
+        """Write the decision log's buffer (``FilterConfig.log_dir``), then close the env."""
+        self.core.close_log()
+        super().close()
 
     def step(self, chunks):
         """Score the (N, T, A) chunks, run the accepted ones (then settle) while the rest hold still.
@@ -170,6 +180,9 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         reasons = ["predictor_error_fail_open" if o else d.reason for o, d in zip(opened, decisions)]
         decision_time = time.perf_counter() - t0
         obs, reward, terminated, truncated, info, steps, success = self._execute(cands.runs, accept)
+        if success is not None:  # an env without success gives no label
+            for i in np.flatnonzero(accept):  # one decision per sub-env, its scene the pre-execution one
+                self.core.log_decision(i, self._step_scene, cands, [(i, bool(success[i]), "executed")], self._names, i)
         truncated |= self.core.record_steps(accept, accept if success is None else success)  # no success: no failure
         self.core.new_episodes(np.flatnonzero(terminated | truncated))
         info = dict(info)
@@ -193,7 +206,8 @@ class TMSPBatchedSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return chunks
 
     def _scene(self) -> Scene:
-        return cast(Scene, (self.adapter.frames(), self.adapter.instructions(), self.adapter.cameras()))
+        self._step_scene = cast(Scene, (self.adapter.frames(), self.adapter.instructions(), self.adapter.cameras()))
+        return self._step_scene
 
     def _execute(self, runs: list[np.ndarray | None], accept: np.ndarray):
         """Step every sub-env together: an accepted sub-env runs its chunk by the success rule

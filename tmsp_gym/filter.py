@@ -28,6 +28,7 @@ import numpy as np
 from tmsp_gym.accounting import EpisodeStats
 from tmsp_gym.adapter import HOOKS_NOTE, ManiSkillAdapter, episode_steps_left, missing_adapter_methods
 from tmsp_gym.decision import Decision, best_passing, fallback_decision
+from tmsp_gym.decision_log import env_names
 from tmsp_gym.filter_core import (
     FilterConfig,
     FilterCore,
@@ -89,7 +90,10 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             (``tmsp_gym.decision.raised_threshold``); ``info[info_key]["threshold"]`` is the one applied.
         mode: "reject" (a rejected chunk is not executed and the same observation comes back) or
             "replan" (``proposer`` gives new candidates; the best one above threshold runs).
-        config: the other options (``FilterConfig``).
+        config: the other options (``FilterConfig``). With ``log_dir`` every labelled decision is
+            written there as dataset shards (``tmsp_gym.decision_log``): the executed chunk (its
+            success) and, with ``audit``, each audited rejection (its outcome). Rejections that were
+            not audited have no label and are not written. ``close()`` writes what is buffered.
         proposer: a ``ChunkPolicy`` (``propose(obs, feedback)``) or a callable ``(obs, feedback) -> chunk``;
             needed in "replan" mode.
         adapter: the env's hooks (``tmsp_gym.adapter.EnvAdapter``); None: a ``ManiSkillAdapter``
@@ -123,6 +127,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.raise_per_failure, self.image_size = self.core.raise_per_failure, self.core.image_size
         check_frame_size(adapter, self.image_size)
         self.info_key = config.info_key
+        self._names = env_names(env)  # (env id, task family) in the decision log
         self.stats = EpisodeStats()
         self._last_obs: Any = None
         self._last_info: dict = {}
@@ -154,7 +159,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(seed=seed, options=options)
         self.core.refuse_key_collision(info)
         self.stats = EpisodeStats()
-        self.core.new_episodes([0])
+        self.core.new_episodes([0], seed)
         self._remember(obs, info)
         self._last_success = bool(np.asarray(info.get("success", False)).any())
         info[self.info_key] = dict(threshold=self.threshold, mode=self.mode)
@@ -189,7 +194,23 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if terminated or truncated:
             record["episode"] = self.stats.to_dict(with_times=self.config.record_times)
         info[self.info_key] = record
+        self._log(cands, decision, record)
         return obs, reward, terminated, truncated, info
+
+    def close(self):
+        """Write the decision log's buffer (``FilterConfig.log_dir``), then close the env."""
+        self.core.close_log()
+        super().close()
+
+    def _log(self, cands: Scored, decision: Decision, record: dict) -> None:
+        """Log the executed candidate (its chunk's success) and the audited ones (their outcome)."""
+        labels = [(i, bool(outcome), "audited") for i, outcome in enumerate(record["audit"].get("would_succeed", []))
+                  if outcome is not None]
+        if decision.accepted and decision.index is not None:
+            labels.insert(0, (decision.index, bool(record["chunk_success"]), "executed"))
+        if labels:  # a labelled candidate was scored (or failed the predictor): this step's scene was fetched
+            assert self._scene is not None
+            self.core.log_decision(0, self._scene, cands, sorted(labels), self._names)
 
     def _remember(self, obs: Any, info: dict) -> None:
         """Keep the env's last observation and info (a copy, before the filter adds its keys) for steps that run nothing."""

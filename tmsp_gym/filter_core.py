@@ -21,6 +21,7 @@ import numpy as np
 
 from tmsp_gym.checks import chunk_problem, frame_problem, instruction_problem, probability_problem
 from tmsp_gym.decision import FALLBACKS, MODES, check_raise_per_failure, check_threshold, raised_threshold
+from tmsp_gym.decision_log import DecisionLog, decision_scene, labelled_sample
 from tmsp_gym.protocol import Camera, SuccessPredictor
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,11 @@ class FilterConfig:
     sensor: str = "base_camera"  # the ManiSkill camera scored (default adapters)
     instruction: str | Sequence[str] | Callable | None = None  # default adapters: fixed text(s), env -> str, or task's
     settle_steps: int = 10  # steps an executed chunk's last action is held before success is read
+    # Write every labelled decision (executed chunks; audited rejections) to this folder as dataset
+    # shards and a manifest (tmsp_gym.decision_log); None: no log. log_split: the split they go in.
+    log_dir: str | None = None
+    log_every: int = 200  # labelled decisions buffered before a shard is written (and at close())
+    log_split: str = "train"
 
     def __post_init__(self) -> None:
         if self.raise_per_failure is not None:
@@ -62,6 +68,8 @@ class FilterConfig:
             raise ValueError(f"Expect `reject_reward` finite, got {self.reject_reward}")
         if not isinstance(self.info_key, str) or not self.info_key:
             raise ValueError(f"Expect `info_key` a non-empty string, got {self.info_key!r}")
+        _check_at_least(self.log_every, 1, "log_every")
+        _check_choice(self.log_split, ("train", "val", "test"), "log_split")
 
 
 def as_filter_config(config: FilterConfig | Mapping[str, Any] | None) -> FilterConfig:
@@ -124,11 +132,12 @@ def episode_start_frame(start: tuple[np.ndarray, Camera | None], frame: np.ndarr
 @dataclass
 class Scored:
     """Candidates of one decision: what each would run (None: unscorable), how many of its actions
-    were cut because its episode ends first, its probability (NaN: not scored), its reason
-    ("scored" or the problem) and whether the predictor failed on it."""
+    were cut because its episode ends first, its planned trajectory (None: unscorable), its
+    probability (NaN: not scored), its reason ("scored" or the problem) and whether the predictor failed on it."""
 
     runs: list[np.ndarray | None] = field(default_factory=list)
     dropped: list[int] = field(default_factory=list)
+    trajectories: list[np.ndarray | None] = field(default_factory=list)
     p: np.ndarray = field(default_factory=lambda: np.zeros(0))
     reasons: list[str] = field(default_factory=list)
     failed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -137,6 +146,7 @@ class Scored:
         """Append another round's candidates."""
         self.runs += other.runs
         self.dropped += other.dropped
+        self.trajectories += other.trajectories
         self.p = np.concatenate([self.p, other.p])
         self.reasons += other.reasons
         self.failed = np.concatenate([self.failed, other.failed])
@@ -166,7 +176,8 @@ class FilterCore:
 
     ``low`` / ``high``: (chunk_len, A) bounds of one slot's chunk. Per slot it keeps the failed
     executions of the episode (``failures``, which raise its threshold), the steps that executed
-    nothing (``rejections``) and the episode's first scored frame (``starts``).
+    nothing (``rejections``), the episode's first scored frame (``starts``) and its reset seed
+    (``episode_seeds``, -1: none given). With ``config.log_dir``, ``log`` is the ``DecisionLog``.
     """
 
     def __init__(self, predictor: SuccessPredictor | None, threshold: float | None, config: FilterConfig,
@@ -181,17 +192,45 @@ class FilterCore:
         self.failures = np.zeros(num_slots, dtype=np.int64)
         self.rejections = np.zeros(num_slots, dtype=np.int64)
         self.starts: list[tuple[np.ndarray, Camera | None] | None] = [None] * num_slots
+        self.episode_seeds = np.full(num_slots, -1, dtype=np.int64)
         self.predictor_errors = 0  # failed predictor calls since construction
+        self.log = DecisionLog(config.log_dir, config.log_every, config.log_split) if config.log_dir else None
         self._warned: set[str] = set()
 
     def thresholds(self) -> np.ndarray:
         """(slots,) the threshold each slot's next decision applies: raised per failed execution."""
         return np.array([raised_threshold(self.threshold, int(k), self.raise_per_failure) for k in self.failures])
 
-    def new_episodes(self, slots: Sequence[int] | np.ndarray) -> None:
-        """Forget the failures, rejections and start frames of the slots whose episode ended or was reset."""
-        for i in np.asarray(slots, dtype=np.int64).reshape(-1):
-            self.failures[i], self.rejections[i], self.starts[i] = 0, 0, None
+    def new_episodes(self, slots: Sequence[int] | np.ndarray, seed: Any = None) -> None:
+        """Forget the failures, rejections and start frames of the slots whose episode ended or was
+        reset; ``seed``: the reset's (an int for all of them, or one per slot; None: -1, unknown)."""
+        slots = np.asarray(slots, dtype=np.int64).reshape(-1)
+        given = np.asarray(-1 if seed is None else seed, dtype=np.int64).reshape(-1)
+        seeds = given if len(given) == len(slots) else np.full(len(slots), given[0] if len(given) == 1 else -1)
+        for i, s in zip(slots, seeds):
+            self.failures[i], self.rejections[i], self.starts[i], self.episode_seeds[i] = 0, 0, None, s
+
+    def log_decision(self, slot: int, scene: Scene, cands: Scored, labels: Sequence[tuple[int, bool, str]],
+                     names: tuple[str, str], first: int = 0) -> None:
+        """Add to the log (if any) slot ``slot``'s decision: its scene and each labelled candidate
+        (index into ``cands``, outcome, mode "executed" or "audited"), numbered from ``first``."""
+        if self.log is None or not labels:
+            return
+        frames, instructions, cameras = scene
+        start = self.starts[slot]
+        start_frame = frames[slot] if start is None else episode_start_frame(start, frames[slot], cameras[slot])
+        record = decision_scene(*names, int(self.episode_seeds[slot]), frames[slot], start_frame, instructions[slot],
+                                cameras[slot])
+        for i, outcome, mode in labels:
+            trajectory, run = cands.trajectories[i], cands.runs[i]
+            if trajectory is not None and run is not None:
+                record.samples.append(labelled_sample(trajectory, run, outcome, mode, i - first, cands.p[i]))
+        self.log.add(record)
+
+    def close_log(self) -> None:
+        """Write the log's buffer (nothing without a log)."""
+        if self.log is not None:
+            self.log.close()
 
     def record_steps(self, executed: np.ndarray, success: np.ndarray) -> np.ndarray:
         """Count each slot's step: a failed execution raises its threshold, a step that ran nothing
@@ -216,7 +255,7 @@ class FilterCore:
         candidate passes the chunk checks: rendering is most of a decision's time)."""
         n = len(proposals)
         out = Scored(p=np.full(n, np.nan), failed=np.zeros(n, bool))
-        trajectories: list[np.ndarray | None] = []
+        trajectories = out.trajectories
         for proposal, slot in zip(proposals, slots):
             problem, run, dropped, traj = self._runnable(proposal, steps_left[slot], trajectory, slot)
             out.reasons.append(problem or "scored")
