@@ -194,3 +194,15 @@ def test_shards_without_the_optional_arrays_read_as_before_and_all_or_none_is_re
     with pytest.raises(ValueError, match="episode_seed: 1 of 2 records"):
         write_shard(tmp_path / "mixed.h5", [scene(episode_seed=1), scene()])
     assert not (tmp_path / "mixed.h5").exists()
+
+
+def test_writers_open_at_once_claim_their_own_runs(tmp_path):
+    first, second = DecisionLog(tmp_path), DecisionLog(tmp_path)  # e.g. two benchmark workers
+    assert (first.run, second.run) == (0, 1)
+    for log in (second, first):
+        log.add(SceneRecord(-1, "E", "F", "do", fake_frame(), np.eye(3), np.zeros((3, 4)), [SampleRecord(
+            np.zeros((2, 8), np.float32), np.zeros((2, 8), np.float32), np.zeros((2, 2), np.float32), True, "executed",
+            0, 0.5)], start_frame=fake_frame(), episode_seed=4))
+        log.close()
+    assert sorted(p.name for p in tmp_path.glob("*.h5")) == ["train-log-0000-00000.h5", "train-log-0001-00000.h5"]
+    assert validate_dataset(tmp_path)["ok"] and DecisionLog(tmp_path).run == 2

@@ -80,6 +80,9 @@ class BenchConfig:
     checkpoint: str | None = None  # predictor checkpoint folder; None: the shipped one
     policy_args: dict[str, Any] = field(default_factory=dict)
     settle_steps: int = 10  # steps holding the last action before reading success
+    # Write every labelled decision of every episode and mode here (FilterConfig.log_dir,
+    # tmsp_gym.decision_log): executed chunks, and the audited rejections of the filter-on modes.
+    log_dir: str | None = field(default=None, metadata={"metavar": "DIR"})
     sweep: tuple[float, ...] = tuple(np.round(np.linspace(0.05, 0.95, 19), 2))  # thresholds swept over the filter-off proposals
     progress: bool = True  # progress bars
 
@@ -190,9 +193,10 @@ def play_episode(job: EpisodeJob) -> tuple[dict[str, Any], dict[str, list]]:
             mode="replan" if job.mode == "replan" else "reject", proposer=policy if job.mode == "replan" else None,
             config=FilterConfig(raise_per_failure=cfg.raise_per_failure, max_replans=cfg.max_replans,
                                 candidates_per_round=cfg.candidates_per_round, audit=job.mode != "off",
-                                max_rejections=None, settle_steps=cfg.settle_steps))
+                                max_rejections=None, settle_steps=cfg.settle_steps, log_dir=cfg.log_dir))
         proposals = ProposalLog()
         counts = run_episode(filtered, policy, job.seed, cfg, proposals)
+        filtered.flush_log()  # the env lives on for the next episode; this filter does not
     except Exception:
         _ENVS.pop(key).close()  # the next episode gets a fresh env, not one left in an unknown state
         raise

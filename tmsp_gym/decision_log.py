@@ -18,16 +18,21 @@ Decisions are buffered in memory; every ``every`` labelled samples, and at ``clo
 written as one shard (``SPLIT-log-RUN-INDEX.h5``, to a temporary name and renamed) and the manifest
 is rewritten from the complete shards on disk: a killed process loses the buffer only. Each
 ``DecisionLog`` on a folder is a new run, numbered after the runs already there, so logs of several
-runs add up; one writer at a time (a new one deletes the ``.tmp`` files a killed one left). Every sample goes in one split (``split``, "train" by default); the
+runs add up. Several processes may log to one folder (the benchmark's workers): they take turns
+under the folder's lock to claim a run and to write a shard and the manifest, so a ``.tmp`` file
+found when a writer starts was left by a killed one, and is deleted. Every sample goes in one split (``split``, "train" by default); the
 trainer holds out whole episodes of a dataset without a val split for early stopping
 (``tmsp.holdout``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import re
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,12 +51,13 @@ from tmsp.storage import (
 )
 from tmsp_gym.provenance import provenance
 
-MARKER = "decision_log.json"  # what makes a folder a decision log (written on first use)
+MARKER = "decision_log.json"  # what makes a folder a decision log (written on first use); counts the runs
+LOCK = "decision_log.lock"  # writers hold it while they write (``folder_lock``)
 KIND = "tmsp-decision-log"
 RUN_STRIDE = 1_000_000_000  # decision ids of run r are r * RUN_STRIDE + decision number
 SHARD = re.compile(r"^(?P<split>train|val|test)-log-(?P<run>\d{4})-(?P<index>\d{5})\.h5$")
 SPLITS = ("train", "val", "test")
-ALLOWED = {MARKER, "manifest.json", "features"}  # besides shards and the .tmp files of their writes
+ALLOWED = {MARKER, LOCK, "manifest.json", "features"}  # besides shards and the .tmp files of their writes
 
 
 class LogFolderError(ValueError):
@@ -60,7 +66,7 @@ class LogFolderError(ValueError):
 
 def check_log_folder(root: Path) -> None:
     """Refuse a folder that is neither new, empty nor a decision log; a log may hold only its shards,
-    manifest, marker and the trainer's ``features/``."""
+    manifest, marker, lock and the trainer's ``features/``."""
     if not root.exists():
         return
     if not root.is_dir():
@@ -86,10 +92,10 @@ class DecisionLog:
         self.root, self.every, self.split = Path(root), every, split
         check_log_folder(self.root)
         self.root.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.root / MARKER, dict(kind=KIND, format="tmsp-shards"))
-        for stale in self.root.glob("*.h5.tmp"):  # a write a killed run left half done: its buffer is lost
-            stale.unlink()
-        self.run = 1 + max((int(m["run"]) for p in self.root.glob("*.h5") if (m := SHARD.match(p.name))), default=-1)
+        with folder_lock(self.root):  # no write is under way: a .tmp file is what a killed writer left
+            for stale in self.root.glob("*.h5.tmp"):
+                stale.unlink()
+            self.run = _claim_run(self.root)
         self.decisions = 0  # labelled decisions of this run so far (written or buffered)
         self.shards = 0
         self._buffer: list[SceneRecord] = []
@@ -115,14 +121,39 @@ class DecisionLog:
         if not self._buffer:
             return None
         path = self.root / f"{self.split}-log-{self.run:04d}-{self.shards:05d}.h5"
-        write_shard(path, self._buffer, dict(split=self.split, run=self.run, kind=KIND))
-        self._buffer, self.shards = [], self.shards + 1
-        write_log_manifest(self.root)
+        with folder_lock(self.root):
+            write_shard(path, self._buffer, dict(split=self.split, run=self.run, kind=KIND))
+            self._buffer, self.shards = [], self.shards + 1
+            write_log_manifest(self.root)
         return path
 
     def close(self) -> None:
         """Write what is buffered."""
         self.flush()
+
+
+@contextlib.contextmanager
+def folder_lock(root: Path) -> Iterator[None]:
+    """Hold the log folder's lock (``LOCK``, an exclusive ``flock``): its writers take turns."""
+    with open(root / LOCK, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _claim_run(root: Path) -> int:
+    """The next run number (after those the marker counts and those of the shards there), recorded
+    in the marker; called under the folder's lock, so two writers never share a run."""
+    try:
+        counted = int(json.loads((root / MARKER).read_text()).get("runs", 0))
+    except (OSError, ValueError, AttributeError, TypeError):
+        counted = 0
+    on_disk = 1 + max((int(m["run"]) for p in root.glob("*.h5") if (m := SHARD.match(p.name))), default=-1)
+    run = max(counted, on_disk)
+    write_json_atomic(root / MARKER, dict(kind=KIND, format="tmsp-shards", runs=run + 1))
+    return run
 
 
 def decision_scene(env_id: str, family: str, episode_seed: int | None, frame: np.ndarray, start_frame: np.ndarray,

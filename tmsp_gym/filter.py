@@ -197,9 +197,13 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._log(cands, decision, record)
         return obs, reward, terminated, truncated, info
 
-    def close(self):
-        """Write the decision log's buffer (``FilterConfig.log_dir``), then close the env."""
+    def flush_log(self) -> None:
+        """Write the decision log's buffer now (``FilterConfig.log_dir``; nothing without a log)."""
         self.core.close_log()
+
+    def close(self):
+        """Write the decision log's buffer, then close the env."""
+        self.flush_log()
         super().close()
 
     def _log(self, cands: Scored, decision: Decision, record: dict) -> None:
