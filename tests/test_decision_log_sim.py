@@ -42,3 +42,20 @@ def test_two_episodes_of_the_real_filter_write_a_valid_log(tmsp_gym_module, tmp_
         assert scene.frame.shape == (128, 128, 3) and np.any(scene.intrinsics != 0)
         np.testing.assert_array_equal(scene.start_frame, first_frames[(seed - 5)])
         assert len(sample.planned) == len(sample.actions)
+
+
+def test_a_benchmark_episode_logs_its_decisions(tmsp_gym_module, tmp_path):
+    import json
+
+    from agents.factories import policy_factory
+    from tmsp.validate import validate_dataset
+    from tmsp_gym.benchmark import BenchConfig, EpisodeJob, play_episode
+
+    cfg = BenchConfig(env_ids=("TMSPPick-v1",), policies=("noisy_expert",), modes=("off", "reject"), episodes=1,
+                      blocks=(0,), role="dev", log_dir=str(tmp_path / "log"), progress=False)
+    job = EpisodeJob("TMSPPick-v1", "noisy_expert", "reject", cfg.seeds[0], policy_factory("noisy_expert"), (), 0.5, cfg)
+    counts, _ = play_episode(job)
+    assert validate_dataset(tmp_path / "log")["ok"]
+    manifest = json.loads((tmp_path / "log" / "manifest.json").read_text())
+    labelled = counts["executed"] + counts["false_rejections"] + counts["true_rejections"]  # audit on: all labelled
+    assert manifest["splits"]["train"]["samples"] == labelled >= 1
