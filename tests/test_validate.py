@@ -386,3 +386,19 @@ def test_record_checksums_refuses_a_dataset_with_problems(copy):
     assert lines[-2] == "checksums not recorded: the dataset has problems; manifest.json is unchanged"
     assert (copy / "manifest.json").read_bytes() == manifest
     assert script("--data", str(copy), "--record-checksums", "--allow-incomplete").returncode == 2
+
+
+@pytest.mark.parametrize(("key", "bad", "what"), [
+    ("start_frames", np.zeros((1, 8, 8, 3), np.uint8), "start_frames has the wrong shape or dtype (expected (1, 16, 16, 3) uint8"),
+    ("episode_seed", np.zeros(2, np.int64), "episode_seed has the wrong shape or dtype (expected (1,) int, got (2,) int64)"),
+    ("p_success", np.zeros(4, np.float32), "p_success has the wrong shape or dtype (expected (4,) float64, got (4,) float32)"),
+    ("p_success", np.array([0.5, np.nan, 1.5, 0.0]), "p_success holds values outside [0, 1] (expected NaN or [0, 1], got 1.5)"),
+])
+def test_the_decision_logs_optional_arrays_are_checked_where_present(copy, key, bad, what):
+    with h5py.File(copy / VAL, "a") as f:
+        f[key] = bad
+    only(copy, VAL, what)
+    with h5py.File(copy / VAL, "a") as f:  # a p of NaN (a candidate the predictor could not score) is valid
+        del f[key]
+        f["p_success"] = np.array([0.5, np.nan, 1.0, 0.0])
+    assert problems(copy) == []
