@@ -12,6 +12,7 @@ def test_two_episodes_of_the_real_filter_write_a_valid_log(tmsp_gym_module, tmp_
     from agents.expert import ScriptedExpert
     from agents.failures import FailureInjector
     from tmsp import TMSPPredictor
+    from tmsp.evaluate import evaluate_checkpoint
     from tmsp.storage import read_shard
     from tmsp.validate import validate_dataset
     from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
@@ -42,6 +43,9 @@ def test_two_episodes_of_the_real_filter_write_a_valid_log(tmsp_gym_module, tmp_
         assert scene.frame.shape == (128, 128, 3) and np.any(scene.intrinsics != 0)
         np.testing.assert_array_equal(scene.start_frame, first_frames[(seed - 5)])
         assert len(sample.planned) == len(sample.actions)
+    # Evaluating the shipped predictor on the log gives back the filter's p: the log holds its inputs.
+    scored = evaluate_checkpoint(tmp_path / "log", "train", None)["predictions"]["p"]
+    np.testing.assert_allclose(scored, [r["p_success"] for _, r in labelled], atol=1e-4)
 
 
 def test_a_benchmark_episode_logs_its_decisions(tmsp_gym_module, tmp_path):

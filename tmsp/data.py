@@ -34,7 +34,8 @@ class TMSPDataset(Dataset):
 
     Each item is a dict: ``image`` uint8 (H, W, 3), ``instruction`` str, ``trajectory`` float32 (T, 8)
     (planned), ``executed`` float32 (T, 8), ``label`` float32 scalar (1 = success), ``mode`` str,
-    ``family`` str, ``env_id`` str, ``seed`` int, ``intrinsics`` (3, 3), ``extrinsics`` (3, 4).
+    ``family`` str, ``env_id`` str, ``seed`` int, ``intrinsics`` (3, 3), ``extrinsics`` (3, 4), and
+    ``start_image``: the episode's start frame a filter's decision log keeps (None in collected data).
     T varies between samples; ``collate_padded`` batches them with a mask.
     """
 
@@ -75,6 +76,7 @@ class TMSPDataset(Dataset):
             seed=scene.seed,
             intrinsics=scene.intrinsics,
             extrinsics=scene.extrinsics,
+            start_image=scene.start_frame,
         )
 
     def labels(self) -> np.ndarray:

@@ -16,7 +16,8 @@ from tmsp.predictor import TMSPPredictor
 def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, progress: bool = False,
                   samples: list[int] | None = None, instructions: list[str] | None = None) -> np.ndarray:
     """p(success) for every sample of ``ds`` (or those listed in ``samples``), scene by scene (a
-    frame's candidates share one encoding), under their own instructions or the ``instructions`` given."""
+    frame's candidates share one encoding), under their own instructions or the ``instructions`` given.
+    A predictor that reads start frames gets those a decision log kept, as the filter gave them."""
     from tqdm import tqdm
 
     samples = list(range(len(ds))) if samples is None else samples
@@ -25,11 +26,14 @@ def predict_split(predictor: TMSPPredictor, ds: TMSPDataset, batch: int = 64, pr
         part = samples[start : start + batch]
         items = [ds[i] for i in part]
         cameras = [(it["intrinsics"], it["extrinsics"]) for it in items] if predictor.needs_camera else None
+        starts = [it["start_image"] for it in items]
+        logged = predictor.reads_start_frames and all(s is not None for s in starts)
         p[start : start + len(items)] = predictor.predict_proba(
             np.stack([it["image"] for it in items]),
             instructions[start : start + len(items)] if instructions else [it["instruction"] for it in items],
             [it["trajectory"] for it in items],
             cameras=cameras,
+            start_images=np.stack(starts) if logged else None,
         )
     return p
 

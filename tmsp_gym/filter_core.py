@@ -50,7 +50,7 @@ class FilterConfig:
     # Write every labelled decision (executed chunks; audited rejections) to this folder as dataset
     # shards and a manifest (tmsp_gym.decision_log); None: no log. log_split: the split they go in.
     log_dir: str | None = None
-    log_every: int = 200  # labelled decisions buffered before a shard is written (and at close())
+    log_every: int = 200  # labelled samples (candidates) buffered before a shard is written (and at close())
     log_split: str = "train"
 
     def __post_init__(self) -> None:
