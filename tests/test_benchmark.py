@@ -279,3 +279,8 @@ def test_the_summary_line_gives_role_blocks_intervals_errors_and_the_bound(fake_
     assert f"false rejections {rate(vs['false_rejection_rate'], vs['false_rejection_rate_ci'])}" in line
     held = "held" if result["bound"]["modes"]["reject"]["bound_held"] else "NOT held"
     assert line.endswith(f"; 4 errors; bound alpha 0.1: reject {held}")
+
+
+def test_a_log_split_that_is_no_split_is_refused():
+    with pytest.raises(ValueError, match="log_split must be train, val or test, got 'dev'"):
+        benchmark.BenchConfig(log_dir="logs", log_split="dev")

@@ -83,6 +83,7 @@ class BenchConfig:
     # Write every labelled decision of every episode and mode here (FilterConfig.log_dir,
     # tmsp_gym.decision_log): executed chunks, and the audited rejections of the filter-on modes.
     log_dir: str | None = field(default=None, metadata={"metavar": "DIR"})
+    log_split: str = field(default="train", metadata={"choices": ("train", "val", "test")})  # the split logged to
     sweep: tuple[float, ...] = tuple(np.round(np.linspace(0.05, 0.95, 19), 2))  # thresholds swept over the filter-off proposals
     progress: bool = True  # progress bars
 
@@ -102,6 +103,8 @@ class BenchConfig:
             raise ValueError(f"a block holds {SEEDS_PER_BLOCK} episodes, got episodes={self.episodes}")
         if self.role not in ROLES:
             raise ValueError(f"role must be one of {ROLES}, got {self.role!r}")
+        if self.log_split not in ("train", "val", "test"):
+            raise ValueError(f"log_split must be train, val or test, got {self.log_split!r}")
 
     @property
     def seeds(self) -> list[int]:
@@ -193,7 +196,8 @@ def play_episode(job: EpisodeJob) -> tuple[dict[str, Any], dict[str, list]]:
             mode="replan" if job.mode == "replan" else "reject", proposer=policy if job.mode == "replan" else None,
             config=FilterConfig(raise_per_failure=cfg.raise_per_failure, max_replans=cfg.max_replans,
                                 candidates_per_round=cfg.candidates_per_round, audit=job.mode != "off",
-                                max_rejections=None, settle_steps=cfg.settle_steps, log_dir=cfg.log_dir))
+                                max_rejections=None, settle_steps=cfg.settle_steps, log_dir=cfg.log_dir,
+                                log_split=cfg.log_split))
         proposals = ProposalLog()
         counts = run_episode(filtered, policy, job.seed, cfg, proposals)
         filtered.flush_log()  # the env lives on for the next episode; this filter does not
