@@ -182,7 +182,7 @@ def test_bad_log_options_are_refused(options, message):
         FilterConfig(log_dir="x", **options)
 
 
-def test_shards_without_the_optional_arrays_read_as_before_and_all_or_none_is_required(tmp_path):
+def test_shards_without_the_optional_arrays_still_read_and_all_or_none_is_required(tmp_path):
     def scene(**optional):
         sample = SampleRecord(np.zeros((2, 8), np.float32), np.zeros((2, 8), np.float32), np.zeros((2, 2), np.float32),
                               True, "expert", 0, optional.pop("p_success", None))

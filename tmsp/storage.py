@@ -1,9 +1,9 @@
 """The dataset format: HDF5 shards of scenes, each scene one frame and several labelled candidates.
 
 A shard holds whole scenes (one pre-manipulation frame, its camera, the instruction) and, per scene,
-K candidate trajectories with success labels. Optional arrays, read where present (shards without
-them read as before): ``start_frames`` and ``episode_seed`` per scene, ``p_success`` per sample. Variable-length trajectories are concatenated with
-offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
+K candidate trajectories with success labels. A filter's decision log adds optional arrays, read
+where present (None where absent): ``start_frames`` and ``episode_seed`` per scene, ``p_success``
+per sample. Variable-length trajectories are concatenated with offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
 with the final name is always complete. ``file_sha256`` gives the checksum a manifest records per
 shard, so a file changed after it was written is found (``tmsp.validate``).
 """

@@ -77,7 +77,7 @@ def check_log_folder(root: Path) -> None:
     if MARKER not in names:
         what = "a collected dataset" if {"manifest.json", "collect_config.json"} & names else "other files"
         raise LogFolderError(f"log_dir {root} holds {what} (no {MARKER}): a decision log needs a new or empty "
-                             f"folder, or one a filter logged to before")
+                             f"folder, or one a filter has logged to")
     strangers = sorted(n for n in names - ALLOWED if not SHARD.match(n) and not n.endswith(".tmp"))
     if strangers:
         raise LogFolderError(f"log_dir {root} is a decision log that also holds {strangers[:5]}: refusing to mix them")

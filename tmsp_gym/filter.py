@@ -198,7 +198,7 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
     def flush_log(self) -> None:
-        """Write the decision log's buffer now (``FilterConfig.log_dir``; nothing without a log)."""
+        """Write the decision log's buffer (``FilterConfig.log_dir``; nothing without a log)."""
         self.core.close_log()
 
     def close(self):
