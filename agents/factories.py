@@ -87,6 +87,9 @@ class MotionPlannerFactory:
         return MotionPlanningExpert(env, rng, PLANNER_ERROR_WEIGHTS)
 
 
+motion_planner = MotionPlannerFactory()
+
+
 @functools.cache
 def _bc_parts(checkpoint: str | None) -> tuple[BCNet, ImageEncoder, TextEncoder]:
     """The BC network of ``checkpoint`` and its frozen encoders, loaded once per process."""

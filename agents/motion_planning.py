@@ -28,7 +28,7 @@ from transforms3d.quaternions import qmult
 
 from tmsp_gym.filter_core import FilterConfig
 from tmsp_gym.kinematics import TCPKinematics, pd_joint_pos_to_trajectory
-from tmsp_gym.policy import Chunk
+from tmsp_gym.policy import Chunk, NoProposalError
 from tmsp_gym.sim import Snapshot
 
 PLANNER = "mani_skill.motionplanning"
@@ -162,8 +162,8 @@ class MotionPlanningExpert:
         """Plan from the current state with ``error`` (drawn if None), restore the state, return the plan.
 
         A plan longer than ``MAX_PLAN_STEPS`` is cut there (``info["cut_to"]``). Raises ValueError for
-        an error that does not apply to the task or without an rng, RuntimeError if the planner finds
-        no plan.
+        an error that does not apply to the task or without an rng, NoProposalError if the planner
+        finds no plan.
         """
         error = error if error is not None else self.draw_error()
         info: dict[str, Any] = {"planner": PLANNER, "error": error}
@@ -200,7 +200,7 @@ class MotionPlanningExpert:
         finally:
             snapshot.restore()
         if result == -1 or not recorder.actions:
-            raise RuntimeError("the motion planner found no plan from this state")
+            raise NoProposalError("the motion planner found no plan from this state")
         return np.stack(recorder.actions)
 
     def _misperception(self, error: str, rng: np.random.Generator, info: dict[str, Any]) -> Callable[[], None]:

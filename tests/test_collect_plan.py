@@ -194,7 +194,7 @@ def fake_shard(failures: list[str] | None = None, fail_times: int = 0):
         if failures is not None and len(failures) < fail_times:
             failures.append(Path(job.path).name)
             raise RuntimeError(f"the simulator crashed in {Path(job.path).name}")
-        return dict(scenes=fake_scenes(job, rng), timing=dict(scenes=job.count))
+        return dict(scenes=fake_scenes(job, rng), without_plan=[], timing=dict(scenes=job.count))
 
     return collect_shard
 

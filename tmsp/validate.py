@@ -39,6 +39,7 @@ from tmsp.validate_shard import (
     COUNT_KEYS,
     MANIFEST,
     SPLITS,
+    WITHOUT_PLAN,
     Problem,
     ShardCounts,
     check_checksum,
@@ -181,7 +182,7 @@ def check_counts(manifest: dict[str, Any], counts: dict[str, ShardCounts], unrea
     for split, claimed in manifest["splits"].items():
         if split in broken:
             continue
-        for key in COUNT_KEYS:
+        for key in (*COUNT_KEYS, WITHOUT_PLAN):
             if key in claimed and claimed[key] != totals.get(split, {}).get(key, 0):
                 problems.append(Problem(MANIFEST, f"splits.{split}.{key} differs from the shards' count",
                                         claimed[key], totals.get(split, {}).get(key, 0)))
@@ -204,13 +205,18 @@ def _check_groups(manifest: dict[str, Any], key: str, counted: Counter) -> list[
 
 
 def _check_split_sizes(manifest: dict[str, Any], totals: dict[str, dict[str, int]], unreadable: set[str]) -> list[Problem]:
-    """A complete collection holds the scenes its config asked for."""
+    """A complete collection holds the scenes its config asked for (or skipped them: no plan)."""
     sizes = (manifest.get("config") or {}).get("split_scenes")
     if unreadable or not manifest.get("complete") or not isinstance(sizes, list) or len(sizes) != len(SPLITS):
         return []
     return [Problem(MANIFEST, f"{split} holds fewer scenes than config.split_scenes asks", want,
-                    totals.get(split, {}).get("scenes", 0))
-            for split, want in zip(SPLITS, sizes) if totals.get(split, {}).get("scenes", 0) != want]
+                    _scenes_of(totals.get(split, {})))
+            for split, want in zip(SPLITS, sizes) if _scenes_of(totals.get(split, {})) != want]
+
+
+def _scenes_of(total: dict[str, int]) -> int:
+    """A split's scenes, with those the collector skipped for want of a plan."""
+    return total.get("scenes", 0) + total.get(WITHOUT_PLAN, 0)
 
 
 def check_seeds(counts: dict[str, ShardCounts]) -> list[Problem]:
@@ -228,11 +234,13 @@ def check_seeds(counts: dict[str, ShardCounts]) -> list[Problem]:
 
 
 def split_totals(counts: dict[str, ShardCounts]) -> dict[str, dict[str, int]]:
-    """Scenes, samples, successes and failures summed per split over all shards."""
+    """Scenes, samples, successes, failures and (where there are any) scenes without a plan summed per
+    split over all shards."""
+    keys = (*COUNT_KEYS, WITHOUT_PLAN)
     totals: dict[str, Counter] = {}
     for c in counts.values():
-        totals.setdefault(c.split, Counter()).update({k: getattr(c, k) for k in COUNT_KEYS})
-    return {s: {k: int(t[k]) for k in COUNT_KEYS} for s, t in sorted(totals.items())}
+        totals.setdefault(c.split, Counter()).update({k: getattr(c, k) for k in keys})
+    return {s: {k: int(t[k]) for k in keys if k in COUNT_KEYS or t[k]} for s, t in sorted(totals.items())}
 
 
 def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[str, Any]:

@@ -22,6 +22,7 @@ CHECKSUMS = "shard_sha256"  # manifest key: {shard name: SHA-256 hex of the file
 SHARD_NAME = re.compile(r"^(?P<split>[a-z]+)-(?P<rest>[^/]+)\.h5$")  # what TMSPDataset reads: SPLIT-*.h5
 SCENE_RANGE = re.compile(r"^(?P<first>\d+)-(?P<last>\d+)$")  # the collector's SPLIT-FIRST-LAST.h5
 COUNT_KEYS = ("scenes", "samples", "success", "failure")
+WITHOUT_PLAN = "scenes_without_plan"  # shard meta: seeds of scenes the collector skipped (their policy had no chunk)
 TRAJ_KEYS = ("planned", "executed", "actions")
 SHARD_KEYS = (
     "frames", "intrinsics", "extrinsics", "scene_seed", "env_id", "family", "instruction",
@@ -57,6 +58,7 @@ class ShardCounts:
     per_family: Counter = field(default_factory=Counter)  # "family/success" -> n
     per_mode: Counter = field(default_factory=Counter)  # "mode/failure" -> n
     seeds: tuple[int, ...] = ()
+    scenes_without_plan: int = 0  # scenes of the shard's range skipped by the collector (meta.scenes_without_plan)
 
     @property
     def failure(self) -> int:
@@ -113,7 +115,9 @@ def check_shard_contents(path: Path, expect: Expectations) -> tuple[ShardCounts 
             if lacking:
                 return None, lacking
             counts, problems = _check_arrays(f, name, expect)
-            return counts, _check_marks(f, name) + problems + _check_name(f, name, counts.scenes)
+            counts.scenes_without_plan = _without_plan(f)
+            in_range = counts.scenes + counts.scenes_without_plan
+            return counts, _check_marks(f, name) + problems + _check_name(f, name, in_range)
     except (OSError, RuntimeError, ValueError, KeyError, TypeError) as error:
         return None, [Problem(name, "not a readable HDF5 shard (truncated or corrupt?)", "a complete shard", short_error(error))]
 
@@ -234,9 +238,20 @@ def _check_array(f: h5py.File, name: str, key: str, shape: tuple, dtype: str, fi
     return []
 
 
+def _without_plan(f: h5py.File) -> int:
+    """How many seeds the shard's ``meta`` lists as skipped for want of a plan (0 where it lists none)."""
+    try:
+        meta = json.loads(f.attrs.get("meta", "{}"))
+    except (json.JSONDecodeError, TypeError):
+        return 0  # reported by _check_name
+    seeds = meta.get(WITHOUT_PLAN) if isinstance(meta, dict) else None
+    return len(seeds) if isinstance(seeds, list) else 0
+
+
 def _check_name(f: h5py.File, name: str, n_scenes: int) -> list[Problem]:
     """The collector's name (SPLIT-FIRST-LAST.h5) and the shard's own ``meta`` attribute against the
-    contents; other names TMSPDataset reads (SPLIT-*.h5) are not checked further."""
+    contents (``n_scenes``: those stored and those skipped); other names TMSPDataset reads
+    (SPLIT-*.h5) are not checked further."""
     match = SHARD_NAME.match(name)
     scenes = SCENE_RANGE.match(match["rest"]) if match else None
     if scenes is None:

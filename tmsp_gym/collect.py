@@ -19,14 +19,16 @@ from __future__ import annotations
 import json
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+from mani_skill.utils.registration import REGISTERED_ENVS
 from tqdm import tqdm
 
+import tmsp_gym.envs  # noqa: F401  (registers the TMSP tasks, which env_ids may name)
 from tmsp.storage import (
     SHA256_HEX,
     SampleRecord,
@@ -34,13 +36,14 @@ from tmsp.storage import (
     check_shard,
     file_sha256,
     shard_labels,
+    shard_meta,
     write_json_atomic,
     write_shard,
 )
-from tmsp_gym.envs import TASK_FAMILIES
 from tmsp_gym.fanout import BACKENDS, driver_lock, run_tasks
-from tmsp_gym.make import get_instruction, make_env
-from tmsp_gym.policy import ChunkPolicy, PolicyFactory
+from tmsp_gym.instructions import BUILTIN_INSTRUCTIONS
+from tmsp_gym.make import get_family, get_instruction, make_env
+from tmsp_gym.policy import ChunkPolicy, NoProposalError, PolicyFactory
 from tmsp_gym.provenance import provenance
 from tmsp_gym.sim import Snapshot, render_frame, run_chunk
 
@@ -48,6 +51,7 @@ SPLITS = ("train", "val", "test")
 DEFAULT_ENV_IDS = ("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1")
 SEED_STRIDE = 10_000_000  # scene seeds of collection seed s are s * SEED_STRIDE + scene index
 LEAD_IN_MAX_TRIES = 10  # lead-in chunks from the reset state before the scene keeps the last state
+WITHOUT_PLAN = "scenes_without_plan"  # shard meta and manifest key: scenes skipped, their policy had no chunk
 LOCK_NAME = "collect.lock"  # the running driver's lock file in the dataset folder
 # Fields of how a run goes, not of what it collects: a resumed run may change them.
 RUN_FIELDS = ("out", "workers", "backend", "address", "retries", "shard_index", "num_shards", "splits", "progress")
@@ -84,6 +88,13 @@ class CollectConfig:
     # without its training data); the manifest lists the others as missing.
     splits: tuple[str, ...] = field(default=SPLITS, metadata={"choices": SPLITS})
     progress: bool = True  # a progress bar
+    # make_env keyword arguments of every env (e.g. control_mode, max_episode_steps), laid by ``collect``
+    # over the candidate policy's own ``env_kwargs``: these win; the manifest records the merged ones.
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    # Instructions per env id, one chosen per scene by its seed: needed where an env has neither
+    # get_language_instruction() nor built-in ones (tmsp_gym.instructions); given, they win over both.
+    instructions: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    perturb: bool = False  # the candidates are tmsp_gym.perturb.Perturbed(policy) (recorded; the caller wraps)
 
     def __post_init__(self) -> None:
         self.split_scenes = cast("tuple[int, int, int]", tuple(int(n) for n in self.split_scenes))  # checked below
@@ -108,16 +119,36 @@ class CollectConfig:
             raise ValueError(f"splits must be a non-empty subset of {SPLITS}, got {self.splits}")
         if not 0 <= self.shard_index < self.num_shards:
             raise ValueError(f"shard must be i/n with 0 <= i < n, got {self.shard_index}/{self.num_shards}")
-        if not self.env_ids or not set(self.env_ids) <= set(TASK_FAMILIES.values()):
-            raise ValueError(
-                f"env_ids must name instructed tasks {sorted(TASK_FAMILIES.values())} (a scene records its "
-                f"task family and instruction), got {self.env_ids}"
-            )
+        self.instructions = {k: tuple(v) for k, v in self.instructions.items()}
+        self.env_kwargs = dict(self.env_kwargs)
+        if "camera_size" in self.env_kwargs:
+            raise ValueError(f"env_kwargs must not set camera_size (a field of its own), got {self.env_kwargs}")
+        if not self.env_ids:
+            raise ValueError(f"env_ids must name one or more registered ManiSkill envs, got {self.env_ids}")
+        for env_id in self.env_ids:
+            check_env_id(env_id, self.instructions)
+        bad = {k: v for k, v in self.instructions.items() if not v or not all(isinstance(i, str) and i for i in v)}
+        if bad:
+            raise ValueError(f"instructions must map an env id to one or more non-empty strings, got {bad}")
 
     @property
     def num_scenes(self) -> int:
         """Total scenes over all splits."""
         return sum(self.split_scenes)
+
+
+def check_env_id(env_id: str, instructions: dict[str, tuple[str, ...]]) -> None:
+    """Raise ValueError unless ``env_id`` is a registered ManiSkill env whose scenes can be instructed:
+    by ``instructions``, the env's ``get_language_instruction()`` or built-in instructions."""
+    spec = REGISTERED_ENVS.get(env_id)
+    if spec is None:
+        raise ValueError(f"env id {env_id!r} is not a registered ManiSkill env (is the module that registers "
+                         "it imported?)")
+    if env_id not in instructions and env_id not in BUILTIN_INSTRUCTIONS \
+            and not hasattr(spec.cls, "get_language_instruction"):
+        raise ValueError(f"{env_id} has no get_language_instruction() and no built-in instructions: give "
+                         f"its instructions (CollectConfig.instructions, --instructions FILE.json: "
+                         f'{{"{env_id}": ["an instruction", ...]}})')
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -158,13 +189,15 @@ def shard_is_done(path: str) -> bool:
 
 # ----- one scene -------------------------------------------------------------------------------
 def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, float], candidates: PolicyFactory,
-                  lead_in: PolicyFactory | None = None) -> SceneRecord:
+                  lead_in: PolicyFactory | None = None) -> SceneRecord | None:
     """Reset to ``scene_seed``, run the lead-in if any, render once, and execute each candidate from a snapshot.
 
     Both policies are built for the scene with one generator seeded by ``scene_seed`` (their draws
     depend on the scene seed only); the candidate policy is built after the lead-in, in the state the
     frame shows, and asked ``len(cfg.candidates)`` times (feedback: the candidate's index after the
     first). Returns the scene with one labelled sample per candidate; adds stage times to ``timing``.
+    A scene where the policy has no chunk (``NoProposalError``: a planner without a plan) has no
+    candidate to label: None, counted in ``timing["scenes_without_plan"]``.
     """
     t0 = time.perf_counter()
     env.reset(seed=scene_seed)
@@ -174,13 +207,17 @@ def collect_scene(env, scene_seed: int, cfg: CollectConfig, timing: dict[str, fl
     t1 = time.perf_counter()
     frame, intrinsics, extrinsics = render_frame(env)
     t2 = time.perf_counter()
-    scene = SceneRecord(scene_seed, env.unwrapped.spec.id, env.unwrapped.task_spec().family, get_instruction(env),
+    scene = SceneRecord(scene_seed, env.unwrapped.spec.id, get_family(env), get_instruction(env, cfg.instructions),
                         frame, intrinsics, extrinsics)
     policy = candidates(env, rng)
     snapshot = Snapshot(env)
     for k in range(len(cfg.candidates)):
         snapshot.restore()  # before every branch, the first too: the live state differs by ~1e-5
-        chunk = policy.propose(env.unwrapped.get_obs(), None if k == 0 else dict(candidate=k))
+        try:
+            chunk = policy.propose(env.unwrapped.get_obs(), None if k == 0 else dict(candidate=k))
+        except NoProposalError:
+            _add_timing(timing, scenes_without_plan=1)
+            return None
         executed, success = run_chunk(env, chunk.actions, cfg.settle_steps)
         scene.samples.append(SampleRecord(chunk.ee_trajectory, executed, chunk.actions, success, chunk.mode, k))
     t3 = time.perf_counter()
@@ -228,24 +265,32 @@ def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
     """
     timing: dict[str, float] = {}
     envs: dict[str, Any] = {}
-    scenes = []
+    scenes, without_plan = [], []
     try:
         for i in range(job.first, job.first + job.count):
             env_id = cfg.env_ids[i % len(cfg.env_ids)]
             if env_id not in envs:
-                envs[env_id] = make_env(env_id, camera_size=cfg.camera_size)
-            scenes.append(collect_scene(envs[env_id], cfg.seed * SEED_STRIDE + i, cfg, timing, candidates, lead_in))
+                envs[env_id] = make_env(env_id, camera_size=cfg.camera_size, **cfg.env_kwargs)
+            seed = cfg.seed * SEED_STRIDE + i
+            scene = collect_scene(envs[env_id], seed, cfg, timing, candidates, lead_in)
+            if scene is None:
+                without_plan.append(seed)
+            else:
+                scenes.append(scene)
     finally:
         for env in envs.values():
             env.close()
-    return dict(scenes=scenes, timing=dict(timing))
+    return dict(scenes=scenes, without_plan=without_plan, timing=dict(timing))
 
 
 def save_shard(job: ShardJob, result: dict[str, Any]) -> dict[str, Any]:
     """Write the shard ``collect_shard`` returned (in the driver); turns ``result`` into the shard's
     counts and timings in place, dropping its scenes (``run_tasks`` keeps every result to the end)."""
-    scenes = result.pop("scenes")
-    write_shard(job.path, scenes, dict(split=job.split, first=job.first, count=job.count, timing=result["timing"]))
+    scenes, without_plan = result.pop("scenes"), result["without_plan"]
+    meta = dict(split=job.split, first=job.first, count=job.count, timing=result["timing"])
+    if result.pop("without_plan"):  # the seeds of the shard's scenes skipped for want of a plan
+        meta[WITHOUT_PLAN] = without_plan
+    write_shard(job.path, scenes, meta)
     labels = [s.label for sc in scenes for s in sc.samples]
     result.update(path=job.path, samples=len(labels), successes=int(sum(labels)))
     return result
@@ -263,6 +308,7 @@ def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactor
     if (lead_in is None) != (cfg.lead_in is None):
         raise ValueError(f"give a lead-in factory exactly when cfg.lead_in names one; cfg.lead_in={cfg.lead_in!r}, "
                          f"factory {'given' if lead_in is not None else 'None'}")
+    cfg = with_policy_env(cfg, candidates)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     with driver_lock(out / LOCK_NAME):
@@ -284,6 +330,16 @@ def collect(cfg: CollectConfig, candidates: PolicyFactory, lead_in: PolicyFactor
     return dict(shards_collected=len(results), shards_skipped=len(mine) - len(todo), samples_collected=samples,
                 success_fraction=(sum(r["successes"] for r in results) / samples) if samples else None,
                 timing=dict(timing), manifest=manifest)
+
+
+def with_policy_env(cfg: CollectConfig, candidates: PolicyFactory) -> CollectConfig:
+    """``cfg`` with the candidate policy's ``env_kwargs`` under its own (``cfg``'s win); raises
+    ValueError where the policy names the tasks it acts in (``env_ids``) and ``cfg`` asks for others."""
+    acts_in = getattr(candidates, "env_ids", None)
+    if acts_in is not None and not set(cfg.env_ids) <= set(acts_in):
+        raise ValueError(f"the policy {cfg.policy!r} acts in {tuple(acts_in)}, not in "
+                         f"{tuple(e for e in cfg.env_ids if e not in acts_in)}")
+    return replace(cfg, env_kwargs={**getattr(candidates, "env_kwargs", {}), **cfg.env_kwargs})
 
 
 def _run_jobs(todo: list[ShardJob], cfg: CollectConfig, policies: tuple[PolicyFactory, PolicyFactory | None],
@@ -313,7 +369,8 @@ def check_resumable(cfg: CollectConfig) -> None:
     """Refuse (ValueError) to add shards to a folder whose manifest was collected with another config.
 
     Only what decides the shards' contents is compared (not ``RUN_FIELDS``: workers, backend, which
-    shards or splits this run takes). A folder without a manifest is a new collection.
+    shards or splits this run takes); a field the recorded config lacks counts as its default. A
+    folder without a manifest is a new collection.
     """
     path = Path(cfg.out) / "manifest.json"
     if not path.exists():
@@ -326,11 +383,17 @@ def check_resumable(cfg: CollectConfig) -> None:
         raise ValueError(f"{path} records no collection config to check this run against: collect into "
                          f"another --out, or delete the manifest to resume without the check")
     here = json.loads(json.dumps(asdict(cfg), default=str))  # tuples as the JSON lists recorded
+    recorded = {**_default_fields(), **recorded}
     differ = [f"{k}: {recorded.get(k, 'not recorded')!r} there, {v!r} here" for k, v in here.items()
               if k not in RUN_FIELDS and recorded.get(k, "not recorded") != v]
     if differ:
         raise ValueError(f"{cfg.out} was collected with another config ({'; '.join(differ)}): resuming would "
                          f"mix two datasets; collect into another --out, or run with the recorded values")
+
+
+def _default_fields() -> dict[str, Any]:
+    """The JSON values of ``CollectConfig``'s defaults (``out`` aside, which has none)."""
+    return json.loads(json.dumps(asdict(CollectConfig(out="")), default=str))
 
 
 def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
@@ -356,6 +419,9 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         checksums[name] = recorded.get(name) or file_sha256(job.path)
         shard = shard_labels(job.path)
         counts[job.split]["scenes"] += shard["scenes"]
+        skipped = len(shard_meta(job.path).get(WITHOUT_PLAN, []))
+        if skipped:  # only where there are such scenes (a split without them records no zero)
+            counts[job.split][WITHOUT_PLAN] += skipped
         for family, label, mode in zip(shard["family"], shard["label"], shard["mode"]):
             outcome = "success" if label else "failure"
             counts[job.split]["samples"] += 1
@@ -373,7 +439,7 @@ def write_manifest(cfg: CollectConfig) -> dict[str, Any]:
         missing_shards=missing,
         shard_sha256=checksums,
         env_ids=list(cfg.env_ids),
-        env_kwargs=dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"),
+        env_kwargs={**dict(camera_size=cfg.camera_size, control_mode="pd_ee_pose", obs_mode="state"), **cfg.env_kwargs},
         policy=cfg.policy,
         lead_in=cfg.lead_in,
         config=asdict(cfg),

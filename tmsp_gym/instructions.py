@@ -132,8 +132,13 @@ def push_instruction(
     return _choice(rng, PUSH_TEMPLATES).format(obj=obj, ref=_region_phrase(region_color, REGION_WORDS, rng))
 
 
+def choose_instruction(options: Sequence[str], rng: np.random.Generator) -> str:
+    """One of ``options``, drawn from ``rng`` (one draw, as for the stock tasks' paraphrases)."""
+    return _choice(rng, options)
+
+
 def builtin_instruction(env_id: str, rng: np.random.Generator) -> str:
     """An instruction for one of ManiSkill's stock tasks (see ``BUILTIN_INSTRUCTIONS``)."""
     if env_id not in BUILTIN_INSTRUCTIONS:
         raise KeyError(f"no instructions for {env_id!r}; known: {sorted(BUILTIN_INSTRUCTIONS)}")
-    return _choice(rng, BUILTIN_INSTRUCTIONS[env_id])
+    return choose_instruction(BUILTIN_INSTRUCTIONS[env_id], rng)

@@ -19,7 +19,7 @@ from typing import Any, Protocol, runtime_checkable
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["Chunk", "ChunkPolicy", "PolicyFactory", "load_policy_factory"]
+__all__ = ["Chunk", "ChunkPolicy", "NoProposalError", "PolicyFactory", "load_policy_factory"]
 
 
 @dataclass
@@ -47,6 +47,11 @@ class Chunk:
 
     def __len__(self) -> int:
         return len(self.actions)
+
+
+class NoProposalError(RuntimeError):
+    """A policy has no chunk for the current state (a planner that finds no plan). The data engine
+    skips such a scene and counts it; any other exception is a fault."""
 
 
 @runtime_checkable
