@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import tmsp_gym.collect as collect
+import tmsp_gym.collect_manifest as collect_manifest
 from agents.factories import CandidateSlotsFactory, LeadInFactory
 from scripts.collect_dataset import parse_args, policies_for
 from tests.test_storage import make_scenes
@@ -136,8 +137,8 @@ def write_fake_shard(job: collect.ShardJob, rng: np.random.Generator) -> None:
 
 
 def test_manifest_records_each_shards_sha256_hashing_each_once(tmp_path, monkeypatch):
-    real_sha256, hashed = collect.file_sha256, []
-    monkeypatch.setattr(collect, "file_sha256", lambda path: hashed.append(Path(path).name) or real_sha256(path))
+    real_sha256, hashed = collect_manifest.file_sha256, []
+    monkeypatch.setattr(collect_manifest, "file_sha256", lambda path: hashed.append(Path(path).name) or real_sha256(path))
     cfg = CollectConfig(out=str(tmp_path), split_scenes=(2, 1, 1), scenes_per_shard=1, camera_size=16,
                         candidates=("expert", "noise", "failure", "failure"))
     jobs, rng = plan_shards(cfg), np.random.default_rng(0)
