@@ -152,3 +152,16 @@ def test_a_folder_collected_before_these_fields_existed_resumes(tmp_path, monkey
     collect.check_resumable(cfg)  # absent fields count as their defaults
     with pytest.raises(ValueError, match="perturb: False there, True here"):
         collect.check_resumable(CollectConfig(**{**asdict(cfg), "perturb": True}))
+
+
+def test_a_shard_whose_every_scene_lacks_a_plan_is_a_clear_error(tmp_path, monkeypatch):
+    from tmsp_gym.policy import NoProposalError
+
+    monkeypatch.setattr(collect, "make_env", lambda env_id, **kwargs: SimpleNamespace(close=lambda: None))
+    monkeypatch.setattr(collect, "collect_scene", lambda *args: None)
+    cfg = CollectConfig(out=str(tmp_path), **TINY)
+    job = collect.plan_shards(cfg)[0]
+    with pytest.raises(NoProposalError) as error:
+        collect.collect_shard(job, cfg, lambda e, r: None)
+    assert str(error.value) == ("no scene of shard train-0000000-0000000.h5 had a plan (seeds [0]); "
+                                "collect with more --scenes-per-shard")

@@ -246,6 +246,9 @@ def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
     finally:
         for env in envs.values():
             env.close()
+    if not scenes:  # a shard file holds at least one scene
+        raise NoProposalError(f"no scene of shard {Path(job.path).name} had a plan (seeds {without_plan}); "
+                              "collect with more --scenes-per-shard")
     return dict(scenes=scenes, without_plan=without_plan, timing=dict(timing))
 
 
