@@ -5,7 +5,9 @@ and under instructions whose colour, shape, verb or place words are replaced by 
 
 Per word class: "as given" scores the reworded instructions with no vocabulary (what the model makes
 of the new words), "read" with a vocabulary built from the other half of the lexicon only (so it
-holds none of the test words either). Drops carry a 95 % paired bootstrap interval over scenes.
+holds none of the test words either), "read_whole_lexicon" with the whole lexicon, as the shipped
+predictor reads them (it holds the test words: a coverage figure, not a held-out one). Drops carry a
+95 % paired bootstrap interval over scenes.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import numpy as np
 from tmsp.cli import make_parser, prepare_outputs, run_main, setup_logging
 
 ACCURACY_THRESHOLD = 0.5
+BOOTSTRAP_SAMPLES = 1000
+SETTINGS = ("as_given", "read", "read_whole_lexicon")
 
 
 def _metrics(p: np.ndarray, y: np.ndarray) -> dict[str, float]:
@@ -40,7 +44,7 @@ def _drop(base: np.ndarray, new: np.ndarray, y: np.ndarray, scene: np.ndarray, k
         return _metrics(base[rows], y[rows])[key] - _metrics(new[rows], y[rows])[key]
 
     point = stat(np.arange(len(scenes)))
-    return {"drop": point, "ci95": bootstrap_interval(stat, len(scenes))}
+    return {"drop": point, "ci95": bootstrap_interval(stat, len(scenes), n_boot=BOOTSTRAP_SAMPLES)}
 
 
 def class_report(result: dict[str, Any], cls: str) -> dict[str, Any]:
@@ -50,7 +54,7 @@ def class_report(result: dict[str, Any], cls: str) -> dict[str, Any]:
     y, scene, base = result["labels"][rows], result["scene"][rows], result["in_vocabulary"][rows]
     report: dict[str, Any] = {"n": int(len(rows)), "scenes": int(len(np.unique(scene))),
                               "in_vocabulary": _metrics(base, y), "examples": part["instructions"][:5:]}
-    for setting in ("as_given", "read"):
+    for setting in SETTINGS:
         report[setting] = {**_metrics(part[setting], y),
                            **{f"{k}_drop": _drop(base, part[setting], y, scene, k) for k in ("accuracy", "auroc")}}
     return report
@@ -86,7 +90,7 @@ def main(argv=None) -> int:
     print(f"all n={out['all']['n']} accuracy {out['all']['accuracy']:.3f} AUROC {out['all']['auroc']:.3f}")
     for c, r in out["classes"].items():
         line = f"  {c:<7} n={r['n']:<4} in-vocabulary {r['in_vocabulary']['accuracy']:.3f}/{r['in_vocabulary']['auroc']:.3f}"
-        for s in ("as_given", "read"):
+        for s in SETTINGS:
             line += (f"  {s} {r[s]['accuracy']:.3f}/{r[s]['auroc']:.3f} (drop {r[s]['accuracy_drop']['drop']:+.3f}, "
                      f"{r[s]['auroc_drop']['drop']:+.3f})")
         print(line)

@@ -72,8 +72,9 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
     """Per class, the samples whose instruction has a word of it, reworded with half ``test_part``.
 
     Returns ``{"labels", "scene", "in_vocabulary"}`` (arrays over all samples) and per class
-    ``{"samples", "instructions", "as_given", "read"}``: the reworded instructions and p under them
-    with the vocabulary switched off and with one built from the other half only.
+    ``{"samples", "instructions", "as_given", "read", "read_whole_lexicon"}``: the reworded
+    instructions and p under them with the vocabulary switched off, with one built from the other
+    half only (the held-out measurement), and with the whole lexicon (which holds the test words).
     """
     known = set(known_words)
     build_part = "a" if test_part == "b" else "b"
@@ -92,7 +93,8 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
         texts = [t for t in reworded if t is not None]
         out[cls] = {"samples": np.array(samples), "instructions": texts,
                     "as_given": _scores(predictor, ds, samples, texts, None, batch),
-                    "read": _scores(predictor, ds, samples, texts, reader, batch)}
+                    "read": _scores(predictor, ds, samples, texts, reader, batch),
+                    "read_whole_lexicon": _scores(predictor, ds, samples, texts, Canonicalizer(known), batch)}
     return out
 
 
