@@ -6,24 +6,27 @@ predictor reads words outside it through the lexicon (``tmsp.vocabulary``).
 
 from __future__ import annotations
 
-import argparse
+import sys
 from pathlib import Path
 
-from tmsp.vocabulary import write_vocabulary
-from tmsp_gym.instructions import instruction_vocabulary
+from tmsp.cli import make_parser, run_main, setup_logging
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Write CHECKPOINT/vocabulary.json."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", required=True, help="checkpoint or ensemble folder")
-    args = parser.parse_args(argv)
-    folder = Path(args.checkpoint)
+def main(argv=None) -> int:
+    p = make_parser(__doc__)
+    p.add_argument("--checkpoint", required=True, help="checkpoint or ensemble folder")
+    a = p.parse_args(argv)
+    setup_logging(a.verbose)
+    folder = Path(a.checkpoint)
     if not folder.is_dir():
-        parser.error(f"--checkpoint {folder} is not a folder")
-    path = write_vocabulary(folder, instruction_vocabulary())
-    print(f"wrote {path}")
+        p.error(f"--checkpoint {folder} is not a folder")
+    from tmsp.vocabulary import write_vocabulary
+    from tmsp_gym.instructions import instruction_vocabulary
+
+    words = instruction_vocabulary()
+    print(f"wrote {write_vocabulary(folder, words)}: {len(words)} words")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))
