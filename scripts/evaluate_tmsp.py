@@ -46,8 +46,8 @@ def main(argv=None) -> int:
         print(f"{a.split} counterfactuals: n={m['n']} rejected {m['rejected']:.3f} (under their own instructions "
               f"{m['own']['rejected']:.3f}) at threshold {m['threshold']:.2f}")
         return 0
-    for fam, fm in result["per_family"].items():
-        print(f"  {fam:<8} n={fm['n']:<5} accuracy {fm['accuracy']:.4f} AUROC {fm['auroc']:.4f}")
+    for fam, fm in {**result["per_family"], **result["per_env"]}.items():
+        print(f"  {fam:<18} n={fm['n']:<5} accuracy {fm['accuracy']:.4f} AUROC {fm['auroc']:.4f}")
     print(f"{a.split}: n={m['n']} accuracy {m['accuracy']:.4f} AUROC {m['auroc']:.4f} F1 {m['f1']:.4f} "
           f"ECE {m['ece']:.4f} at threshold {result['threshold']:.2f}; confusion {m['confusion']}")
     return 0

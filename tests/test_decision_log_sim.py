@@ -44,8 +44,9 @@ def test_two_episodes_of_the_real_filter_write_a_valid_log(tmsp_gym_module, tmp_
         np.testing.assert_array_equal(scene.start_frame, first_frames[(seed - 5)])
         assert len(sample.planned) == len(sample.actions)
     # Evaluating the shipped predictor on the log gives back the filter's p: the log holds its inputs.
-    scored = evaluate_checkpoint(tmp_path / "log", "train", None)["predictions"]["p"]
-    np.testing.assert_allclose(scored, [r["p_success"] for _, r in labelled], atol=1e-4)
+    result = evaluate_checkpoint(tmp_path / "log", "train", None)
+    np.testing.assert_allclose(result["predictions"]["p"], [r["p_success"] for _, r in labelled], atol=1e-4)
+    assert list(result["per_env"]) == ["TMSPPick-v1"] and result["per_env"]["TMSPPick-v1"]["n"] == len(labelled)
 
 
 def test_a_benchmark_episode_logs_its_decisions(tmsp_gym_module, tmp_path):

@@ -42,8 +42,8 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
                         progress: bool = False) -> dict[str, Any]:
     """Score a checkpoint on a dataset split at its calibrated threshold.
 
-    Returns overall metrics (also at 0.5), per-family and per-mode metrics, the reliability curve
-    and the raw predictions.
+    Returns overall metrics (also at 0.5), per-family, per-task (env id) and per-mode metrics, the
+    reliability curve and the raw predictions.
     """
     ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)
@@ -51,6 +51,7 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
     y = ds.labels()
     families = [ds[i]["family"] for i in range(len(ds))]
     modes = [ds[i]["mode"] for i in range(len(ds))]
+    env_ids = [ds[i]["env_id"] for i in range(len(ds))]
     t = predictor.threshold
     return dict(
         split=split,
@@ -59,6 +60,7 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
         overall=binary_metrics(p, y, t),
         overall_at_0_5=binary_metrics(p, y, 0.5),
         per_family=grouped_metrics(p, y, families, t),
+        per_env=grouped_metrics(p, y, env_ids, t),
         per_mode=grouped_metrics(p, y, modes, t),
         reliability=reliability_curve(p, y),
         predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist()),
