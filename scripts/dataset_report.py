@@ -1,4 +1,4 @@
-"""Describe a collected dataset: success rates per split, task family and failure mode, trajectory
+"""Describe a collected dataset: success rates per split, task family, task (env id) and mode, trajectory
 lengths, and a picture of sample frames with their instructions and candidate trajectories.
 
     python scripts/dataset_report.py --data data/paper --json docs/bench/data_stats.json --figure docs/figures/samples.png
@@ -28,7 +28,8 @@ def rates(ds: TMSPDataset) -> dict:
     lengths = []
     for scene in ds.scenes:
         for s in scene.samples:
-            for key in (("family", scene.family), ("mode", s.mode), ("family_mode", f"{scene.family}/{s.mode}")):
+            for key in (("family", scene.family), ("mode", s.mode), ("family_mode", f"{scene.family}/{s.mode}"),
+                        ("env", scene.env_id), ("env_mode", f"{scene.env_id}/{s.mode}")):
                 cell = table[key[0]][key[1]]
                 cell[0] += int(s.label)
                 cell[1] += 1
