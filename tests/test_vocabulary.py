@@ -125,3 +125,43 @@ def test_vocabulary_round_trip_and_errors(tmp_path):
 def test_the_shipped_checkpoint_records_the_instruction_vocabulary():
     assert (DEFAULT_CHECKPOINT / VOCABULARY_FILE).is_file()
     assert read_vocabulary(DEFAULT_CHECKPOINT).known_words == KNOWN
+
+
+class WordCheckingPredictor:
+    """p 0.9 when the instruction, as its vocabulary reads it, has only known words; 0.1 otherwise."""
+
+    needs_camera = reads_start_frames = False
+
+    def __init__(self):
+        self.vocabulary = None
+        self.read: list[str] = []
+
+    def predict_proba(self, images, instructions, trajectories, cameras=None, start_images=None):
+        texts = [self.vocabulary(t) if self.vocabulary else t for t in instructions]
+        self.read += texts
+        return np.array([0.9 if set(tokenize(t)) <= KNOWN else 0.1 for t in texts])
+
+
+def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
+    from tests.test_data import make_dataset
+    from tmsp.data import TMSPDataset
+    from tmsp.vocabulary_eval import heldout_scores
+
+    make_dataset(tmp_path)
+    ds = TMSPDataset(tmp_path, "train")
+    for scene, text in zip(ds.scenes, ["pick up the crimson cube", "put the red ball on the navy pad",
+                                       "lift the tube"]):
+        scene.instruction = text
+    predictor = WordCheckingPredictor()
+    result = heldout_scores(predictor, ds, KNOWN, test_part="b", seed=3)
+    assert result["in_vocabulary"].tolist() == [0.9] * 12
+    test_words = unseen_phrases(KNOWN, "b")
+    colour = result["colour"]
+    assert colour["samples"].tolist() == list(range(8))  # the third scene names no colour
+    for text in colour["instructions"]:
+        assert any(p in text for p, (cls, _) in test_words.items() if cls == "colour"), text
+    assert colour["as_given"].tolist() == [0.1] * 8  # the new words are unknown to the model
+    assert colour["read_whole_lexicon"].tolist() == [0.9] * 8  # the whole lexicon holds them
+    # the held-out reader holds none of them: a new root word stays unread
+    assert 0.1 in colour["read"].tolist()
+    assert predictor.vocabulary is None  # the predictor's own reading is put back
