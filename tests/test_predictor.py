@@ -169,3 +169,17 @@ def test_runs_on_the_device_it_is_given_and_refuses_an_unknown_one(tmp_path):
     for bad in ("gpu0", "banana:3") + (() if torch.cuda.is_available() else ("cuda",)):  # not on this machine
         with pytest.raises(ValueError, match=f"device must be a torch device this machine has .*, got '{bad}'"):
             TMSPPredictor.from_pretrained(folder, device=bad)
+
+
+def test_a_batch_of_more_distinct_frames_than_the_cache_keeps_is_scored(predictor):
+    from tmsp.predictor import IMAGE_CACHE_SIZE
+
+    b = IMAGE_CACHE_SIZE + 8
+    rng = np.random.default_rng(11)
+    images = rng.integers(0, 256, size=(b, 128, 128, 3), dtype=np.uint8)  # every frame distinct
+    trajs = [rng.normal(size=(20, 8)).astype(np.float32) for _ in range(b)]
+    p = predictor.predict_proba(images, ["pick up the red cube"] * b, trajs)
+    assert p.shape == (b,) and np.isfinite(p).all()
+    # each frame is scored as it is alone (a cache trimmed before stacking lost the batch's first frames)
+    np.testing.assert_allclose(p[:2], predictor.predict_proba(images[:2], ["pick up the red cube"] * 2, trajs[:2]),
+                               rtol=0, atol=1e-6)

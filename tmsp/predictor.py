@@ -137,9 +137,11 @@ class TMSPPredictor:
                 self._image_cache[k] = {name: v[j] for name, v in out.items()}
         for k in keys:
             self._image_cache.move_to_end(k)
+        # stacked before the cache is trimmed: a batch may hold more distinct frames than it keeps
+        encoded = {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in IMAGE_FEATURES}
         while len(self._image_cache) > IMAGE_CACHE_SIZE:
             self._image_cache.popitem(last=False)
-        return {name: torch.stack([self._image_cache[k][name] for k in keys]) for name in IMAGE_FEATURES}
+        return encoded
 
     def _trajectory_batch(self, trajectories: list[np.ndarray], cameras) -> tuple[torch.Tensor, torch.Tensor]:
         """Model inputs of trajectories already checked by ``validate_trajectory``."""
