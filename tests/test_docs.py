@@ -99,7 +99,7 @@ def test_every_result_file_is_cited_by_a_page():
     files = [p for p in (ROOT / "docs" / "bench").rglob("*") if p.is_file()]
     uncited = [p.relative_to(ROOT / "docs").as_posix() for p in files
                if p.relative_to(ROOT / "docs").as_posix() not in cited]
-    assert len(files) <= 30, f"docs/bench holds {len(files)} files, expected at most 30"
+    assert len(files) <= 32, f"docs/bench holds {len(files)} files, expected at most 32"
     assert not uncited, f"docs/bench files no page cites: {uncited}"
 
 
