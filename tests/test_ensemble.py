@@ -56,8 +56,12 @@ def test_an_ensemble_of_one_checkpoint_twice_scores_as_it_does(tmp_path):
 
 @pytest.mark.parametrize("change, message", [
     (dict(members=["members/0"]), "at least 2"),
-    (dict(members=["members/0", "../elsewhere"]), "inside the ensemble"),
-    (dict(threshold="high"), "'threshold' must be a number"),
+    (dict(members=["members/0", "../elsewhere"]), "each of 'members' must lie inside .*, got '../elsewhere'"),
+    (dict(members=["members/0", "/tmp"]), "each of 'members' must lie inside .*, got '/tmp' \\(it resolves to /tmp\\)"),
+    (dict(threshold="high"), "'threshold' must be a number in \\[0, 1\\], got 'high'"),
+    (dict(threshold=float("nan")), "'threshold' must be a number in \\[0, 1\\], got nan"),
+    (dict(threshold=True), "'threshold' must be a number in \\[0, 1\\], got True"),
+    (dict(threshold=1.5), "'threshold' must be a number in \\[0, 1\\], got 1.5"),
     (dict(format_version=99), "not supported"),
 ])
 def test_a_malformed_ensemble_file_is_a_clear_error(tmp_path, change, message):
@@ -65,6 +69,27 @@ def test_a_malformed_ensemble_file_is_a_clear_error(tmp_path, change, message):
     folder = ensemble(tmp_path / "ens", [a, a])
     meta = json.loads((folder / ENSEMBLE_FILE).read_text())
     (folder / ENSEMBLE_FILE).write_text(json.dumps({**meta, **change}))
+    with pytest.raises(ValueError, match=message):
+        TMSPPredictor.from_pretrained(folder)
+
+
+def test_a_member_that_is_a_symlink_out_of_the_folder_is_refused(tmp_path):
+    a = checkpoint(tmp_path / "a", 0, 1.0)
+    folder = ensemble(tmp_path / "ens", [a, a])
+    shutil.rmtree(folder / "members" / "1")
+    (folder / "members" / "1").symlink_to(a, target_is_directory=True)  # a loadable checkpoint, outside
+    with pytest.raises(ValueError, match=f"each of 'members' must lie inside .*, got 'members/1' \\(it resolves to {a}\\)"):
+        TMSPPredictor.from_pretrained(folder)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[" * 200_000 + "]" * 200_000, "is not valid JSON \\(ensemble\\): nested too deeply"),
+    ("[1, 2]", "the ensemble file must hold a JSON object, got list"),
+])
+def test_an_ensemble_file_that_is_no_json_object_is_a_clear_error(tmp_path, text, message):
+    a = checkpoint(tmp_path / "a", 0, 1.0)
+    folder = ensemble(tmp_path / "ens", [a, a])
+    (folder / ENSEMBLE_FILE).write_text(text)
     with pytest.raises(ValueError, match=message):
         TMSPPredictor.from_pretrained(folder)
 

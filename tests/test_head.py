@@ -278,7 +278,21 @@ def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
         TMSPPredictor.from_pretrained(tmp_path / "h")
     meta = json.loads((tmp_path / "h" / "head.json").read_text())
     (tmp_path / "h" / "head.json").write_text(json.dumps(dict(meta, locator="../elsewhere")))
-    with pytest.raises(ValueError, match="must be a folder inside"):
+    with pytest.raises(ValueError, match="'locator' must lie inside .*, got '../elsewhere'"):
+        TMSPPredictor.from_pretrained(tmp_path / "h")
+
+
+def test_a_head_or_locator_outside_the_folder_is_refused(head_folder, tmp_path):
+    shutil.copytree(head_folder, tmp_path / "h")
+    ensemble_file = tmp_path / "h" / "ensemble.json"
+    meta = json.loads(ensemble_file.read_text())
+    ensemble_file.write_text(json.dumps(dict(meta, head=str(head_folder / "head.json"))))  # absolute, outside
+    with pytest.raises(ValueError, match="the grounding head .* must lie inside .*, got '/"):
+        TMSPPredictor.from_pretrained(tmp_path / "h")
+    ensemble_file.write_text(json.dumps(meta))
+    shutil.rmtree(tmp_path / "h" / "locator")
+    (tmp_path / "h" / "locator").symlink_to(head_folder / "locator", target_is_directory=True)
+    with pytest.raises(ValueError, match="'locator' must lie inside .*, got 'locator' \\(it resolves to "):
         TMSPPredictor.from_pretrained(tmp_path / "h")
 
 

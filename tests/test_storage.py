@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 
 import h5py
 import numpy as np
@@ -105,3 +106,22 @@ def test_file_sha256_streams_blocks_to_the_whole_files_hash(tmp_path, monkeypatc
     data = np.random.default_rng(size).integers(0, 256, size=size, dtype=np.uint8).tobytes()
     (tmp_path / "f").write_bytes(data)
     assert file_sha256(tmp_path / "f") == hashlib.sha256(data).hexdigest()
+
+
+def test_json_is_synced_as_a_file_and_then_its_folder_before_and_after_the_rename(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    from tmsp.storage import write_json_atomic
+
+    synced = []
+
+    def record(fd):
+        mode = os.fstat(fd).st_mode
+        synced.append(("folder" if stat.S_ISDIR(mode) else "file", (tmp_path / "out.json").exists()))
+
+    monkeypatch.setattr("tmsp.storage.os.fsync", record)
+    write_json_atomic(tmp_path / "out.json", {"b": 1, "a": [2]})
+    assert synced == [("file", False), ("folder", True)]  # the data before the rename, the rename after
+    assert json.loads((tmp_path / "out.json").read_text()) == {"a": [2], "b": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]

@@ -45,6 +45,10 @@ def read_versioned_json(path: Path, max_version: int, what: str) -> dict[str, An
         meta = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise ValueError(f"{path} is not valid JSON: {error}") from error
+    except RecursionError:
+        raise ValueError(f"{path} is not valid JSON ({what}): nested too deeply") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: the {what} file must hold a JSON object, got {type(meta).__name__}")
     version = meta.get("format_version")
     if not isinstance(version, int) or version > max_version:
         raise ValueError(f"{path}: {what} format {version!r} is not supported (this code reads <= {max_version})")

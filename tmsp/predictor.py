@@ -55,7 +55,7 @@ class TMSPPredictor:
         self.members = [(self.model, 1.0)] if members is None else [(m.eval().to(self.device), float(t)) for m, t in members]
         _check_members_agree([m for m, _ in self.members])
         self.metadata = metadata
-        self.threshold = float(metadata.get("threshold", 0.5))
+        self.threshold = check_threshold(metadata.get("threshold", 0.5), "checkpoint")
         # The safety filter's default raise of the threshold per failed execution (tmsp_gym.decision);
         # chosen with the threshold on closed-loop runs, so the two travel together. 0: none.
         self.raise_per_failure = _raise_per_failure(metadata)
@@ -81,7 +81,7 @@ class TMSPPredictor:
         kwargs.setdefault("vocabulary", read_vocabulary(folder))
         if (folder / ENSEMBLE_FILE).is_file():
             meta = read_ensemble(folder)
-            loaded = [load_checkpoint(folder / m) for m in meta["members"]]
+            loaded = [load_checkpoint(inside(folder, m, "member")) for m in meta["members"]]
             members = [(model, float(m.get("temperature", 1.0))) for model, m in loaded]
             camera = loaded[0][1].get("camera")
             head = read_head(folder, meta["head"]) if meta.get("head") else None
@@ -262,13 +262,22 @@ def read_head(folder: str | Path, name: str):
     from tmsp.head import HEAD_VERSION, GroundingHead
     from tmsp.locator import load_locator
 
-    path = Path(folder) / name
+    path = inside(folder, name, "the grounding head ('head' of ensemble.json)")
     meta = read_versioned_json(path, HEAD_VERSION, "grounding head")
-    where = str(meta.get("locator", "locator"))
-    if Path(where).is_absolute() or ".." in Path(where).parts:
-        raise ValueError(f"{path}: 'locator' must be a folder inside {folder}, got {where!r}")
-    locator, _ = load_locator(Path(folder) / where)
+    where = meta.get("locator", "locator")
+    locator, _ = load_locator(inside(folder, where, f"{path}: 'locator'"))
     return GroundingHead.from_json(locator, meta)
+
+
+def inside(folder: str | Path, name: object, what: str) -> Path:
+    """``folder/name`` resolved (symlinks followed); ValueError unless it lies inside ``folder``."""
+    root = Path(folder).resolve()
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{what} must name a path inside {folder}, got {name!r}")
+    target = (root / name).resolve()
+    if not target.is_relative_to(root):
+        raise ValueError(f"{what} must lie inside {folder}, got {name!r} (it resolves to {target})")
+    return target
 
 
 def read_ensemble(folder: str | Path) -> dict:
@@ -279,9 +288,14 @@ def read_ensemble(folder: str | Path) -> dict:
     members = meta.get("members")
     if not isinstance(members, list) or len(members) < 2 or not all(isinstance(m, str) for m in members):
         raise ValueError(f"{path}: 'members' must list at least 2 checkpoint folders, got {members!r}")
-    outside = [m for m in members if Path(m).is_absolute() or ".." in Path(m).parts]
-    if outside:
-        raise ValueError(f"{path}: members must be folders inside the ensemble folder, got {outside}")
-    if not isinstance(meta.get("threshold"), (int, float)):
-        raise ValueError(f"{path}: 'threshold' must be a number, got {meta.get('threshold')!r}")
+    for m in members:
+        inside(folder, m, f"{path}: each of 'members'")
+    check_threshold(meta.get("threshold"), str(path))
     return meta
+
+
+def check_threshold(value: object, where: str) -> float:
+    """A checkpoint's decision threshold: a finite number in [0, 1]; ValueError naming ``where`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{where}: 'threshold' must be a number in [0, 1], got {value!r}")
+    return float(value)
