@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -42,11 +44,25 @@ def test_truncated_weights(saved):
         load_checkpoint(folder)
 
 
-def test_pickle_is_refused(saved):
+class Payload:
+    """Unpickling this runs code: it creates ``marker``."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_pickle_is_refused_and_its_payload_never_runs(saved, tmp_path):
     folder, model = saved
-    (folder / WEIGHTS).write_bytes(pickle.dumps(model.state_dict()))
-    with pytest.raises(ValueError, match="safetensors"):
+    marker = tmp_path / "payload_ran"
+    (folder / WEIGHTS).write_bytes(pickle.dumps({"weights": model.state_dict(), "payload": Payload(marker)}))
+    with pytest.raises(ValueError, match=re.escape(f"{folder / WEIGHTS} is not a readable safetensors file (")):
         load_checkpoint(folder)
+    assert not marker.exists()
+    pickle.loads((folder / WEIGHTS).read_bytes())  # the payload is real: unpickling would have run it
+    assert marker.exists()
 
 
 def test_config_that_does_not_match_weights(saved):

@@ -102,6 +102,14 @@ def test_missing_or_mismatched_locator_files_are_clear_errors(tmp_path):
     (tmp_path / "loc" / "locator.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="does not match its config"):
         load_locator(tmp_path / "loc")
+    meta["config"] = {"no_such_field": 1}
+    (tmp_path / "loc" / "locator.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="'config' must hold the LocatorConfig fields, got \\{'no_such_field': 1\\}"):
+        load_locator(tmp_path / "loc")
+    save_locator(tmp_path / "loc2", GroundingLocator(LocatorConfig(12)), {})
+    (tmp_path / "loc2" / "locator.safetensors").write_bytes(b"\x80\x04 not safetensors")
+    with pytest.raises(ValueError, match="locator.safetensors is not a readable safetensors file"):
+        load_locator(tmp_path / "loc2")
 
 
 def test_bad_configs_and_families_are_refused():

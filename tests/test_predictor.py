@@ -102,10 +102,14 @@ def test_a_long_instruction_is_truncated_to_the_encoder_window_with_a_warning(pr
 def test_unknown_words_are_still_scored(predictor):
     tokenizer = predictor.text_encoder.tokenizer
     texts = ["pick up the \N{UNICORN FACE} florbix", "grab the zorblaxian qwfpgj"]
-    assert tokenizer.unk_token_id in tokenizer(texts[0])["input_ids"]  # the emoji is [UNK], the rest word pieces
+    assert tokenizer.tokenize("\N{UNICORN FACE}") == [tokenizer.unk_token]  # the emoji is [UNK]
+    pieces = tokenizer.tokenize("florbix")
+    assert len(pieces) > 1 and tokenizer.unk_token not in pieces  # an unknown word is split into word pieces
     images, _, trajs = inputs(b=2, seed=6)
     p = predictor.predict_proba(images, texts, trajs)
-    assert p.shape == (2,) and np.all((p >= 0) & (p <= 1))
+    assert p.shape == (2,) and np.isfinite(p).all() and np.all((p > 0) & (p < 1))
+    # the pieces are read, not dropped: without the unknown words the same inputs score otherwise
+    assert np.all(predictor.predict_proba(images, ["pick up the", "grab the"], trajs) != p)
 
 
 def test_the_shipped_checkpoint_loads_and_scores():

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -259,8 +260,15 @@ def load_locator(folder: str | Path) -> tuple[GroundingLocator, dict[str, Any]]:
         if not (folder / name).is_file():
             raise FileNotFoundError(f"locator file {folder / name} is missing (expected {WEIGHTS} and {META})")
     meta = read_versioned_json(folder / META, LOCATOR_VERSION, "locator")
-    model = GroundingLocator(LocatorConfig(**meta["config"]))
-    state = load_file(str(folder / WEIGHTS))
+    config = meta.get("config")
+    try:
+        model = GroundingLocator(LocatorConfig(**config))  # type: ignore[arg-type]
+    except TypeError as error:  # not a mapping, or unknown / missing fields
+        raise ValueError(f"{folder / META}: 'config' must hold the LocatorConfig fields, got {config!r} ({error})") from None
+    try:
+        state = load_file(str(folder / WEIGHTS))
+    except (SafetensorError, OSError) as error:
+        raise ValueError(f"{folder / WEIGHTS} is not a readable safetensors file ({error}); truncated or not safetensors?") from None
     expected = model.state_dict()
     if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in expected):
         raise ValueError(f"{folder / WEIGHTS} does not match its config {meta['config']}")
