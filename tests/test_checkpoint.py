@@ -74,6 +74,26 @@ def test_config_that_does_not_match_weights(saved):
         load_checkpoint(folder)
 
 
+def test_a_config_far_larger_than_its_weights_is_refused_before_any_model_is_built(saved, monkeypatch):
+    import tmsp.checkpoint as checkpoint
+
+    folder, _ = saved
+    meta = json.loads((folder / META).read_text())
+    meta["model"]["ff_dim"] = 1_500_000  # ~0.8 billion parameters, ~3 GB if it were built
+    (folder / META).write_text(json.dumps(meta))
+    built = []
+
+    class Recording(checkpoint.TMSPModel):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            built.append(next(self.parameters()).device.type)
+
+    monkeypatch.setattr(checkpoint, "TMSPModel", Recording)
+    with pytest.raises(ValueError, match="does not match its config: missing \\[\\], unexpected \\[\\], wrong shapes \\["):
+        load_checkpoint(folder)
+    assert built == ["meta"]  # its shapes were read without memory; no real model was made
+
+
 def test_newer_format_and_unknown_keys(saved):
     folder, _ = saved
     meta = json.loads((folder / META).read_text())

@@ -68,8 +68,8 @@ def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
         state = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as error:
         raise ValueError(f"{weights} is not a readable safetensors file ({error}); truncated or not safetensors?") from error
-    model = TMSPModel(cfg)
-    expected = model.state_dict()
+    with torch.device("meta"):  # shapes only: a config its weights do not match never allocates its model
+        expected = TMSPModel(cfg).state_dict()
     missing, unexpected = set(expected) - set(state), set(state) - set(expected)
     wrong = [k for k in set(expected) & set(state) if expected[k].shape != state[k].shape]
     if missing or unexpected or wrong:
@@ -77,6 +77,7 @@ def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
             f"{weights} does not match its config: missing {sorted(missing)[:5]}, unexpected "
             f"{sorted(unexpected)[:5]}, wrong shapes {sorted(wrong)[:5]}"
         )
+    model = TMSPModel(cfg)
     model.load_state_dict(state)
     model.eval()
     return model, meta
