@@ -9,6 +9,7 @@ neither its training nor its lexicon held.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from typing import Any
 
@@ -40,7 +41,7 @@ def pools_of(phrases: dict[str, tuple[str, str]]) -> Pools:
 
 def concept_spans(tokens: list[str]) -> list[tuple[int, int, str, str]]:
     """(start, length, class, concept) of the longest lexicon phrases in ``tokens``, left to right."""
-    index = {tuple(tokenize(p)): (cls, concept) for p, cls, concept in entries()}
+    index = _phrase_index()
     spans, i = [], 0
     while i < len(tokens):
         for n in range(min(MAX_PHRASE_WORDS, len(tokens) - i), 0, -1):
@@ -52,6 +53,12 @@ def concept_spans(tokens: list[str]) -> list[tuple[int, int, str, str]]:
         else:
             i += 1
     return spans
+
+
+@functools.cache
+def _phrase_index() -> dict[tuple[str, ...], tuple[str, str]]:
+    """The lexicon's phrases as token tuples -> (class, concept), built once."""
+    return {tuple(tokenize(p)): (cls, concept) for p, cls, concept in entries()}
 
 
 def reword(text: str, cls: str, pools: Pools, rng: np.random.Generator) -> str | None:

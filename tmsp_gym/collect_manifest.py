@@ -41,7 +41,7 @@ def plan_shards(cfg) -> list[ShardJob]:
     return jobs
 
 
-def shard_is_done(path: str) -> bool:
+def shard_is_done(path: str | Path) -> bool:
     """Whether ``path`` is a complete shard that passes ``check_shard`` (so it can be skipped)."""
     try:
         check_shard(path)

@@ -42,13 +42,13 @@ import numpy as np
 from tmsp.storage import (
     SampleRecord,
     SceneRecord,
-    check_shard,
     file_sha256,
     shard_episodes,
     shard_labels,
     write_json_atomic,
     write_shard,
 )
+from tmsp_gym.collect_manifest import shard_is_done
 from tmsp_gym.provenance import provenance
 
 MARKER = "decision_log.json"  # what makes a folder a decision log (written on first use); counts the runs
@@ -187,7 +187,7 @@ def write_log_manifest(root: str | Path) -> dict[str, Any]:
     """``root/manifest.json`` of the complete shards on disk: counts per split, family and mode, each
     shard's SHA-256 (kept from the manifest there for shards it already lists), the frame size."""
     root = Path(root)
-    names = sorted(p.name for p in root.glob("*.h5") if SHARD.match(p.name) and _complete(p))
+    names = sorted(p.name for p in root.glob("*.h5") if SHARD.match(p.name) and shard_is_done(p))
     recorded = _recorded_checksums(root)
     counts: dict[str, Counter] = {s: Counter() for s in SPLITS}
     per_family: dict[str, Counter] = {}
@@ -214,14 +214,6 @@ def write_log_manifest(root: str | Path) -> dict[str, Any]:
     )
     write_json_atomic(root / "manifest.json", manifest)
     return manifest
-
-
-def _complete(path: Path) -> bool:
-    try:
-        check_shard(path)
-        return True
-    except ValueError:
-        return False
 
 
 def _recorded_checksums(root: Path) -> dict[str, str]:
