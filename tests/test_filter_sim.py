@@ -22,28 +22,86 @@ def env(tmsp_gym_module):
     e.close()
 
 
+# A chunk run after a restore repeats the original state's run closely, not bit for bit: PhysX keeps
+# contact state that no snapshot reaches (every joint, velocity, drive target and controller field
+# reads back equal). Largest differences over the run (TMSPPick-v1, seed 5, the expert's chunk, 38
+# steps): run after an audit, joints 7.9e-4 rad, positions 7.1e-4 m, orientations 0.072 rad (the
+# grasped ball, spinning); the audit's own run, from a restore, 7.2e-7 rad, 1.7e-7 m, 3.2e-3 rad. Two
+# runs of the original state are equal bit for bit (reset with a rebuilt scene). An audit that left
+# the arm where its run ended is off by 0.25 rad. The bounds: the measured, with room.
+QPOS_ATOL, POSITION_ATOL, ANGLE_ATOL = 3e-3, 3e-3, 0.2
+
+
+class StepRecorder:
+    """Records the robot's joints and every actor's pose (position, quaternion) after each step of
+    the base env: audits step it directly, the filter through the wrappers."""
+
+    def __init__(self, env, monkeypatch):
+        self.base, self.steps = env.unwrapped, []
+        step = self.base.step
+
+        def recording_step(action):
+            out = step(action)
+            actors = self.base.get_state_dict()["actors"]
+            self.steps.append((self.base.agent.robot.get_qpos()[0].clone().numpy(),
+                               {name: state[0, :7].clone().numpy() for name, state in actors.items()}))
+            return out
+
+        monkeypatch.setattr(self.base, "step", recording_step)
+
+    def take(self) -> list:
+        steps, self.steps = self.steps, []
+        return steps
+
+
+def assert_same_run(run, reference) -> None:
+    """Equal step counts; joints, actor positions and orientations (as an angle) within the bounds."""
+    assert len(run) == len(reference) > 0
+    qpos = max(np.abs(a[0] - b[0]).max() for a, b in zip(run, reference))
+    position = max(np.abs(a[1][k][:3] - b[1][k][:3]).max() for a, b in zip(run, reference) for k in b[1])
+    angle = max(2 * np.arccos(min(1.0, abs(float(a[1][k][3:] @ b[1][k][3:])))) for a, b in zip(run, reference)
+                for k in b[1])
+    assert qpos <= QPOS_ATOL and position <= POSITION_ATOL and angle <= ANGLE_ATOL, (qpos, position, angle)
+
+
 def state_of(env):
     return {k: v.clone() for k, v in env.unwrapped.get_state_dict()["actors"].items()}
 
 
-def test_audit_restores_the_state_and_knows_the_outcome(env, predictor):
+def test_a_chunk_runs_after_an_audit_as_it_runs_without_one_and_as_the_audit_ran_it(env, predictor, monkeypatch):
     from agents.expert import ScriptedExpert
     from agents.failures import FailureInjector
     from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
+    from tmsp_gym.sim import run_plan
 
+    recorder = StepRecorder(env, monkeypatch)
     f = TMSPSafetyFilter(env, predictor, threshold=1.0, config=FilterConfig(audit=True))  # rejects everything
-    obs0, _ = f.reset(seed=5)
+    reset = dict(seed=5, options={"reconfigure": True})  # a rebuilt scene: two runs of it are equal bit for bit
+    f.reset(**reset)
     before = state_of(env)
-    _, _, _, _, info = f.step(ScriptedExpert(env).propose())
+    proposal = ScriptedExpert(env).propose()
+    recorder.take()
+    _, _, _, _, info = f.step(proposal)
     rec = info["tmsp"]
     assert not rec["executed"] and rec["audit"]["would_succeed"] == [True]  # a false rejection
     assert 0.0 <= rec["p_success"] <= 1.0 and rec["decision_time_s"] > 0
+    assert (f.stats.false_rejections, f.stats.true_rejections) == (1, 0)
+    audited = recorder.take()
     after = state_of(env)
     assert all(np.array_equal(before[k].numpy(), after[k].numpy()) for k in before)
+    run_plan(env.step, proposal.actions, f.config.settle_steps)  # the filter's rule, after the audit
+    after_audit, success_after_audit = recorder.take(), bool(env.unwrapped.evaluate()["success"][0])
+    f.reset(**reset)
+    run_plan(env.step, proposal.actions, f.config.settle_steps)  # the same chunk, never audited
+    plain, success = recorder.take(), bool(env.unwrapped.evaluate()["success"][0])
+    assert success_after_audit == success is True and len(plain) == len(proposal) + f.config.settle_steps
+    assert_same_run(after_audit, plain)
+    assert_same_run(audited, plain)  # the audit ran what executing it from the original state runs
+    f.reset(**reset)
     wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["audit"]["would_succeed"] == [False]  # a true rejection
-    assert (f.stats.false_rejections, f.stats.true_rejections) == (1, 1)
+    assert (f.stats.false_rejections, f.stats.true_rejections) == (0, 1)  # a new episode's
 
 
 def test_accepted_expert_chunk_executes_and_succeeds(env, predictor):
