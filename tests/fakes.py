@@ -57,16 +57,26 @@ class FakeChunkEnv(gym.Env):
         return self._obs(float(action[0])), float(self.success), terminated, self.steps >= self.max_steps, info
 
 
+def fake_camera(focal: float = 100.0, x: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(intrinsics (3, 3), extrinsics (3, 4)): ``focal`` in pixels, the camera ``x`` metres along its axis."""
+    k = np.array([[focal, 0.0, 4.0], [0.0, focal, 4.0], [0.0, 0.0, 1.0]])
+    e = np.eye(3, 4)
+    e[0, 3] = x
+    return k, e
+
+
 class FakeAdapter:
-    """A fixed frame and instruction (``frame=`` / ``instruction=`` replace them, for bad-input
-    tests); the trajectory is the chunk padded to 8 channels."""
+    """A fixed frame, camera and instruction (``frame=`` / ``camera=`` (K, E) / ``instruction=``
+    replace them, for bad-input and camera tests; no camera by default); the trajectory is the
+    chunk padded to 8 channels."""
 
     can_audit = True
 
-    def __init__(self, env=None, frame=None, instruction="do the thing"):
+    def __init__(self, env=None, frame=None, instruction="do the thing", camera=None):
         self.audits = 0
         self.frames = 0
         self._frame = fake_frame() if frame is None else frame
+        self._camera = camera
         self._instruction = instruction
 
     def frame(self):
@@ -74,7 +84,7 @@ class FakeAdapter:
         return self._frame
 
     def camera(self):
-        return None
+        return self._camera
 
     def instruction(self):
         return self._instruction
@@ -184,20 +194,21 @@ class FakeBatchedEnv(gym.Env):
 
 
 class FakeBatchedAdapter:
-    """``frames=`` (N, H, W, 3) / ``instructions=`` (N strings) / ``steps_left=`` (N,) replace the
-    defaults (no time limit)."""
+    """``frames=`` (N, H, W, 3) / ``instructions=`` (N strings) / ``cameras=`` (N (K, E) or None) /
+    ``steps_left=`` (N,) replace the defaults (no cameras, no time limit)."""
 
-    def __init__(self, num_envs: int, frames=None, instructions=None, steps_left=None):
+    def __init__(self, num_envs: int, frames=None, instructions=None, steps_left=None, cameras=None):
         self.num_envs = num_envs
         self._steps_left = steps_left
         self._frames = np.stack([fake_frame()] * num_envs) if frames is None else frames
         self._instructions = ["do the thing"] * num_envs if instructions is None else instructions
+        self._cameras = [None] * num_envs if cameras is None else list(cameras)
 
     def frames(self):
         return self._frames
 
     def cameras(self):
-        return [None] * self.num_envs
+        return list(self._cameras)
 
     def instructions(self):
         return list(self._instructions)

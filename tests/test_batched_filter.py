@@ -13,6 +13,7 @@ from tests.fakes import (
     FakePredictor,
     StartFramePredictor,
     chunk,
+    fake_camera,
     fake_frame,
 )
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
@@ -261,6 +262,40 @@ def test_each_sub_env_reads_the_destination_in_its_own_episodes_first_frame():
     f.step(np.stack([chunk(0.8), chunk(0.8)]))
     assert np.array_equal(predictor.starts[3][0], later[0]) and np.array_equal(predictor.starts[3][1], third[1])
 
+
+
+@pytest.mark.parametrize(
+    "moved",
+    [(fake_camera(focal=120.0)[0], fake_camera()[1]), (fake_camera()[0], fake_camera(x=0.05)[1])],
+    ids=["intrinsics", "extrinsics"],
+)
+def test_a_sub_envs_moved_camera_passes_its_current_frame_and_leaves_the_others_start(moved):
+    predictor = StartFramePredictor()
+    adapter = FakeBatchedAdapter(2, cameras=[fake_camera(), fake_camera()])
+    f, _ = make(predictor=predictor, n=2, adapter=adapter)
+    first = adapter._frames.copy()
+    f.step(np.stack([chunk(0.3), chunk(0.3)]))
+    adapter._frames = later = 255 - first
+    adapter._cameras = [moved, fake_camera()]  # sub-env 0's camera moved; sub-env 1's: equal values, new arrays
+    f.step(np.stack([chunk(0.3), chunk(0.3)]))
+    assert np.array_equal(predictor.starts[0], first)
+    assert np.array_equal(predictor.starts[1][0], later[0]) and np.array_equal(predictor.starts[1][1], first[1])
+
+
+@pytest.mark.parametrize("bad", [np.zeros((8, 8, 3), np.uint8), (fake_frame() // 2).astype(np.float32)], ids=["blank", "bad"])
+def test_a_blank_or_bad_first_frame_of_a_sub_env_is_never_kept_as_its_start_frame(bad):
+    predictor, adapter = StartFramePredictor(), FakeBatchedAdapter(2, frames=[bad, fake_frame()])  # 0's camera failed
+    f, env = make(predictor=predictor, n=2, adapter=adapter, threshold=0.0)
+    _, _, _, _, info = f.step(np.stack([chunk(0.8), chunk(0.3)]))
+    assert info["tmsp"]["candidate_reasons"][0].split(":")[0] == ("blank_frame" if bad.dtype == np.uint8 else "bad_frame")
+    assert info["tmsp"]["executed"].tolist() == [False, True] and predictor.calls == [1]  # nothing scored on it
+    good = 255 - fake_frame()
+    adapter._frames = [good, fake_frame() // 3]
+    f.step(np.stack([chunk(0.3), chunk(0.3)]))  # sub-env 0's first good frame: its start
+    adapter._frames = [fake_frame() // 2, fake_frame() // 3]
+    f.step(np.stack([chunk(0.3), chunk(0.3)]))
+    assert predictor.calls == [1, 2, 2] and [np.array_equal(s[0], good) for s in predictor.starts[1:]] == [True, True]
+    assert [np.array_equal(s[1], fake_frame()) for s in predictor.starts[1:]] == [True, True]  # 1 keeps its own
 
 
 def test_spaces_follow_maniskill_single_and_batched():

@@ -16,6 +16,7 @@ from tests.fakes import (
     ScriptedProposer,
     StartFramePredictor,
     chunk,
+    fake_camera,
     fake_frame,
 )
 from tmsp_gym.filter import TMSPSafetyFilter
@@ -532,6 +533,43 @@ def test_the_destination_is_read_in_the_episodes_first_frame_while_the_camera_st
     adapter._frame = first
     f.step(chunk(0.3))
     assert np.array_equal(predictor.starts[-1][0], 255 - first)
+
+
+@pytest.mark.parametrize(
+    "camera, keeps_first",
+    [
+        (lambda: fake_camera(), True),  # equal values, new arrays
+        (lambda: (fake_camera(focal=120.0)[0], fake_camera()[1]), False),
+        (lambda: (fake_camera()[0], fake_camera(x=0.05)[1]), False),
+    ],
+    ids=["unchanged", "intrinsics", "extrinsics"],
+)
+def test_a_camera_whose_intrinsics_or_extrinsics_change_passes_the_current_frame_as_start(camera, keeps_first):
+    predictor, adapter = StartFramePredictor(), FakeAdapter(camera=fake_camera())
+    f, _ = make(predictor=predictor, adapter=adapter, threshold=0.0)
+    first = adapter._frame
+    f.step(chunk(0.3))
+    adapter._frame, adapter._camera = 255 - first, camera()
+    f.step(chunk(0.3))
+    adapter._frame = first // 2
+    f.step(chunk(0.3))  # the camera stays where it moved to: still not the first frame's camera
+    expected = [first, first, first] if keeps_first else [first, 255 - first, first // 2]
+    assert [np.array_equal(s[0], e) for s, e in zip(predictor.starts, expected)] == [True] * 3
+
+
+@pytest.mark.parametrize("bad", [np.zeros((8, 8, 3), np.uint8), (fake_frame() // 2).astype(np.float32)], ids=["blank", "bad"])
+def test_a_blank_or_bad_first_frame_is_never_kept_as_the_start_frame(bad):
+    predictor, adapter = StartFramePredictor(), FakeAdapter(frame=bad)
+    f, env = make(predictor=predictor, adapter=adapter, threshold=0.0)
+    _, _, _, _, info = f.step(chunk(0.8))
+    assert info["tmsp"]["candidate_reasons"][0].split(":")[0] == ("blank_frame" if bad.dtype == np.uint8 else "bad_frame")
+    assert not info["tmsp"]["executed"] and env.steps == 0 and predictor.calls == []  # nothing scored on it
+    good = fake_frame()
+    adapter._frame = good
+    f.step(chunk(0.3))  # the episode's first good frame: its start
+    adapter._frame = 255 - good
+    f.step(chunk(0.3))
+    assert predictor.calls == [1, 1] and [np.array_equal(s[0], good) for s in predictor.starts] == [True, True]
 
 
 def test_a_predictor_that_reads_no_start_frame_is_not_given_one():
