@@ -160,9 +160,26 @@ def test_a_chunk_that_cannot_be_scored_is_never_executed(bad, reason):
 
 @pytest.mark.parametrize("value, dtype", [(-1.0, np.float32), (1.0, np.float64), (0, np.int64)])
 def test_a_chunk_on_the_bounds_or_of_another_real_dtype_is_scored_and_run(value, dtype):
-    f, env = make(threshold=0.0)
+    predictor = FakePredictor()
+    f, env = make(predictor=predictor, threshold=0.0)
     _, _, _, _, info = f.step(np.full((3, 2), value, dtype))
     assert info["tmsp"]["executed"] and info["tmsp"]["candidate_reasons"] == ["scored"] and env.steps == 3 + 2
+    assert info["echo"].dtype == np.float32 and np.array_equal(info["echo"], [value, value])  # cast, then run
+    assert predictor.calls == [1]
+
+
+def test_a_chunk_the_adapter_cannot_convert_is_never_executed():
+    adapter, predictor = FakeAdapter(), FakePredictor()
+
+    def trajectory(actions):
+        raise ValueError("no inverse kinematics solution")
+
+    adapter.trajectory = trajectory
+    f, env = make(predictor=predictor, adapter=adapter, threshold=0.0, on_predictor_error="execute")
+    _, _, _, _, info = f.step(chunk(0.9))
+    assert info["tmsp"]["candidate_reasons"] == ["no_trajectory: no inverse kinematics solution"]
+    assert info["tmsp"]["reason"] == "unscorable" and not info["tmsp"]["executed"]
+    assert env.steps == 0 and predictor.calls == [] and adapter.frames == 0  # refused before the frame is rendered
 
 
 def test_a_chunk_longer_than_the_episode_has_left_is_cut_to_what_can_run():  # with room for its settle steps
@@ -239,6 +256,17 @@ def test_a_bad_or_blank_frame_is_never_scored_nor_executed(frame, image_size, re
     assert re.match(reason, rec["candidate_reasons"][0]) and rec["reason"] == "unscorable"
     assert f.stats.unscorable == 2 and f.stats.predictor_errors == 0
     assert len(caplog.records) == 1 and re.search(reason, caplog.records[0].getMessage())  # warned once
+
+
+def test_each_kind_of_bad_frame_is_warned_once(caplog):
+    adapter = FakeAdapter(frame=BLACK)
+    f, _ = make(adapter=adapter, threshold=0.0)
+    with caplog.at_level(logging.WARNING, logger="tmsp_gym.filter_core"):
+        for frame in (BLACK, WHITE, fake_frame()[..., 0], BLACK, fake_frame()[..., 0]):
+            adapter._frame = frame
+            f.step(chunk(0.9))
+    kinds = [r.getMessage().split("safety filter: ")[1].split(":")[0] for r in caplog.records]
+    assert kinds == ["blank_frame", "bad_frame"] and f.stats.unscorable == 5
 
 
 def test_a_camera_of_another_size_than_the_predictor_reads_is_refused_at_construction():
@@ -412,8 +440,10 @@ def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
     "kwargs, message",
     [
         (dict(mode="maybe"), r"Expect `mode` one of \('reject', 'replan'\), got 'maybe'"),
-        (dict(mode="replan"), "needs a proposer"),
-        (dict(threshold=2.0), "threshold must be in"),
+        (dict(mode="replan"), r"mode='replan' needs a proposer \(a ChunkPolicy or a callable \(obs, feedback\) -> chunk\)"),
+        (dict(threshold=2.0), r"threshold must be in \[0, 1\], got 2.0"),
+        (dict(threshold=-0.1), r"threshold must be in \[0, 1\], got -0.1"),
+        (dict(threshold=float("nan")), r"threshold must be in \[0, 1\], got nan"),
     ],
 )
 def test_bad_arguments_are_refused(kwargs, message):
@@ -425,8 +455,9 @@ def test_bad_arguments_are_refused(kwargs, message):
     "kwargs, message",
     [
         (dict(fallback="coin"), r"Expect `fallback` one of \('reject', 'best'\), got 'coin'"),
-        (dict(raise_per_failure=-1.0), "raise_per_failure must be a finite number >= 0"),
-        (dict(raise_per_failure=float("nan")), "raise_per_failure must be a finite number >= 0"),
+        (dict(raise_per_failure=-1.0), r"raise_per_failure must be a finite number >= 0 \(logit units\), got -1.0"),
+        (dict(raise_per_failure=float("nan")), r"raise_per_failure must be a finite number >= 0 \(logit units\), got nan"),
+        (dict(raise_per_failure=float("inf")), r"raise_per_failure must be a finite number >= 0 \(logit units\), got inf"),
         (dict(chunk_len=0), r"Expect `chunk_len` >= 1 \(an integer\), got 0"),
         (dict(chunk_len=2.5), r"Expect `chunk_len` >= 1 \(an integer\), got 2.5"),
         (dict(max_replans=-1), r"Expect `max_replans` >= 0 \(an integer\), got -1"),

@@ -161,7 +161,9 @@ def test_unsupported_controller_is_refused_at_construction(tmsp_gym_module, pred
 
     e = tmsp_gym_module.make_env("TMSPPick-v1", control_mode="pd_ee_delta_pos")
     try:
-        with pytest.raises(ValueError, match="supported: "):
+        with pytest.raises(ValueError, match=r"control mode 'pd_ee_delta_pos' is not supported by the safety filter; "
+                                             r"supported: \['pd_ee_delta_pose', 'pd_ee_pose', 'pd_joint_pos', "
+                                             r"'pd_joint_delta_pos'\]"):
             TMSPSafetyFilter(e, predictor)
     finally:
         e.close()

@@ -73,12 +73,15 @@ def test_the_trajectory_changes_the_prediction(predictor):
         (lambda i, t, r: (i.astype(np.float32), t, r), "uint8"),
         (lambda i, t, r: (i[:, :64], t, r), r"\(B, 128, 128, 3\)"),
         (lambda i, t, r: (i, t[:-1], r), "list of 4 strings"),
-        (lambda i, t, r: (i, ["", *t[1:]], r), "non-empty string"),
+        (lambda i, t, r: (i, ["", *t[1:]], r), "instruction 0 must be a non-empty string, got ''$"),
+        (lambda i, t, r: (i, [*t[:3], " \n\t"], r), r"instruction 3 must be a non-empty string, got ' \\n\\t'$"),
         (lambda i, t, r: (i, [42, *t[1:]], r), "instruction 0 must be a non-empty string, got 42"),
         (lambda i, t, r: (i, "pick", r), "list of 4 strings"),
         (lambda i, t, r: (i, t, [x[:, :7] for x in r]), r"\(T >= 1, 8\)"),
         (lambda i, t, r: (i, t, [np.full((5, 8), np.nan)] * 4), "NaN"),
         (lambda i, t, r: (i, t, r[:2]), "expected 4 trajectories"),
+        (lambda i, t, r: (i, t, r, None, i[:2]),
+         r"start_images must match images \(4, 128, 128, 3\), got \(2, 128, 128, 3\)"),
     ],
 )
 def test_bad_input_is_a_clear_error(predictor, change, message):
