@@ -431,8 +431,11 @@ def test_an_adapter_without_the_hooks_is_refused_naming_what_it_lacks():
 
 
 def test_a_non_maniskill_env_without_an_adapter_is_refused_naming_the_hooks():
-    with pytest.raises(TypeError, match=r"needs a ManiSkill env, got FakeChunkEnv.*EnvAdapter methods: frame\(\) "
-                                        r"-> uint8 \(H, W, 3\), camera\(\).*instruction\(\).*trajectory\(actions"):
+    with pytest.raises(TypeError, match=re.escape(
+            "ManiSkillAdapter needs a ManiSkill env, got FakeChunkEnv; for another env pass adapter= an object with "
+            "the tmsp_gym.adapter.EnvAdapter methods: frame() -> uint8 (H, W, 3), camera() -> (K, E) or None, "
+            "instruction() -> str, trajectory(actions (T, A)) -> (T, 8); with audit=True also can_audit = True and "
+            "audit(actions) -> bool")):
         TMSPSafetyFilter(FakeChunkEnv(), FakePredictor())
 
 
