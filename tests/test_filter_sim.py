@@ -97,7 +97,7 @@ def test_a_chunk_runs_after_an_audit_as_it_runs_without_one_and_as_the_audit_ran
     assert success_after_audit == success is True and len(plain) == len(proposal) + f.config.settle_steps
     assert_same_run(after_audit, plain)
     assert_same_run(audited, plain)  # the audit ran what executing it from the original state runs
-    f.reset(**reset)
+    f.reset(seed=5)
     wrong = FailureInjector(env, np.random.default_rng(0)).propose(mode="wrong_object")
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["audit"]["would_succeed"] == [False]  # a true rejection
