@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
@@ -13,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.test_data import make_dataset
+from tests.test_data import add_checksums, edit_manifest, flip_pixel_byte, make_dataset, sha256
 from tests.test_storage import make_scenes
 from tmsp.storage import read_shard, write_shard
 from tmsp.validate import record_checksums, validate_dataset
@@ -48,35 +47,6 @@ def only(root: Path, where: str, what: str) -> str:
     assert len(found) == 1, found
     assert found[0].startswith(f"{where}: ") and what in found[0], found
     return found[0]
-
-
-def edit_manifest(root: Path, change) -> None:
-    manifest = json.loads((root / "manifest.json").read_text())
-    change(manifest)
-    (root / "manifest.json").write_text(json.dumps(manifest))
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def add_checksums(root: Path) -> dict[str, str]:
-    """Record every listed shard's SHA-256 in the manifest, as the collector does; returns them."""
-    checksums = {n: sha256(root / n) for n in json.loads((root / "manifest.json").read_text())["shards"]}
-    edit_manifest(root, lambda m: m.update(shard_sha256=checksums))
-    return checksums
-
-
-def flip_pixel_byte(path: Path, index: int = 100) -> None:
-    """Invert one byte of the raw pixel data of ``frames``: the file stays a readable, valid shard."""
-    with h5py.File(path, "r") as f:
-        assert f["frames"].chunks is None  # contiguous: its bytes lie in one run from get_offset()
-        offset = f["frames"].id.get_offset() + index
-    with open(path, "r+b") as f:
-        f.seek(offset)
-        byte = f.read(1)[0]
-        f.seek(offset)
-        f.write(bytes([byte ^ 0xFF]))
 
 
 def rewrite_shard(path: Path, change) -> None:
@@ -212,6 +182,16 @@ def test_listed_shard_missing_on_disk(copy):
     assert validate_dataset(copy)["shards"][VAL]["ok"] is False
 
 
+def test_a_shard_that_is_a_symlink_out_of_the_folder_is_reported_and_not_read(copy, tmp_path):
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (copy / TRAIN).rename(outside / TRAIN)
+    (copy / TRAIN).symlink_to(outside / TRAIN)
+    assert problems(copy) == [f"{TRAIN}: resolves outside the dataset folder (a symlink out?) "
+                              f"(expected a file in {copy}, got {(outside / TRAIN).resolve()})"]
+    assert "scenes" not in validate_dataset(copy)["shards"][TRAIN]  # never read
+
+
 def test_stray_shard_and_tmp_file(copy):
     shutil.copy(copy / VAL, copy / "val-0000001-0000001.h5")
     (copy / f"{TRAIN}.tmp").write_bytes(b"partial")
@@ -307,6 +287,8 @@ def test_manifest_shape(copy):
     assert any("'splits' names an unknown split" in p for p in found)
     (copy / "manifest.json").write_text("{not json")
     only(copy, "manifest.json", "not valid JSON")
+    (copy / "manifest.json").write_text("[" * 200_000 + "]" * 200_000)
+    assert problems(copy) == ["manifest.json: not valid JSON (expected a JSON object, got nested too deeply)"]
     (copy / "manifest.json").unlink()
     only(copy, "manifest.json", "missing")
 

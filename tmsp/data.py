@@ -1,9 +1,15 @@
-"""A torch Dataset over a collected TMSP dataset folder (``manifest.json`` + HDF5 shards)."""
+"""A torch Dataset over a collected TMSP dataset folder (``manifest.json`` + HDF5 shards).
+
+Nothing read is trusted: the manifest is checked as the validator checks it (shard names are
+plain ``SPLIT-NAME.h5`` file names), a shard that resolves outside the folder (a symlink out) is
+refused, a shard whose SHA-256 the manifest records is hashed and compared before it is read, and
+every shard's offsets and scene numbers are checked before anything is sliced by them
+(``tmsp.storage.check_shard``). A shard without a recorded SHA-256 is read unverified.
+"""
 
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +18,8 @@ import torch
 from torch.utils.data import Dataset
 
 from tmsp.storage import SceneRecord, read_shard
+from tmsp.validate import load_manifest_checked, recorded_checksums
+from tmsp.validate_shard import check_checksum, outside_folder, split_of
 
 SPLITS = ("train", "val", "test")
 
@@ -22,11 +30,35 @@ def manifest_hash(root: str | Path) -> str:
 
 
 def load_manifest(root: str | Path) -> dict[str, Any]:
-    """The dataset folder's parsed manifest.json; raise if it is missing."""
+    """The dataset folder's parsed manifest.json: FileNotFoundError if it is missing, ValueError
+    naming the problems if it is malformed (``tmsp.validate.load_manifest_checked``)."""
     path = Path(root) / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {root} a dataset folder written by collect_dataset.py?")
-    return json.loads(path.read_text())
+    manifest, problems = load_manifest_checked(Path(root))
+    if manifest is None or problems:
+        listed = "; ".join(str(p) for p in problems[:3]) + (f"; and {len(problems) - 3} more" if len(problems) > 3 else "")
+        raise ValueError(f"{path} is not a manifest this code reads: {listed} "
+                         f"(scripts/validate_dataset.py --data {root} reports every problem)")
+    return manifest
+
+
+def shard_path(root: Path, name: str) -> Path:
+    """``root/name`` for a shard name the manifest lists; ValueError where it resolves outside ``root``."""
+    target = outside_folder(root, name)
+    if target is not None:
+        raise ValueError(f"{root}: shard {name!r} resolves to {target}, outside the dataset folder "
+                         f"(a symlink out?): a dataset reads only its own files")
+    return root / name
+
+
+def verify_sha256(path: Path, expected: str) -> None:
+    """ValueError unless ``path`` hashes to ``expected``, the SHA-256 the manifest records for it."""
+    got, changed = check_checksum(path, expected)
+    if changed:
+        raise ValueError(f"{path}: SHA-256 differs from the one manifest.json records (expected {expected}, "
+                         f"got {got}): the file changed after it was written (a flipped byte, a copy cut short, "
+                         f"another file in its place); restore it or collect it again")
 
 
 class TMSPDataset(Dataset):
@@ -46,10 +78,14 @@ class TMSPDataset(Dataset):
         self.manifest = load_manifest(root)
         self.scenes: list[SceneRecord] = []
         self.index: list[tuple[int, int]] = []  # (scene, sample) per item
+        checksums = recorded_checksums(self.manifest)
         for name in self.manifest["shards"]:
-            if not name.startswith(split + "-"):
+            if split_of(name) != split:
                 continue
-            for scene in read_shard(self.root / name):
+            path = shard_path(self.root, name)
+            if name in checksums:
+                verify_sha256(path, checksums[name])
+            for scene in read_shard(path):
                 for j in range(len(scene.samples)):
                     self.index.append((len(self.scenes), j))
                 self.scenes.append(scene)

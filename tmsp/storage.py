@@ -3,9 +3,13 @@
 A shard holds whole scenes (one pre-manipulation frame, its camera, the instruction) and, per scene,
 K candidate trajectories with success labels. A filter's decision log adds optional arrays, read
 where present (None where absent): ``start_frames`` and ``episode_seed`` per scene, ``p_success``
-per sample. Variable-length trajectories are concatenated with offsets, so a round trip is exact. Shards are written to a temporary name and renamed, so a file
-with the final name is always complete. ``file_sha256`` gives the checksum a manifest records per
-shard, so a file changed after it was written is found (``tmsp.validate``).
+per sample. Variable-length trajectories are concatenated with offsets, so a round trip is exact.
+Shards are written to a temporary name and renamed, so a file with the final name is always
+complete. Every reader checks a shard's layout first (``check_shard``: one row per scene or sample
+in every array, offsets that cut the flat arrays into samples, scene numbers in range and in
+order), so a crafted or damaged file is refused rather than sliced into wrong samples.
+``file_sha256`` gives the checksum a manifest records per shard, so a file changed after it was
+written is found (``tmsp.validate``, ``tmsp.data``).
 """
 
 from __future__ import annotations
@@ -26,6 +30,10 @@ TRAJ_DIM = 8
 _STR = h5py.string_dtype(encoding="utf-8")
 SHA256_HEX = re.compile(r"^[0-9a-f]{64}$")  # what hashlib's hexdigest() writes
 HASH_BLOCK = 1 << 20  # bytes read at a time: memory stays flat for a shard of any size
+TRAJ_KEYS = ("planned", "executed", "actions")  # each stored flat, cut into samples by KEY_offsets
+SCENE_ARRAYS = ("frames", "intrinsics", "extrinsics", "scene_seed", "env_id", "family", "instruction",
+                "start_frames", "episode_seed")  # one row per scene (the last two optional)
+SAMPLE_ARRAYS = ("scene_index", "label", "candidate", "mode", "p_success")  # one row per sample (p optional)
 
 
 @dataclass
@@ -71,7 +79,7 @@ def _split(flat: np.ndarray, offsets: np.ndarray) -> list[np.ndarray]:
 
 
 def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, Any] | None = None) -> Path:
-    """Write ``scenes`` to ``path`` atomically (temporary file, fsync, rename)."""
+    """Write ``scenes`` to ``path`` atomically (temporary file, synced, renamed, folder synced)."""
     path = Path(path)
     if not scenes:
         raise ValueError("a shard needs at least one scene")
@@ -92,7 +100,7 @@ def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, An
         f["label"] = np.array([s.label for _, s in samples], dtype=bool)
         f["candidate"] = np.array([s.candidate for _, s in samples], dtype=np.int32)
         f.create_dataset("mode", data=[s.mode for _, s in samples], dtype=_STR)
-        for key in ("planned", "executed", "actions"):
+        for key in TRAJ_KEYS:
             arrays = [getattr(s, key) for _, s in samples]
             flat, offsets = _concat(arrays, arrays[0].shape[1] if arrays else TRAJ_DIM)
             f[key] = flat
@@ -102,9 +110,7 @@ def write_shard(path: str | Path, scenes: list[SceneRecord], attrs: dict[str, An
         f.attrs["num_scenes"] = len(scenes)
         f.attrs["num_samples"] = len(samples)
         f.attrs["complete"] = True  # written last: a file without it was cut short
-        f.flush()
-        os.fsync(f.id.get_vfd_handle())
-    os.replace(tmp, path)
+    replace_synced(tmp, path)
     return path
 
 
@@ -145,7 +151,7 @@ def read_shard(path: str | Path) -> list[SceneRecord]:
                 f["extrinsics"][()],
             )
         ]
-        parts = {key: _split(f[key][()], f[f"{key}_offsets"][()]) for key in ("planned", "executed", "actions")}
+        parts = {key: _split(f[key][()], f[f"{key}_offsets"][()]) for key in TRAJ_KEYS}
         p = f["p_success"][()] if "p_success" in f else None
         for j, (si, label, cand, mode) in enumerate(
             zip(f["scene_index"][()], f["label"][()], f["candidate"][()], _strings(f["mode"]))
@@ -200,7 +206,8 @@ def shard_meta(path: str | Path) -> dict[str, Any]:
 
 
 def check_shard(path: str | Path) -> int:
-    """Number of samples in a complete shard; ValueError naming the problem otherwise."""
+    """Number of samples in a complete shard whose layout can be read (see ``_check_layout``);
+    ValueError naming the problem otherwise."""
     try:
         with h5py.File(path, "r") as f:
             if not f.attrs.get("complete", False):
@@ -210,9 +217,44 @@ def check_shard(path: str | Path) -> int:
             n = int(f.attrs["num_samples"])
             if len(f["label"]) != n or len(f["planned_offsets"]) != n + 1:
                 raise ValueError(f"{path}: {n} samples announced, arrays disagree")
+            _check_layout(f, path, int(f.attrs["num_scenes"]), n)
             return n
-    except (OSError, KeyError) as error:
+    except (OSError, KeyError, TypeError) as error:
         raise ValueError(f"{path}: not a readable shard ({error})") from error
+
+
+def _check_layout(f: h5py.File, path: str | Path, n_scenes: int, n_samples: int) -> None:
+    """What ``read_shard`` slices by must fit what it slices: ValueError naming the array otherwise."""
+    for keys, n, per in ((SCENE_ARRAYS, n_scenes, "scene"), (SAMPLE_ARRAYS, n_samples, "sample")):
+        for key in keys:
+            if key in f and len(f[key]) != n:
+                raise ValueError(f"{path}: {key} holds {len(f[key])} rows, expected one per {per} ({n})")
+    planned = f["planned_offsets"][()]
+    for key in TRAJ_KEYS:
+        offsets, rows = f[f"{key}_offsets"][()], len(f[key])
+        if len(offsets) != n_samples + 1 or not offsets_cut_samples(offsets, rows):
+            raise ValueError(f"{path}: {key}_offsets do not cut {key} ({rows} rows) into {n_samples} samples "
+                             f"of T >= 1 (expected 0 = offsets[0] < ... < offsets[-1] = {rows}, got "
+                             f"{len(offsets)} offsets from {offsets[:1].tolist()} to {offsets[-1:].tolist()})")
+        if not np.array_equal(offsets, planned):
+            raise ValueError(f"{path}: {key} lengths differ from planned's ({key}_offsets != planned_offsets)")
+    scene_index = f["scene_index"][()]
+    if not scene_numbers_sorted(scene_index, n_scenes):
+        raise ValueError(f"{path}: scene_index is not sorted scene numbers (expected non-decreasing in "
+                         f"[0, {n_scenes}), got range [{scene_index.min()}, {scene_index.max()}])")
+
+
+def offsets_cut_samples(offsets: np.ndarray, rows: int) -> bool:
+    """Whether ``offsets`` cut a flat array of ``rows`` rows into samples of T >= 1:
+    0 = offsets[0] < offsets[1] < ... < offsets[-1] = rows."""
+    return len(offsets) > 0 and offsets[0] == 0 and offsets[-1] == rows and bool(np.all(np.diff(offsets) >= 1))
+
+
+def scene_numbers_sorted(scene_index: np.ndarray, n_scenes: int) -> bool:
+    """Whether every sample's scene number is a scene of the shard, in order (non-decreasing in [0, n_scenes))."""
+    if len(scene_index) == 0:
+        return True
+    return bool(scene_index.min() >= 0 and scene_index.max() < n_scenes and np.all(np.diff(scene_index) >= 0))
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
@@ -220,17 +262,26 @@ def write_json_atomic(path: str | Path, data: Any) -> Path:
     The file and then its folder are synced, so a power cut leaves the old file or the new one."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=2, sort_keys=True, default=str))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    folder = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(folder)
-    finally:
-        os.close(folder)
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
+    replace_synced(tmp, path)
     return path
+
+
+def replace_synced(tmp: str | Path, path: str | Path) -> None:
+    """Rename the written file or folder ``tmp`` to ``path``: ``tmp`` is synced first, the folder
+    holding both after, so a power cut leaves the old ``path`` or the new one, never an empty one."""
+    fsync_path(tmp)
+    os.replace(tmp, path)
+    fsync_path(Path(path).parent)
+
+
+def fsync_path(path: str | Path) -> None:
+    """Flush a file's bytes, or a folder's entries, to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def file_sha256(path: str | Path) -> str:

@@ -38,6 +38,7 @@ from tmsp.validate_shard import (
     CHECKSUMS,
     COUNT_KEYS,
     MANIFEST,
+    SHARD_PATTERN,
     SPLITS,
     WITHOUT_PLAN,
     Problem,
@@ -46,6 +47,7 @@ from tmsp.validate_shard import (
     check_shard_contents,
     expectations_from,
     is_count,
+    outside_folder,
     plural,
     short_error,
     split_of,
@@ -63,6 +65,8 @@ def load_manifest_checked(root: Path) -> tuple[dict[str, Any] | None, list[Probl
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         return None, [Problem(MANIFEST, "not valid JSON", "a JSON object", short_error(error))]
+    except RecursionError:
+        return None, [Problem(MANIFEST, "not valid JSON", "a JSON object", "nested too deeply")]
     if not isinstance(manifest, dict):
         return None, [Problem(MANIFEST, "not a JSON object", "an object", type(manifest).__name__)]
     problems = _check_shard_list(manifest, "shards") + _check_splits(manifest)
@@ -84,7 +88,7 @@ def _check_shard_list(manifest: dict[str, Any], key: str) -> list[Problem]:
     for name in names:
         if split_of(name) is None:
             problems.append(Problem(MANIFEST, f"'{key}' holds a name that is not a shard's",
-                                    f"SPLIT-*.h5 with SPLIT in {SPLITS}", name))
+                                    SHARD_PATTERN, name))
     return problems
 
 
@@ -160,8 +164,10 @@ def check_files(root: Path, manifest: dict[str, Any], allow_incomplete: bool = F
     ``allow_incomplete``: a collection running or killed may hold a shard finished after the manifest
     was last written, and the .tmp file of the shard it was writing (a resume redoes it): not problems."""
     listed, missing = set(manifest["shards"]), set(manifest.get("missing_shards", []))
-    problems = [Problem(n, "listed in manifest.json but missing on disk") for n in manifest["shards"]
-                if not (root / n).is_file()]
+    problems = [Problem(n, "resolves outside the dataset folder (a symlink out?)", f"a file in {root}", str(target))
+                for n in manifest["shards"] if (target := outside_folder(root, n)) is not None]
+    problems += [Problem(n, "listed in manifest.json but missing on disk") for n in manifest["shards"]
+                 if not (root / n).is_file()]
     for path in sorted(root.glob("*.h5")):
         if path.name in missing and not allow_incomplete:
             problems.append(Problem(path.name, "on disk but listed in manifest.json as missing (stale manifest?)"))
@@ -265,7 +271,7 @@ def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[s
         expect = expectations_from(manifest, root)
         recorded = recorded_checksums(manifest)
         for name in manifest["shards"]:
-            if (root / name).is_file():
+            if (root / name).is_file() and outside_folder(root, name) is None:
                 shard_counts, shard_problems[name] = check_shard_contents(root / name, expect)
                 if name in recorded:
                     hashes[name], changed = check_checksum(root / name, recorded[name])

@@ -14,16 +14,24 @@ from typing import Any
 import h5py
 import numpy as np
 
-from tmsp.storage import FORMAT_VERSION, TRAJ_DIM, file_sha256
+from tmsp.storage import (
+    FORMAT_VERSION,
+    TRAJ_DIM,
+    TRAJ_KEYS,
+    file_sha256,
+    offsets_cut_samples,
+    scene_numbers_sorted,
+)
 
 SPLITS = ("train", "val", "test")
 MANIFEST = "manifest.json"
 CHECKSUMS = "shard_sha256"  # manifest key: {shard name: SHA-256 hex of the file as written}
-SHARD_NAME = re.compile(r"^(?P<split>[a-z]+)-(?P<rest>[^/]+)\.h5$")  # what TMSPDataset reads: SPLIT-*.h5
+# What TMSPDataset reads: SPLIT-NAME.h5, a plain file name (no separator, no "..", nothing absolute)
+SHARD_NAME = re.compile(r"^(?P<split>[a-z]+)-(?P<rest>[A-Za-z0-9_-]+)\.h5$")
+SHARD_PATTERN = f"SPLIT-NAME.h5 (SPLIT in {SPLITS}, NAME of letters, digits, '-' and '_')"
 SCENE_RANGE = re.compile(r"^(?P<first>\d+)-(?P<last>\d+)$")  # the collector's SPLIT-FIRST-LAST.h5
 COUNT_KEYS = ("scenes", "samples", "success", "failure")
 WITHOUT_PLAN = "scenes_without_plan"  # shard meta: seeds of scenes the collector skipped (their policy had no chunk)
-TRAJ_KEYS = ("planned", "executed", "actions")
 SHARD_KEYS = (
     "frames", "intrinsics", "extrinsics", "scene_seed", "env_id", "family", "instruction",
     "scene_index", "label", "candidate", "mode",
@@ -207,7 +215,7 @@ def _check_sample_arrays(f: h5py.File, name: str, n: int, n_scenes: int, expect:
     if problems:
         return problems
     scene_index = f["scene_index"][()]
-    if n and (scene_index.min() < 0 or scene_index.max() >= n_scenes or np.any(np.diff(scene_index) < 0)):
+    if not scene_numbers_sorted(scene_index, n_scenes):
         return [Problem(name, "scene_index is not sorted scene numbers", f"non-decreasing in [0, {n_scenes})",
                         f"range [{scene_index.min()}, {scene_index.max()}]")]
     per_scene = np.bincount(scene_index, minlength=n_scenes)
@@ -228,7 +236,7 @@ def _check_trajectories(f: h5py.File, name: str, n: int, expect: Expectations) -
     if problems:
         return problems
     offsets = f["planned_offsets"][()]
-    if offsets[0] != 0 or offsets[-1] != len(f["planned"]) or np.any(np.diff(offsets) < 1):
+    if not offsets_cut_samples(offsets, len(f["planned"])):
         return [Problem(name, "planned_offsets do not cut planned into samples of T >= 1",
                         f"0 = offsets[0] < ... < offsets[-1] = {len(f['planned'])}",
                         f"offsets[0] = {offsets[0]}, offsets[-1] = {offsets[-1]}, min T = {np.diff(offsets).min(initial=n)}")]
@@ -269,7 +277,7 @@ def _without_plan(f: h5py.File) -> int:
 def _check_name(f: h5py.File, name: str, n_scenes: int) -> list[Problem]:
     """The collector's name (SPLIT-FIRST-LAST.h5) and the shard's own ``meta`` attribute against the
     contents (``n_scenes``: those stored and those skipped); other names TMSPDataset reads
-    (SPLIT-*.h5) are not checked further."""
+    (SPLIT-NAME.h5) are not checked further."""
     match = SHARD_NAME.match(name)
     scenes = SCENE_RANGE.match(match["rest"]) if match else None
     if scenes is None:
@@ -310,6 +318,12 @@ def split_of(name: str) -> str | None:
     """The split a shard's file name puts it in (as TMSPDataset reads it), or None for no shard name."""
     match = SHARD_NAME.match(name)
     return match["split"] if match and match["split"] in SPLITS else None
+
+
+def outside_folder(root: Path, name: str) -> Path | None:
+    """Where ``root/name`` resolves (symlinks followed) when that is outside ``root``; None when inside."""
+    target = (root / name).resolve()
+    return None if target.is_relative_to(root.resolve()) else target
 
 
 def _strings(ds) -> list[str]:
