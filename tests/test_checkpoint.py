@@ -104,3 +104,176 @@ def test_newer_format_and_unknown_keys(saved):
     (folder / META).write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="unknown model config keys"):
         load_checkpoint(folder)
+
+
+# ----- the pair: a kill leaves the old pair or the new one ---------------------------------------
+class Killed(BaseException):
+    """Raised in place of a save's step, as a SIGKILL just before it would stop the save."""
+
+
+SAVE_STEPS = ("tmsp.checkpoint.save_file", "tmsp.checkpoint.fsync_path", "os.rename", "shutil.rmtree")
+
+
+def kill_at(monkeypatch, k: int, steps: tuple[str, ...] = SAVE_STEPS) -> list[str]:
+    """Make the ``k``-th call (from 0) of a save's ``steps`` raise ``Killed``; returns the steps called."""
+    calls: list[str] = []
+    for target in steps:
+        module, name = target.rsplit(".", 1)
+        real = getattr(__import__(module, fromlist=[name]), name)
+
+        def step(*args, _real=real, _target=target, **kwargs):
+            calls.append(_target)
+            if len(calls) - 1 == k:
+                raise Killed(_target)
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(target, step)
+    return calls
+
+
+def marked(n: float) -> TMSPModel:
+    """A model whose weights carry ``n`` (its traj_mean), saved with metadata ``n``: a pair is whole
+    when the two agree."""
+    model = TMSPModel(ModelConfig())
+    model.traj_mean.fill_(n)
+    return model
+
+
+def loaded_mark(folder: Path) -> float:
+    model, meta = load_checkpoint(folder)
+    assert float(model.traj_mean[0]) == meta["n"], "weights of one save with metadata of another"
+    return meta["n"]
+
+
+EXTRAS = {"vocabulary.json": '["red"]', "locator/locator.json": "{}"}  # other files of a predictor folder
+
+
+def write_extras(folder: Path) -> None:
+    for name, text in EXTRAS.items():
+        (folder / name).parent.mkdir(exist_ok=True)
+        (folder / name).write_text(text)
+
+
+def extras_of(folder: Path) -> dict[str, str]:
+    return {name: (folder / name).read_text() for name in EXTRAS if (folder / name).is_file()}
+
+
+def test_a_save_keeps_the_folders_other_files_and_leaves_nothing_beside_it(tmp_path):
+    folder = tmp_path / "ck"
+    save_checkpoint(folder, marked(1.0), dict(n=1.0))
+    write_extras(folder)
+    (folder / "locator" / "link").symlink_to("locator.json")
+    save_checkpoint(folder, marked(2.0), dict(n=2.0))
+    assert loaded_mark(folder) == 2.0 and extras_of(folder) == EXTRAS
+    assert (folder / "locator" / "link").readlink() == Path("locator.json")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck"]
+    assert sorted(p.name for p in folder.iterdir()) == [META, "locator", WEIGHTS, "vocabulary.json"]
+    link = tmp_path / "link"  # a symlinked folder is written where it points; the link stays
+    link.symlink_to(folder)
+    assert save_checkpoint(link, marked(3.0), dict(n=3.0)) == link
+    assert link.is_symlink() and loaded_mark(folder) == 3.0 and sorted(p.name for p in tmp_path.iterdir()) == ["ck", "link"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NotADirectoryError, match=re.escape(f"{tmp_path / 'file'} is a file, not a checkpoint folder")):
+        save_checkpoint(tmp_path / "file", marked(4.0), dict(n=4.0))
+
+
+@pytest.mark.parametrize("existing", [True, False], ids=["over-a-saved-pair", "first-save"])
+def test_a_save_killed_at_any_step_leaves_the_old_pair_or_the_new_one(tmp_path, monkeypatch, existing):
+    def old_folder(where: Path) -> Path:
+        folder = where / "ck"
+        if existing:
+            save_checkpoint(folder, marked(1.0), dict(n=1.0))
+            write_extras(folder)
+        return folder
+
+    counted = old_folder(tmp_path / "count")
+    with monkeypatch.context() as m:  # how many steps a save takes, and which
+        steps = kill_at(m, -1)
+        save_checkpoint(counted, marked(2.0), dict(n=2.0))
+    first_rename = steps.index("os.rename")
+    if existing:
+        assert steps[first_rename + 1] == "os.rename"  # the swap: folder -> .ck.old, .ck.new -> folder
+    outcomes = []
+    for k in range(len(steps)):
+        folder = old_folder(tmp_path / f"kill{k}")
+        with monkeypatch.context() as m:
+            kill_at(m, k)
+            with pytest.raises(Killed):
+                save_checkpoint(folder, marked(2.0), dict(n=2.0))
+        if not existing and not folder.exists() and k <= first_rename:
+            with pytest.raises(FileNotFoundError):  # killed before its only rename: never saved
+                load_checkpoint(folder)
+            outcomes.append(None)
+        else:
+            outcomes.append(loaded_mark(folder))
+            if outcomes[-1] == 1.0 or folder.exists():
+                assert extras_of(folder) == (EXTRAS if existing else {})
+        save_checkpoint(folder, marked(3.0), dict(n=3.0))  # what the kill left does not break the next save
+        assert loaded_mark(folder) == 3.0 and extras_of(folder) == (EXTRAS if existing else {})
+        assert sorted(p.name for p in folder.parent.iterdir()) == ["ck"]
+    done = first_rename + (2 if existing else 1)  # the step after the rename that puts the new pair in place
+    before = [1.0 if existing else None] * (first_rename + 1)
+    between = [2.0] if existing else []  # no folder: loads read the complete .ck.new
+    assert outcomes == before + between + [2.0] * (len(steps) - done)
+
+
+def test_loads_read_the_new_pair_between_the_two_renames_and_the_next_save_puts_it_in_place(tmp_path, monkeypatch):
+    from tmsp.checkpoint import finish_interrupted_save, pair_folder
+
+    folder = tmp_path / "ck"
+    save_checkpoint(folder, marked(1.0), dict(n=1.0))
+    write_extras(folder)
+    save_checkpoint(tmp_path / "count", marked(0.0), {})
+    with monkeypatch.context() as m:
+        steps = kill_at(m, -1)
+        save_checkpoint(tmp_path / "count", marked(0.0), {})
+    with monkeypatch.context() as m:
+        kill_at(m, steps.index("os.rename") + 1)  # after ck -> .ck.old, before .ck.new -> ck
+        with pytest.raises(Killed):
+            save_checkpoint(folder, marked(2.0), dict(n=2.0))
+    assert not folder.exists() and pair_folder(folder) == tmp_path / ".ck.new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ck.new", ".ck.old", "count"]
+    assert loaded_mark(folder) == 2.0 and extras_of(pair_folder(folder)) == EXTRAS
+    finish_interrupted_save(folder)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck", "count"]
+    assert loaded_mark(folder) == 2.0 and extras_of(folder) == EXTRAS
+
+
+SAVE_LOOP = """
+import sys
+from tmsp.checkpoint import save_checkpoint
+from tmsp.config import ModelConfig
+from tmsp.model import TMSPModel
+
+model, n = TMSPModel(ModelConfig()), 0
+while True:
+    model.traj_mean.fill_(n)
+    save_checkpoint(sys.argv[1], model, dict(n=n))
+    print(n, flush=True)
+    n += 1
+"""
+
+
+def test_a_sigkilled_save_loop_leaves_a_whole_pair(tmp_path):
+    import os
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    folder = tmp_path / "ck"
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-c", SAVE_LOOP, str(folder)], stdout=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "0"  # saving, imports done
+        time.sleep(random.uniform(0.05, 0.5))  # a few saves, then a kill in one of them
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    printed = [int(line) for line in [0, *proc.stdout.read().split()]]
+    assert loaded_mark(folder) in (printed[-1], printed[-1] + 1)  # the last finished save, or the one killed after its swap
+    save_checkpoint(folder, marked(-1.0), dict(n=-1.0))
+    assert loaded_mark(folder) == -1.0 and sorted(p.name for p in tmp_path.iterdir()) == ["ck"]

@@ -123,6 +123,31 @@ def test_truncated_state_is_refused(tmp_path, cfg):
         load_train_state(tmp_path, state_for(cfg), *parts())
 
 
+def test_a_save_killed_at_any_step_leaves_the_last_epochs_state_or_this_ones(tmp_path, cfg, monkeypatch):
+    """Tensors and JSON are one file: one rename writes them as a pair, synced before and after it."""
+    from tests.test_checkpoint import Killed, kill_at
+
+    folder = tmp_path / "last"
+    model, opt, sched, gen = parts()
+    steps_of = ("tmsp.train_state.save_file", "tmsp.storage.fsync_path", "os.replace")
+    with monkeypatch.context() as m:
+        steps = kill_at(m, -1, steps_of)
+        save_train_state(folder, state_for(cfg, epoch=0), model, opt, sched, gen)
+    assert steps == ["tmsp.train_state.save_file", "tmsp.storage.fsync_path", "os.replace", "tmsp.storage.fsync_path"]
+    epochs = []
+    for k in range(len(steps)):
+        save_train_state(folder, state_for(cfg, epoch=0), model, opt, sched, gen)
+        with monkeypatch.context() as m:
+            kill_at(m, k, steps_of)
+            with pytest.raises(Killed):
+                save_train_state(folder, state_for(cfg, epoch=1), model, opt, sched, gen)
+        epochs.append(load_train_state(folder, state_for(cfg), *parts()).epoch)
+        save_train_state(folder, state_for(cfg, epoch=2), model, opt, sched, gen)  # a leftover .tmp is replaced
+        assert load_train_state(folder, state_for(cfg), *parts()).epoch == 2
+        assert sorted(p.name for p in folder.iterdir()) == [STATE_FILE]
+    assert epochs == [0, 0, 0, 1]  # killed before the rename: the last epoch's state; after it: this one's
+
+
 def test_config_differences_compare_as_json():
     a = dict(extra_data=("x",), model=dict(d_model=64), out="a", resume=True)
     assert config_differences(a, dict(extra_data=["x"], model=dict(d_model=64), out="b", resume=False)) == []

@@ -22,7 +22,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from tmsp.checkpoint import read_versioned_json, save_weights_and_json
+from tmsp.checkpoint import pair_folder, read_versioned_json, save_weights_and_json
 from tmsp.grounding_maps import (
     TEXT_DIM,
     GroundingMaps,
@@ -248,14 +248,14 @@ def _file_scene_features(path: Path) -> dict[str, torch.Tensor]:
 
 # ----- checkpoint I/O ---------------------------------------------------------------------------------
 def save_locator(folder: str | Path, model: GroundingLocator, metadata: dict[str, Any]) -> Path:
-    """``folder/locator.safetensors`` and ``folder/locator.json``, each written then renamed."""
+    """``folder/locator.safetensors`` and ``folder/locator.json``, written as a pair (``tmsp.checkpoint``)."""
     meta = dict(format_version=LOCATOR_VERSION, format="tmsp-locator", config=asdict(model.cfg), **metadata)
     return save_weights_and_json(folder, model, WEIGHTS, META, meta)
 
 
 def load_locator(folder: str | Path) -> tuple[GroundingLocator, dict[str, Any]]:
     """(locator in eval mode, metadata); clear errors for missing or mismatched files."""
-    folder = Path(folder)
+    folder = pair_folder(folder)
     for name in (WEIGHTS, META):
         if not (folder / name).is_file():
             raise FileNotFoundError(f"locator file {folder / name} is missing (expected {WEIGHTS} and {META})")

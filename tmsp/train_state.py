@@ -3,16 +3,16 @@
 ``OUT/last/state.safetensors`` holds the tensors (model weights, the best epoch's weights, the
 optimizer's moments, the global and the shuffling RNG states) and, in its metadata, one JSON
 document with the rest (epoch, best so far, whether early stopping fired, optimizer
-hyper-parameters, scheduler state, the train config, the datasets' manifest hashes). It is written
-to a temporary name and renamed, so a kill at any moment leaves the previous epoch's state or this
-epoch's, never a mix. The best weights travel in the state because ``OUT/best`` is written at a
+hyper-parameters, scheduler state, the train config, the datasets' manifest hashes): the tensors
+and the JSON are one file, so one rename writes them as a pair. It is written to a temporary name,
+synced, renamed, and its folder synced, so a kill or a power cut at any moment leaves the previous
+epoch's state or this epoch's, never a mix. The best weights travel in the state because ``OUT/best`` is written at a
 different moment of the epoch: a resume rewrites it from the state, so the two always agree.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +20,8 @@ from typing import Any
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
+
+from tmsp.storage import replace_synced
 
 STATE_VERSION = 1
 STATE_FILE = "state.safetensors"
@@ -70,7 +72,7 @@ def _default_config() -> dict[str, Any]:
 
 def save_train_state(folder: str | Path, state: TrainState, model: torch.nn.Module, opt: torch.optim.Optimizer,
                      sched: torch.optim.lr_scheduler.LRScheduler, gen: torch.Generator) -> Path:
-    """Write ``folder/state.safetensors`` atomically (temporary file, then rename)."""
+    """Write ``folder/state.safetensors`` atomically (temporary file, synced, renamed, folder synced)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     optim_tensors, optim_json = _flatten_optimizer(opt)
@@ -88,7 +90,7 @@ def save_train_state(folder: str | Path, state: TrainState, model: torch.nn.Modu
     )
     path, tmp = folder / STATE_FILE, folder / (STATE_FILE + ".tmp")
     save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp), metadata={META_KEY: json.dumps(meta)})
-    os.replace(tmp, path)
+    replace_synced(tmp, path)
     return path
 
 
