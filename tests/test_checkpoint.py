@@ -32,15 +32,21 @@ def test_round_trip_is_exact(saved):
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(FileNotFoundError, match="missing"):
+    with pytest.raises(FileNotFoundError) as error:
         load_checkpoint(tmp_path)
+    assert str(error.value) == (f"checkpoint file {tmp_path / WEIGHTS} is missing (expected {WEIGHTS} and {META} "
+                                f"in {tmp_path})")
+    save_checkpoint(tmp_path / "ck", TMSPModel(ModelConfig()), {})
+    (tmp_path / "ck" / META).unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(f"checkpoint file {tmp_path / 'ck' / META} is missing")):
+        load_checkpoint(tmp_path / "ck")
 
 
 def test_truncated_weights(saved):
     folder, _ = saved
     data = (folder / WEIGHTS).read_bytes()
     (folder / WEIGHTS).write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="not a readable safetensors"):
+    with pytest.raises(ValueError, match=re.escape(f"{folder / WEIGHTS} is not a readable safetensors file (")):
         load_checkpoint(folder)
 
 
@@ -65,13 +71,20 @@ def test_pickle_is_refused_and_its_payload_never_runs(saved, tmp_path):
     assert marker.exists()
 
 
-def test_config_that_does_not_match_weights(saved):
-    folder, _ = saved
+@pytest.mark.parametrize("change", [dict(d_model=128), dict(decoder_layers=1), dict(decoder_layers=3)])
+def test_config_that_does_not_match_weights(saved, change):
+    folder, model = saved
     meta = json.loads((folder / META).read_text())
-    meta["model"]["d_model"] = 128
+    meta["model"].update(change)
     (folder / META).write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="does not match its config"):
+    saved_state, other = model.state_dict(), TMSPModel(ModelConfig(**meta["model"])).state_dict()
+    missing, unexpected = sorted(set(other) - set(saved_state)), sorted(set(saved_state) - set(other))
+    wrong = sorted(k for k in set(other) & set(saved_state) if other[k].shape != saved_state[k].shape)
+    assert missing or unexpected or wrong
+    with pytest.raises(ValueError) as error:
         load_checkpoint(folder)
+    assert str(error.value) == (f"{folder / WEIGHTS} does not match its config: missing {missing[:5]}, unexpected "
+                                f"{unexpected[:5]}, wrong shapes {wrong[:5]}")
 
 
 def test_a_config_far_larger_than_its_weights_is_refused_before_any_model_is_built(saved, monkeypatch):
@@ -98,12 +111,41 @@ def test_newer_format_and_unknown_keys(saved):
     folder, _ = saved
     meta = json.loads((folder / META).read_text())
     (folder / META).write_text(json.dumps({**meta, "format_version": 7}))
-    with pytest.raises(ValueError, match="not supported"):
+    with pytest.raises(ValueError) as error:
         load_checkpoint(folder)
-    meta["model"]["attention_sinks"] = 4
+    assert str(error.value) == f"{folder / META}: checkpoint format 7 is not supported (this code reads <= 1)"
+    meta["model"].update(attention_sinks=4, rope=True)
     (folder / META).write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match="unknown model config keys"):
+    with pytest.raises(ValueError) as error:
         load_checkpoint(folder)
+    assert str(error.value) == "unknown model config keys ['attention_sinks', 'rope'] (a newer checkpoint?)"
+
+
+@pytest.mark.parametrize(("key", "bad", "message"), [
+    ("threshold", float("nan"), "checkpoint: 'threshold' must be a number in [0, 1], got nan"),
+    ("threshold", 1.5, "checkpoint: 'threshold' must be a number in [0, 1], got 1.5"),
+    ("threshold", True, "checkpoint: 'threshold' must be a number in [0, 1], got True"),
+    ("threshold", "high", "checkpoint: 'threshold' must be a number in [0, 1], got 'high'"),
+    ("raise_per_failure", float("nan"), "checkpoint 'raise_per_failure' must be a finite number >= 0 (logit units), got nan"),
+    ("raise_per_failure", -1.0, "checkpoint 'raise_per_failure' must be a finite number >= 0 (logit units), got -1.0"),
+    ("raise_per_failure", "high", "checkpoint 'raise_per_failure' must be a finite number >= 0 (logit units), got 'high'"),
+])
+def test_a_threshold_or_raise_that_is_out_of_range_is_refused_on_load(saved, key, bad, message):
+    from tmsp.predictor import TMSPPredictor
+
+    folder, _ = saved
+    meta = json.loads((folder / META).read_text())
+    (folder / META).write_text(json.dumps({**meta, key: bad}))  # NaN is written as JSON's NaN
+    with pytest.raises(ValueError) as error:
+        TMSPPredictor.from_pretrained(folder)  # refused before the encoders are built
+    assert str(error.value) == message
+
+
+def test_an_absent_threshold_or_raise_reads_as_its_default():
+    from tmsp.predictor import TMSPPredictor
+
+    predictor = TMSPPredictor(TMSPModel(ModelConfig()), {}, image_encoder=object(), text_encoder=object())
+    assert (predictor.threshold, predictor.raise_per_failure) == (0.5, 0.0)
 
 
 # ----- the pair: a kill leaves the old pair or the new one ---------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,22 +56,26 @@ def test_an_ensemble_of_one_checkpoint_twice_scores_as_it_does(tmp_path):
 
 
 @pytest.mark.parametrize("change, message", [
-    (dict(members=["members/0"]), "at least 2"),
-    (dict(members=["members/0", "../elsewhere"]), "each of 'members' must lie inside .*, got '../elsewhere'"),
-    (dict(members=["members/0", "/tmp"]), "each of 'members' must lie inside .*, got '/tmp' \\(it resolves to /tmp\\)"),
-    (dict(threshold="high"), "'threshold' must be a number in \\[0, 1\\], got 'high'"),
-    (dict(threshold=float("nan")), "'threshold' must be a number in \\[0, 1\\], got nan"),
-    (dict(threshold=True), "'threshold' must be a number in \\[0, 1\\], got True"),
-    (dict(threshold=1.5), "'threshold' must be a number in \\[0, 1\\], got 1.5"),
-    (dict(format_version=99), "not supported"),
+    (dict(members=["members/0"]), "'members' must list at least 2 checkpoint folders, got ['members/0']"),
+    (dict(members="members/0"), "'members' must list at least 2 checkpoint folders, got 'members/0'"),
+    (dict(members=["members/0", "../elsewhere"]),
+     "each of 'members' must lie inside {folder}, got '../elsewhere' (it resolves to {folder.parent}/elsewhere)"),
+    (dict(members=["members/0", "/tmp"]), "each of 'members' must lie inside {folder}, got '/tmp' (it resolves to /tmp)"),
+    (dict(threshold="high"), "'threshold' must be a number in [0, 1], got 'high'"),
+    (dict(threshold=None), "'threshold' must be a number in [0, 1], got None"),
+    (dict(threshold=float("nan")), "'threshold' must be a number in [0, 1], got nan"),
+    (dict(threshold=True), "'threshold' must be a number in [0, 1], got True"),
+    (dict(threshold=1.5), "'threshold' must be a number in [0, 1], got 1.5"),
+    (dict(format_version=99), "ensemble format 99 is not supported (this code reads <= 1)"),
 ])
 def test_a_malformed_ensemble_file_is_a_clear_error(tmp_path, change, message):
     a = checkpoint(tmp_path / "a", 0, 1.0)
     folder = ensemble(tmp_path / "ens", [a, a])
     meta = json.loads((folder / ENSEMBLE_FILE).read_text())
     (folder / ENSEMBLE_FILE).write_text(json.dumps({**meta, **change}))
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError) as error:
         TMSPPredictor.from_pretrained(folder)
+    assert str(error.value) == f"{folder / ENSEMBLE_FILE}: " + message.format(folder=folder)
 
 
 def test_a_member_that_is_a_symlink_out_of_the_folder_is_refused(tmp_path):
@@ -83,15 +88,17 @@ def test_a_member_that_is_a_symlink_out_of_the_folder_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    ("[" * 200_000 + "]" * 200_000, "is not valid JSON \\(ensemble\\): nested too deeply"),
-    ("[1, 2]", "the ensemble file must hold a JSON object, got list"),
+    ("[" * 200_000 + "]" * 200_000, "{path} is not valid JSON (ensemble): nested too deeply"),
+    ("[1, 2]", "{path}: the ensemble file must hold a JSON object, got list"),
+    ('"members"', "{path}: the ensemble file must hold a JSON object, got str"),
 ])
 def test_an_ensemble_file_that_is_no_json_object_is_a_clear_error(tmp_path, text, message):
     a = checkpoint(tmp_path / "a", 0, 1.0)
     folder = ensemble(tmp_path / "ens", [a, a])
     (folder / ENSEMBLE_FILE).write_text(text)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError) as error:
         TMSPPredictor.from_pretrained(folder)
+    assert str(error.value) == message.format(path=folder / ENSEMBLE_FILE)
 
 
 def test_members_that_read_the_trajectory_differently_are_refused(tmp_path):
@@ -119,3 +126,21 @@ def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path):
     assert TMSPPredictor.from_pretrained(out).threshold == meta["threshold"]
     assert run_main(main, args) == 2  # the folder exists: refused, untouched
     assert json.loads((out / ENSEMBLE_FILE).read_text()) == meta
+
+
+def test_make_ensemble_stopped_mid_build_leaves_no_out_folder(tmp_path, monkeypatch):
+    from scripts.make_ensemble import main
+    from tests.test_data import make_dataset
+
+    (tmp_path / "data").mkdir()
+    make_dataset(tmp_path / "data")
+    out = tmp_path / "ens"
+
+    def stopped(cls, folder, **kwargs):
+        assert not out.exists() and (Path(folder) / "members" / "1" / "config.json").is_file()  # built aside
+        raise KeyboardInterrupt  # as a kill there would stop it
+
+    monkeypatch.setattr(TMSPPredictor, "from_pretrained", classmethod(stopped))
+    with pytest.raises(KeyboardInterrupt):
+        main(["--members", str(SHIPPED_MEMBER), str(SHIPPED_MEMBER), "--data", str(tmp_path / "data"), "--out", str(out)])
+    assert not out.exists() and (tmp_path / "ens.tmp").is_dir()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -296,6 +297,36 @@ def test_a_head_or_locator_outside_the_folder_is_refused(head_folder, tmp_path):
         TMSPPredictor.from_pretrained(tmp_path / "h")
 
 
+@pytest.mark.parametrize("what", ["head", "locator"])
+@pytest.mark.parametrize("how", ["absolute", "dotdot", "symlink"])
+def test_every_way_out_of_the_folder_is_refused_for_the_head_and_its_locator(head_folder, tmp_path, what, how):
+    from tmsp.predictor import read_head
+
+    folder, outside = tmp_path / "h", tmp_path / "outside"
+    shutil.copytree(head_folder, folder)
+    shutil.copytree(head_folder, outside)
+    out = outside / ("head.json" if what == "head" else "locator")
+    name = {"absolute": str(out), "dotdot": f"../outside/{out.name}", "symlink": out.name}[how]
+    if how == "symlink":
+        inside = folder / out.name
+        if inside.is_dir():
+            shutil.rmtree(inside)
+        else:
+            inside.unlink()
+        inside.symlink_to(out, target_is_directory=out.is_dir())
+    head = "head.json"
+    if what == "head":
+        head = name
+    else:
+        meta = json.loads((folder / "head.json").read_text())
+        (folder / "head.json").write_text(json.dumps(dict(meta, locator=name)))
+    where = "the grounding head ('head' of ensemble.json)" if what == "head" else f"{folder / 'head.json'}: 'locator'"
+    with pytest.raises(ValueError) as error:
+        read_head(folder, head)
+    assert str(error.value) == f"{where} must lie inside {folder}, got {name!r} (it resolves to {out})"
+    assert read_head(outside, "head.json").weights.shape == (len(feature_names()),)  # what it names would load
+
+
 def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):
     from scripts.fit_head import main as fit_head
     from tests.test_data import make_dataset
@@ -308,7 +339,15 @@ def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(
     args = ["--locator", str(tmp_path / "loc"), "--data", str(tmp_path / "ds"), "--checkpoint", str(source)]
     assert run_main(fit_head, [*args, "--out", str(tmp_path / "h"), "--val-only", "elsewhere"]) == 2
     assert not (tmp_path / "h").exists()
-    assert fit_head([*args, "--out", str(tmp_path / "h")]) == 0
+    import tmsp.storage
+
+    written, write = [], tmsp.storage.write_json_atomic  # the folder is built aside, renamed when complete
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(tmsp.storage, "write_json_atomic",
+                  lambda path, data: written.append((Path(path), (tmp_path / "h").exists())) or write(path, data))
+        assert fit_head([*args, "--out", str(tmp_path / "h")]) == 0
+    assert written == [(tmp_path / "h.tmp" / "head.json", False), (tmp_path / "h.tmp" / "ensemble.json", False)]
+    assert not (tmp_path / "h.tmp").exists()
     head = json.loads((tmp_path / "h" / "head.json").read_text())
     assert head["fit_chunks"] == 16 and head["locator_metrics"] == dict(note="m")  # train 12 + val 4
     assert head["rest_from"] == [str(tmp_path / "ds")] and len(head["rest"]) == 3

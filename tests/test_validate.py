@@ -167,7 +167,7 @@ def test_flipped_trajectory_bytes_show_as_nan(copy):
 def test_incomplete_shard(copy):
     with h5py.File(copy / TRAIN, "a") as f:
         del f.attrs["complete"]
-    only(copy, TRAIN, "incomplete")
+    assert problems(copy) == [f"{TRAIN}: incomplete: no 'complete' mark (written partly?)"]
 
 
 def test_shard_lacking_a_dataset(copy):
@@ -243,6 +243,10 @@ def test_nan_trajectory(copy):
     ("label", np.array([0, 2, 1, 0]), "label holds values other than 0 and 1"),
     ("actions_offsets", np.array([0, 3, 8]), "actions_offsets has the wrong shape or dtype (expected (5,) int, got (3,) int64)"),
     ("actions", np.zeros((5, 6), np.float32), "actions has the wrong shape or dtype (expected (*, 7) float32"),
+    ("scene_index", np.array([0, 0, 1, 1]), "scene_index is not sorted scene numbers (expected non-decreasing in "
+     "[0, 1), got range [0, 1])"),
+    ("scene_index", np.array([0, 0, 0, -1]), "scene_index is not sorted scene numbers (expected non-decreasing in "
+     "[0, 1), got range [-1, 0])"),
 ])
 def test_wrong_arrays(copy, key, bad, what):
     with h5py.File(copy / VAL, "a") as f:

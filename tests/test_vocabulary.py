@@ -122,6 +122,22 @@ def test_vocabulary_round_trip_and_errors(tmp_path):
         write_vocabulary(tmp_path, ["Red"])
 
 
+@pytest.mark.parametrize(("text", "message"), [
+    ('{"format_version": 1, "words": "red"}', "{path}: 'words' must list the training vocabulary's words, got \"red\""),
+    ('{"format_version": 1, "words": ["red", 3]}', "{path}: 'words' must list the training vocabulary's words, got [\"red\", 3]"),
+    ('{"format_version": 1, "words": ["red", ""]}', "{path}: 'words' must list the training vocabulary's words, got [\"red\", \"\"]"),
+    ('{"format_version": 1}', "{path}: 'words' must list the training vocabulary's words, got null"),
+    ('{"format_version": 2, "words": ["red"]}', "{path}: vocabulary format 2 is not supported (this code reads <= 1)"),
+    ('["red", "cube"]', "{path}: the vocabulary file must hold a JSON object, got list"),
+    ("[" * 200_000 + "]" * 200_000, "{path} is not valid JSON (vocabulary): nested too deeply"),
+])
+def test_a_vocabulary_file_that_is_not_a_list_of_words_is_refused_naming_it(tmp_path, text, message):
+    (tmp_path / VOCABULARY_FILE).write_text(text)
+    with pytest.raises(ValueError) as error:
+        read_vocabulary(tmp_path)
+    assert str(error.value) == message.format(path=tmp_path / VOCABULARY_FILE)
+
+
 def test_the_shipped_checkpoint_records_the_instruction_vocabulary():
     assert (DEFAULT_CHECKPOINT / VOCABULARY_FILE).is_file()
     assert read_vocabulary(DEFAULT_CHECKPOINT).known_words == KNOWN
