@@ -219,6 +219,16 @@ def test_a_save_keeps_the_folders_other_files_and_leaves_nothing_beside_it(tmp_p
         save_checkpoint(tmp_path / "file", marked(4.0), dict(n=4.0))
 
 
+def test_a_save_into_the_working_folder_is_refused(tmp_path, monkeypatch):
+    save_checkpoint(tmp_path / "ck", marked(1.0), dict(n=1.0))
+    monkeypatch.chdir(tmp_path / "ck")
+    with pytest.raises(ValueError) as error:
+        save_checkpoint(".", marked(2.0), dict(n=2.0))
+    assert str(error.value) == (f"cannot write a checkpoint into {tmp_path / 'ck'}: it holds the working folder; "
+                                f"name a folder inside it")
+    assert loaded_mark(Path(".")) == 1.0 and sorted(p.name for p in tmp_path.iterdir()) == ["ck"]
+
+
 @pytest.mark.parametrize("existing", [True, False], ids=["over-a-saved-pair", "first-save"])
 def test_a_save_killed_at_any_step_leaves_the_old_pair_or_the_new_one(tmp_path, monkeypatch, existing):
     def old_folder(where: Path) -> Path:
@@ -266,9 +276,11 @@ def test_loads_read_the_new_pair_between_the_two_renames_and_the_next_save_puts_
     save_checkpoint(folder, marked(1.0), dict(n=1.0))
     write_extras(folder)
     save_checkpoint(tmp_path / "count", marked(0.0), {})
+    write_extras(tmp_path / "count")  # as the folder: the same steps
     with monkeypatch.context() as m:
         steps = kill_at(m, -1)
         save_checkpoint(tmp_path / "count", marked(0.0), {})
+    write_extras(tmp_path / "count")  # as the folder: the same steps
     with monkeypatch.context() as m:
         kill_at(m, steps.index("os.rename") + 1)  # after ck -> .ck.old, before .ck.new -> ck
         with pytest.raises(Killed):

@@ -60,8 +60,10 @@ def pair_folder(folder: str | Path) -> Path:
     """Where the pair of ``folder`` is read: ``folder``, or, where a save was killed between its two
     renames (no ``folder``, and ``.NAME.old`` left), its complete new pair ``.NAME.new``."""
     folder = Path(folder)
-    new, old = _siblings(folder)
-    if folder.exists() or not old.is_dir():
+    if folder.exists():
+        return folder
+    new, old = _siblings(folder.resolve())  # where a save of it writes (it resolves the folder)
+    if not old.is_dir():
         return folder
     return new if new.is_dir() else old
 
@@ -69,7 +71,7 @@ def pair_folder(folder: str | Path) -> Path:
 def finish_interrupted_save(folder: str | Path) -> None:
     """Put in place the pair a save killed between its two renames left (``pair_folder``); nothing
     where ``folder`` exists or no save was interrupted there."""
-    folder = Path(folder)
+    folder = Path(folder).resolve()
     found = pair_folder(folder)
     if found != folder:
         os.rename(found, folder)
@@ -82,6 +84,8 @@ def _start_save(folder: Path, replaced: tuple[str, ...]) -> Path:
     to (or, where the file system has none, copies of) ``folder``'s files other than ``replaced``."""
     if folder.exists() and not folder.is_dir():
         raise NotADirectoryError(f"{folder} is a file, not a checkpoint folder")
+    if Path.cwd().resolve().is_relative_to(folder):  # the swap would leave this process in a removed folder
+        raise ValueError(f"cannot write a checkpoint into {folder}: it holds the working folder; name a folder inside it")
     finish_interrupted_save(folder)
     for stale in _siblings(folder):
         shutil.rmtree(stale, ignore_errors=True)
@@ -94,6 +98,8 @@ def _start_save(folder: Path, replaced: tuple[str, ...]) -> Path:
             os.symlink(os.readlink(entry), new / entry.name)
         elif entry.is_dir():
             shutil.copytree(entry, new / entry.name, symlinks=True, copy_function=_link_or_copy)
+            for sub in [new / entry.name, *(p for p in (new / entry.name).rglob("*") if p.is_dir() and not p.is_symlink())]:
+                fsync_path(sub)  # the new folders' entries (the files themselves were on disk already)
         else:
             _link_or_copy(entry, new / entry.name)
     return new
