@@ -4,6 +4,7 @@ predictor folder that uses it."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -198,10 +199,12 @@ def test_head_json_round_trip_and_refusals():
         GroundingHead.from_json(head.locator, dict(meta, displaced_m=0.1))
     with pytest.raises(ValueError, match="format 2 is not supported .* fit the head again"):
         GroundingHead.from_json(head.locator, dict(meta, format_version=2))
-    with pytest.raises(ValueError, match="weights must have"):
+    with pytest.raises(ValueError, match=re.escape(f"head weights must have {n} entries, got shape (1,)")):
         make_head([0.0], 0.0)
-    with pytest.raises(ValueError, match="low and high must be"):
+    with pytest.raises(ValueError, match=re.escape(f"head low and high must be (2, {n}), got ({n},) and ({n},)")):
         make_head(np.zeros(n), 0.0, low=np.zeros(n), high=np.ones(n))
+    with pytest.raises(ValueError, match="^head low must be <= high everywhere$"):
+        make_head(np.zeros(n), 0.0, low=high, high=low)
     with pytest.raises(ValueError, match="rest must be a finite TCP position"):
         GroundingHead(head.locator, np.zeros(n), 0.0, head.low, head.high, [0.0, 0.0])
 
@@ -275,8 +278,10 @@ def test_a_predictor_with_a_head_scores_through_it(head_folder):
 
 def test_a_head_without_its_locator_is_a_clear_error(head_folder, tmp_path):
     shutil.copytree(head_folder, tmp_path / "h", ignore=shutil.ignore_patterns("locator"))
-    with pytest.raises(FileNotFoundError, match="locator"):
+    with pytest.raises(FileNotFoundError) as error:
         TMSPPredictor.from_pretrained(tmp_path / "h")
+    assert str(error.value) == (f"locator file {tmp_path / 'h' / 'locator' / 'locator.safetensors'} is missing "
+                                f"(expected locator.safetensors and locator.json)")
     meta = json.loads((tmp_path / "h" / "head.json").read_text())
     (tmp_path / "h" / "head.json").write_text(json.dumps(dict(meta, locator="../elsewhere")))
     with pytest.raises(ValueError, match="'locator' must lie inside .*, got '../elsewhere'"):
