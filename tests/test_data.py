@@ -207,6 +207,7 @@ LAYOUT_CASES = [
     ("instruction", lambda a: a[:2], "instruction holds 2 rows, expected one per scene (3)"),
     ("extrinsics", lambda a: np.concatenate([a, a[:1]]), "extrinsics holds 4 rows, expected one per scene (3)"),
     ("mode", lambda a: a[:11], "mode holds 11 rows, expected one per sample (12)"),
+    ("candidate", lambda a: a[0], "not a readable shard (Attempt to take len() of scalar dataset)"),
 ]
 
 

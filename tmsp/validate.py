@@ -6,8 +6,10 @@ as ``where: what (expected X, got Y)``), per-shard counts, problems and SHA-256,
 split, and how many shards had a checksum to verify. ``record_checksums(root)`` writes the checksums
 into the manifest of a dataset collected before the collector recorded them, if it validates.
 
-Found: a manifest that is missing, not JSON or of the wrong shape; shards it lists that are not on
-disk; ``.h5`` files on disk it does not list, and leftover ``.tmp`` files of interrupted writes;
+Found: a manifest that is missing, not JSON (nested too deeply included) or of the wrong shape;
+shard names that are not plain ``SPLIT-NAME.h5`` file names; shards it lists that are not on disk,
+or that resolve outside the folder (a symlink out: reported, not read); ``.h5`` files on disk it
+does not list, and leftover ``.tmp`` files of interrupted writes;
 shards that are truncated, corrupt or incomplete; arrays of the wrong shape or dtype (frames
 (H, W, 3) uint8, planned / executed (T, 8) float32 finite, actions (T, A) float32 finite, labels
 bool or 0/1, offsets that do not cut the flat arrays into samples); a frame size or action width
