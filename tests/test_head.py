@@ -199,6 +199,11 @@ def test_head_json_round_trip_and_refusals():
         GroundingHead.from_json(head.locator, dict(meta, displaced_m=0.1))
     with pytest.raises(ValueError, match="format 2 is not supported .* fit the head again"):
         GroundingHead.from_json(head.locator, dict(meta, format_version=2))
+    without_bias = {k: v for k, v in meta.items() if k != "bias"}
+    with pytest.raises(ValueError, match=re.escape("grounding head lacks ['bias']: fit the head again")):
+        GroundingHead.from_json(head.locator, without_bias)
+    with pytest.raises(ValueError, match=re.escape("grounding head lacks ['low.displaced', 'high.rest', 'high.displaced']")):
+        GroundingHead.from_json(head.locator, dict(meta, low={"rest": meta["low"]["rest"]}, high=[1.0]))
     with pytest.raises(ValueError, match=re.escape(f"head weights must have {n} entries, got shape (1,)")):
         make_head([0.0], 0.0)
     with pytest.raises(ValueError, match=re.escape(f"head low and high must be (2, {n}), got ({n},) and ({n},)")):

@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from tmsp.storage import SceneRecord, read_shard
+from tmsp.storage import SceneRecord, outside_folder, read_shard
 from tmsp.validate import load_manifest_checked, recorded_checksums
-from tmsp.validate_shard import check_checksum, outside_folder, split_of
+from tmsp.validate_shard import check_checksum, split_of
 
 SPLITS = ("train", "val", "test")
 
@@ -61,6 +61,16 @@ def verify_sha256(path: Path, expected: str) -> None:
                          f"another file in its place); restore it or collect it again")
 
 
+def read_dataset_shard(root: Path, manifest: dict[str, Any], name: str) -> list[SceneRecord]:
+    """The scenes of shard ``name`` of the dataset at ``root``: refused where it resolves outside the
+    folder, hashed first where ``manifest`` records its SHA-256, its layout checked as it is read."""
+    path = shard_path(root, name)
+    expected = recorded_checksums(manifest).get(name)
+    if expected is not None:
+        verify_sha256(path, expected)
+    return read_shard(path)
+
+
 class TMSPDataset(Dataset):
     """Samples of one split, held in memory (frames are stored once per scene).
 
@@ -78,14 +88,10 @@ class TMSPDataset(Dataset):
         self.manifest = load_manifest(root)
         self.scenes: list[SceneRecord] = []
         self.index: list[tuple[int, int]] = []  # (scene, sample) per item
-        checksums = recorded_checksums(self.manifest)
         for name in self.manifest["shards"]:
             if split_of(name) != split:
                 continue
-            path = shard_path(self.root, name)
-            if name in checksums:
-                verify_sha256(path, checksums[name])
-            for scene in read_shard(path):
+            for scene in read_dataset_shard(self.root, self.manifest, name):
                 for j in range(len(scene.samples)):
                     self.index.append((len(self.scenes), j))
                 self.scenes.append(scene)

@@ -190,6 +190,11 @@ class GroundingHead:
         if meta.get("features") != feature_names() or meta.get("displaced_m") != DISPLACED_M:
             raise ValueError(f"head features {meta.get('features')} (displaced beyond {meta.get('displaced_m')} m) differ "
                              f"from this code's {feature_names()} (beyond {DISPLACED_M} m)")
+        lacking = [k for k in ("weights", "bias", "rest") if k not in meta]
+        lacking += [f"{bound}.{s}" for bound in ("low", "high") for s in START_STATES
+                    if not isinstance(meta.get(bound), dict) or s not in meta[bound]]
+        if lacking:
+            raise ValueError(f"grounding head lacks {lacking}: fit the head again with scripts/fit_head.py")
         low = np.array([meta["low"][s] for s in START_STATES])
         high = np.array([meta["high"][s] for s in START_STATES])
         return cls(locator, meta["weights"], meta["bias"], low, high, meta["rest"])

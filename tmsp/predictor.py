@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tmsp.checkpoint import load_checkpoint, read_versioned_json
+from tmsp.checkpoint import load_checkpoint, pair_folder, read_versioned_json
 from tmsp.encoders import IMAGE_FEATURES
 from tmsp.features import trajectory_features, validate_trajectory
+from tmsp.storage import outside_folder
 from tmsp.vocabulary import Canonicalizer, read_vocabulary
 
 # Package data: found the same way in a repository checkout and in an installed wheel. A Path (not a
@@ -77,7 +78,8 @@ class TMSPPredictor:
         (``ensemble.json`` naming member checkpoint folders inside it); None: the shipped one.
         ``device``: where it runs ("cpu", "cuda", "cuda:1", ...)."""
         kwargs["device"] = device
-        folder = Path(DEFAULT_CHECKPOINT if path is None else path)
+        # A save killed between its two renames leaves the whole new pair under another name.
+        folder = pair_folder(DEFAULT_CHECKPOINT if path is None else path)
         kwargs.setdefault("vocabulary", read_vocabulary(folder))
         if (folder / ENSEMBLE_FILE).is_file():
             meta = read_ensemble(folder)
@@ -271,13 +273,12 @@ def read_head(folder: str | Path, name: str):
 
 def inside(folder: str | Path, name: object, what: str) -> Path:
     """``folder/name`` resolved (symlinks followed); ValueError unless it lies inside ``folder``."""
-    root = Path(folder).resolve()
     if not isinstance(name, str) or not name:
         raise ValueError(f"{what} must name a path inside {folder}, got {name!r}")
-    target = (root / name).resolve()
-    if not target.is_relative_to(root):
+    target = outside_folder(Path(folder), name)
+    if target is not None:
         raise ValueError(f"{what} must lie inside {folder}, got {name!r} (it resolves to {target})")
-    return target
+    return (Path(folder) / name).resolve()
 
 
 def read_ensemble(folder: str | Path) -> dict:

@@ -291,3 +291,9 @@ def file_sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(HASH_BLOCK), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def outside_folder(root: Path, name: str) -> Path | None:
+    """Where ``root/name`` resolves (symlinks followed) when that is outside ``root``; None when inside."""
+    target = (root / name).resolve()
+    return None if target.is_relative_to(root.resolve()) else target

@@ -35,7 +35,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from tmsp.storage import FORMAT_VERSION, SHA256_HEX, file_sha256, write_json_atomic
+from tmsp.storage import FORMAT_VERSION, SHA256_HEX, file_sha256, outside_folder, write_json_atomic
 from tmsp.validate_shard import (
     CHECKSUMS,
     COUNT_KEYS,
@@ -49,7 +49,6 @@ from tmsp.validate_shard import (
     check_shard_contents,
     expectations_from,
     is_count,
-    outside_folder,
     plural,
     short_error,
     split_of,

@@ -320,12 +320,6 @@ def split_of(name: str) -> str | None:
     return match["split"] if match and match["split"] in SPLITS else None
 
 
-def outside_folder(root: Path, name: str) -> Path | None:
-    """Where ``root/name`` resolves (symlinks followed) when that is outside ``root``; None when inside."""
-    target = (root / name).resolve()
-    return None if target.is_relative_to(root.resolve()) else target
-
-
 def _strings(ds) -> list[str]:
     return [v.decode() if isinstance(v, bytes) else str(v) for v in ds[()]]
 

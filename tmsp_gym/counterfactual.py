@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from tmsp.data import load_manifest
+from tmsp.data import load_manifest, read_dataset_shard
 from tmsp.encoders import TextEncoder
 from tmsp.features import save_counterfactuals
-from tmsp.storage import read_shard
 from tmsp_gym.envs.base import TaskSpec
 from tmsp_gym.instructions import pick_instruction, place_instruction, push_instruction
 from tmsp_gym.sim import DatasetEnvs, Snapshot, run_chunk
@@ -109,7 +108,7 @@ def dataset_counterfactuals(root: str | Path) -> dict[str, Any]:
     seeds, kinds, texts, scenes, without = [], [], [], 0, 0
     with DatasetEnvs(manifest) as envs:
         for name in manifest["shards"]:
-            for scene in read_shard(root / name):
+            for scene in read_dataset_shard(root, manifest, name):
                 alts = alternative_specs(envs[scene.env_id], scene.seed)
                 scenes += 1
                 without += not alts
@@ -152,7 +151,7 @@ def verify_by_replay(root: str | Path, max_samples: int, seed: int = 0) -> dict[
     settle = int(manifest.get("config", {}).get("settle_steps", 10))
     # what a replay needs of each success, not its scene's frame (the whole dataset would stay in memory)
     successes = [(scene.seed, scene.env_id, scene.instruction, s.mode, s.actions) for name in manifest["shards"]
-                 for scene in read_shard(root / name) for s in scene.samples if s.label]
+                 for scene in read_dataset_shard(root, manifest, name) for s in scene.samples if s.label]
     rng = np.random.default_rng(seed)
     chosen = rng.choice(len(successes), size=min(max_samples, len(successes)), replace=False)
     out: dict[str, Any] = dict(replayed=0, label_reproduced=0, alternatives={}, alternative_success={}, wrong=[])
