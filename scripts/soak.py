@@ -5,7 +5,7 @@ descriptors and threads.
     python scripts/soak.py --policy mypkg.policies:make_policy --decisions 2000 --episodes 100
 
 Exit code 1 when memory grows by more than --rss-tolerance-mb after warm-up, or descriptors or
-threads do not return to their warm-up count.
+threads end above their warm-up count (the line names which grew).
 """
 
 from __future__ import annotations
@@ -35,6 +35,11 @@ def main(argv=None) -> int:
     result.update(config=vars(a), **provenance())
     if a.json:
         write_json_atomic(a.json, result)
+    return 0 if report_verdicts(result) else 1
+
+
+def report_verdicts(result: dict) -> bool:
+    """Print one line per soak verdict in ``result``; whether every one is flat."""
     flat = True
     for name in ("decisions", "episodes"):
         v = result.get(f"{name}_verdict")
@@ -43,9 +48,9 @@ def main(argv=None) -> int:
         flat &= v["flat"]
         print(f"{name}: RSS {v['rss_after_warmup_mb']:.0f} -> {v['rss_final_mb']:.0f} MB after warm-up "
               f"(growth {v['rss_growth_mb']:+.1f} MB), fds {v['fds_after_warmup']} -> {v['fds_final']}, "
-              f"threads {v['threads_after_warmup']} -> {v['threads_final']}: {'flat' if v['flat'] else 'NOT flat'}")
-    return 0 if flat else 1
-
+              f"threads {v['threads_after_warmup']} -> {v['threads_final']}: "
+              f"{'flat' if v['flat'] else 'NOT flat (grew: ' + ', '.join(v['grew']) + ')'}")
+    return flat
 
 if __name__ == "__main__":
     sys.exit(run_main(main))

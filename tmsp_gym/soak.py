@@ -102,15 +102,19 @@ def trend(samples: list[dict], x_key: str, after: int, per: float) -> dict[str, 
 
 
 def verdict(samples: list[dict], x_key: str, after: int, per: float, tolerance_mb: float) -> dict[str, Any]:
-    """The trend plus whether memory, descriptors and threads stayed flat after warm-up."""
+    """The trend plus whether memory, descriptors and threads stayed flat after warm-up: ``grew``
+    names those that did not (``rss_mb`` grown by more than ``tolerance_mb``, ``fds`` or ``threads``
+    above their count after warm-up), ``flat`` is whether none did."""
     out: dict[str, Any] = trend(samples, x_key, after, per)
     kept = [s for s in samples if s[x_key] > after] or samples[-1:]
     out.update(
         fds_after_warmup=kept[0]["fds"], fds_final=kept[-1]["fds"],
         threads_after_warmup=kept[0]["threads"], threads_final=kept[-1]["threads"],
     )
-    out["flat"] = bool(out["rss_growth_mb"] <= tolerance_mb and out["fds_final"] <= out["fds_after_warmup"]
-                       and out["threads_final"] <= out["threads_after_warmup"])
+    grew = dict(rss_mb=out["rss_growth_mb"] > tolerance_mb, fds=out["fds_final"] > out["fds_after_warmup"],
+                threads=out["threads_final"] > out["threads_after_warmup"])
+    out["grew"] = [name for name, up in grew.items() if up]
+    out["flat"] = not out["grew"]
     return out
 
 
