@@ -118,39 +118,130 @@ def assert_checksums_are_the_files(root: Path) -> None:
     }
 
 
-def kill_at(cmd, delay_s: float) -> None:
-    """Start a collection and SIGKILL it ``delay_s`` seconds in (at once if it ends sooner)."""
-    proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    try:
-        proc.wait(timeout=delay_s)
-    except subprocess.TimeoutExpired:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
+POLL_S = 0.005  # how often the kill test looks at the output folder
 
 
-def test_sigkill_at_random_moments_then_resume_gives_the_same_dataset(tmp_path):
+class Watched:
+    """A collection in a subprocess, watched through its output folder and killed at a chosen moment.
+
+    The kill is a SIGSTOP first, so the folder can be checked with the collector frozen, then a
+    SIGKILL: what the check saw is exactly what the kill left."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.proc = subprocess.Popen(collect_cmd(out, **SMALL), cwd=REPO, stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def names(self) -> set[str]:
+        return set(os.listdir(self.out))
+
+    def listed(self) -> int:
+        """Shards the manifest lists (0 without one; it is replaced atomically, so always whole)."""
+        path = self.out / "manifest.json"
+        return len(json.loads(path.read_text())["shards"]) if path.exists() else 0
+
+    def wait(self, until, timeout_s: float = 300.0) -> float:
+        """Poll until ``until()`` holds; the monotonic time it was seen. Fails if the collector ends first."""
+        deadline = time.monotonic() + timeout_s
+        while not until():
+            assert self.proc.poll() is None, f"the collector ended (exit {self.proc.returncode}) before the kill"
+            assert time.monotonic() < deadline, "the collector made no progress"
+            time.sleep(POLL_S)
+        return time.monotonic()
+
+    def stop(self) -> None:
+        """SIGSTOP, returning once the collector is stopped (a signal lands asynchronously)."""
+        os.kill(self.proc.pid, signal.SIGSTOP)
+        stat = Path(f"/proc/{self.proc.pid}/stat")
+        while stat.read_text().rsplit(")", 1)[1].split()[0] != "T":
+            time.sleep(0.0005)
+
+    def resume(self) -> None:
+        os.kill(self.proc.pid, signal.SIGCONT)
+
+    def kill(self) -> None:
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait()
+
+
+def kill_in_start_up(out: Path, rng: np.random.Generator) -> None:
+    """Kill before the collector has written anything (imports and start-up take several seconds)."""
+    run = Watched(out)
+    moment = time.monotonic() + rng.uniform(0.3, 1.5)
+    run.wait(lambda: bool(run.names()) or time.monotonic() >= moment)
+    run.stop()
+    assert run.names() == set(), f"the collector wrote {run.names()} before the kill moment"
+    run.kill()
+
+
+def kill_inside_a_shard_write(out: Path, shards: list[str], rng: np.random.Generator) -> int:
+    """Kill while a shard drawn from the first two is being written (its .tmp exists); returns its
+    index. A kill that comes after the rename (the write takes ~10 ms) goes to the next shard."""
+    run = Watched(out)
+    for k in range(int(rng.integers(0, 2)), len(shards) - 1):
+        tmp = f"{shards[k]}.tmp"
+        run.wait(lambda tmp=tmp: tmp in run.names())
+        time.sleep(rng.uniform(0, 0.002))
+        run.stop()
+        if tmp in run.names():
+            run.kill()
+            names = run.names()
+            assert tmp in names and shards[k] not in names  # the kill landed inside the write
+            return k
+        run.resume()
+    run.kill()
+    raise AssertionError("no kill landed inside a shard write")
+
+
+def kill_between_shards(out: Path, done: int, shards: list[str], rng: np.random.Generator) -> int:
+    """Kill after the manifest lists ``listed`` shards (drawn: 1 or 2 more than ``done``) and before
+    the next shard's .tmp appears, at a drawn fraction of the previous shard's time; returns ``listed``."""
+    run = Watched(out)
+    listed = min(done + int(rng.integers(1, 3)), len(shards) - 1)
+    before = run.wait(lambda: run.listed() >= listed - 1)
+    since = run.wait(lambda: run.listed() >= listed)
+    moment = since + rng.uniform(0.05, 0.3) * (since - before)
+    run.wait(lambda: any(n.endswith(".h5.tmp") for n in run.names()) or time.monotonic() >= moment)
+    run.stop()
+    assert not [n for n in run.names() if n.endswith(".tmp")], "the next shard began before the kill moment"
+    assert run.listed() == listed and {n for n in run.names() if n.endswith(".h5")} == set(shards[:listed])
+    run.kill()
+    return listed
+
+
+def assert_what_a_kill_leaves_validates(out: Path) -> None:
     from tmsp.validate import validate_dataset
 
-    reference, killed = tmp_path / "ref", tmp_path / "killed"
-    t0 = time.time()
-    subprocess.run(collect_cmd(reference, 4), cwd=REPO, stdin=subprocess.DEVNULL, check=True,
-                   capture_output=True, timeout=600)
-    duration = time.time() - t0
+    report = validate_dataset(out, allow_incomplete=True)
+    assert report["ok"], report["problems"]
+    if (out / "manifest.json").exists():
+        assert_checksums_are_the_files(out)
+    else:
+        assert "no manifest yet: nothing complete" in report["summary"]
+
+
+def test_sigkill_at_moments_of_the_runs_progress_then_resume_gives_the_same_dataset(small_collection, tmp_path):
+    """Kills (a) in start-up, (b) inside a shard write, (c) between shards; each leaves a folder that
+    validates; the resumed run writes the uninterrupted reference's shards."""
+    from tmsp.validate import validate_dataset
+
+    reference, _ = small_collection
+    shards = json.loads((reference / "manifest.json").read_text())["shards"]  # in the order collected
+    killed = tmp_path / "killed"
+    killed.mkdir()
     rng = np.random.default_rng(0)
-    # Start-up (imports, shader compilation) is most of a short run: kill across all of it.
-    for delay in sorted(rng.uniform(0.2, 1.0, size=3) * duration):
-        kill_at(collect_cmd(killed, 4), delay)
-        if (killed / "manifest.json").exists():
-            report = validate_dataset(killed, allow_incomplete=True)
-            assert report["ok"], report["problems"]  # what a kill leaves validates
-            assert_checksums_are_the_files(killed)
-    resumed = subprocess.run(collect_cmd(killed, 4), cwd=REPO, stdin=subprocess.DEVNULL,
+    kill_in_start_up(killed, rng)
+    assert_what_a_kill_leaves_validates(killed)
+    done = kill_inside_a_shard_write(killed, shards, rng)
+    assert_what_a_kill_leaves_validates(killed)
+    kill_between_shards(killed, done, shards, rng)
+    assert_what_a_kill_leaves_validates(killed)
+    resumed = subprocess.run(collect_cmd(killed, **SMALL), cwd=REPO, stdin=subprocess.DEVNULL,
                              capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert not list(killed.glob("*.tmp"))
     report = validate_dataset(killed)
-    assert report["ok"] and report["checksums"] == dict(recorded=4, verified=4, shards=4)
+    assert report["ok"] and report["checksums"] == dict(recorded=6, verified=6, shards=6)
     assert_checksums_are_the_files(killed)
     assert shard_contents(killed) == shard_contents(reference)
 

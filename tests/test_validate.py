@@ -15,7 +15,7 @@ import pytest
 
 from tests.test_data import make_dataset
 from tests.test_storage import make_scenes
-from tmsp.storage import read_shard, write_shard
+from tmsp.storage import read_shard, write_json_atomic, write_shard
 from tmsp.validate import record_checksums, validate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -402,3 +402,52 @@ def test_the_decision_logs_optional_arrays_are_checked_where_present(copy, key, 
         del f[key]
         f["p_success"] = np.array([0.5, np.nan, 1.0, 0.0])
     assert problems(copy) == []
+
+
+def start_of_a_collection(root: Path) -> None:
+    """What a collector leaves when killed before its first manifest, written by the collector's own
+    code: its lock file (a dead holder's, as a SIGKILL leaves it), its config, and the first
+    manifest's temporary file cut short."""
+    from tmsp_gym.collect import LOCK_NAME
+    from tmsp_gym.fanout import driver_lock
+
+    root.mkdir()
+    with driver_lock(root / LOCK_NAME):
+        write_json_atomic(root / "collect_config.json", {"seed": 7})
+        (root / "manifest.json.tmp").write_text('{"format": "tmsp-')
+        kept = (root / LOCK_NAME).read_text()
+    (root / LOCK_NAME).write_text(kept)  # a SIGKILL leaves the lock
+
+
+def test_a_collection_before_its_first_manifest_is_valid_and_incomplete(tmp_path):
+    """With allow_incomplete (a collection running or killed), the start-up is valid: nothing is
+    complete and nothing is wrong, as at any later moment of a collection; resuming continues it.
+    Without it, the missing manifest is the problem (there is no dataset to train on)."""
+    root = tmp_path / "ds"
+    start_of_a_collection(root)
+    report = validate_dataset(root, allow_incomplete=True)
+    assert report["ok"] and report["problems"] == [] and report["shards"] == {} and report["splits"] == {}
+    assert report["summary"].startswith(f"{root}: OK; no manifest yet: nothing complete; 0/0 shards read, 0 samples")
+    only(root, "manifest.json", "missing")
+    for name in list(root.iterdir()):
+        name.unlink()
+    assert validate_dataset(root, allow_incomplete=True)["ok"]  # killed before its first write
+
+
+@pytest.mark.parametrize("stray", [TRAIN, f"{TRAIN}.tmp", "notes.txt"])
+def test_a_folder_without_manifest_holding_what_a_collector_never_leaves_there_is_invalid(tmp_path, stray):
+    """A collector writes its manifest before its first shard, so a shard (or its .tmp) beside no
+    manifest, or a file no collector writes, is not a collection starting: the manifest is missing."""
+    root = tmp_path / "ds"
+    start_of_a_collection(root)
+    (root / stray).write_bytes(b"x")
+    report = validate_dataset(root, allow_incomplete=True)
+    assert not report["ok"] and [p["message"] for p in report["problems"]] == [
+        "manifest.json: missing (expected a manifest written by collect_dataset.py, got no such file)"]
+
+
+def test_the_start_up_names_are_those_the_collector_writes():
+    from tmsp.validate import BEFORE_FIRST_MANIFEST
+    from tmsp_gym.collect import LOCK_NAME
+
+    assert {LOCK_NAME, "collect_config.json"} <= BEFORE_FIRST_MANIFEST

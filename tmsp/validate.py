@@ -18,6 +18,12 @@ failures), per task family and per failure mode that differ from the manifest's;
 SHA-256 differs from the one the manifest records (``shard_sha256``): a file changed after it was
 written, such as a flipped pixel byte, which no other check can see.
 
+A collection's start-up: a collector writes its manifest before its first shard, and before that
+only its lock file and config (``BEFORE_FIRST_MANIFEST``). With ``allow_incomplete``, a folder
+holding nothing else (or nothing: killed before its first write) is valid with nothing complete yet,
+as a collection running or killed at any later moment is; any other folder without a manifest (a
+shard there, or files a collector never writes) is not a collection and reports the missing manifest.
+
 Limit: a manifest without checksums (a dataset collected before they were recorded) is still
 valid; then a flipped byte inside raw array data is found only where it makes a value invalid (a
 NaN trajectory, a label that is not 0/1, offsets out of order), and the summary says how many
@@ -51,6 +57,11 @@ from tmsp.validate_shard import (
     split_of,
     type_name,
 )
+
+# What a collector writes before its first manifest (tmsp_gym.collect: the lock file, the config, and
+# the temporary files of their atomic writes and of the first manifest's).
+BEFORE_FIRST_MANIFEST = frozenset(
+    ("collect.lock", "collect_config.json", "collect_config.json.tmp", f"{MANIFEST}.tmp"))
 
 
 # ----- the manifest ----------------------------------------------------------------------------
@@ -247,12 +258,15 @@ def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[s
     """Check the dataset folder ``root``; returns a report (see the module docstring), never raises on bad data.
 
     ``allow_incomplete``: a manifest whose ``missing_shards`` is not empty (a collection still running)
-    is not itself a problem.
+    is not itself a problem, nor is a folder a collector left before its first manifest (valid, with
+    nothing complete: its summary says "no manifest yet").
     """
     t0 = time.perf_counter()
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root} is not a folder (expected a dataset folder with {MANIFEST})")
+    if allow_incomplete and before_first_manifest(root):
+        return _report(root, [], {}, None, {}, time.perf_counter() - t0, note="no manifest yet: nothing complete")
     manifest, problems = load_manifest_checked(root)
     counts: dict[str, ShardCounts] = {}
     shard_problems: dict[str, list[Problem]] = {}
@@ -276,6 +290,11 @@ def validate_dataset(root: str | Path, allow_incomplete: bool = False) -> dict[s
         unreadable = {n for n in manifest["shards"] if n not in counts}
         problems += check_counts(manifest, counts, unreadable) + check_seeds(counts)
     return _report(root, problems, counts, manifest, hashes, time.perf_counter() - t0)
+
+
+def before_first_manifest(root: Path) -> bool:
+    """Whether ``root`` holds no manifest and nothing but what a collector writes before its first one."""
+    return all(p.name in BEFORE_FIRST_MANIFEST for p in root.iterdir())
 
 
 def record_checksums(root: str | Path) -> dict[str, Any]:
@@ -303,7 +322,7 @@ def record_checksums(root: str | Path) -> dict[str, Any]:
 
 
 def _report(root: Path, problems: list[Problem], counts: dict[str, ShardCounts], manifest: dict[str, Any] | None,
-            hashes: dict[str, str], seconds: float) -> dict[str, Any]:
+            hashes: dict[str, str], seconds: float, note: str = "") -> dict[str, Any]:
     by_shard: dict[str, list[str]] = {}
     for p in problems:
         by_shard.setdefault(p.where, []).append(str(p))
@@ -320,7 +339,8 @@ def _report(root: Path, problems: list[Problem], counts: dict[str, ShardCounts],
     verdict = "OK" if not problems else f"INVALID, {plural(len(problems), 'problem')} in {plural(len(by_shard), 'file')}"
     per_split = f" ({per_split})" if per_split else ""
     checksums = dict(recorded=len(recorded_checksums(manifest)) if manifest else 0, verified=len(hashes), shards=len(names))
-    summary = (f"{root}: {verdict}; {len(counts)}/{len(names)} shards read, {samples} samples{per_split}, "
+    note = f"{note}; " if note else ""
+    summary = (f"{root}: {verdict}; {note}{len(counts)}/{len(names)} shards read, {samples} samples{per_split}, "
                f"{_checksum_note(**checksums)}, {seconds:.1f} s")
     return dict(root=str(root), ok=not problems, summary=summary, problems=[dict(asdict(p), message=str(p)) for p in problems],
                 shards=shards, splits=totals, checksums=checksums, seconds=seconds)
