@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 from dataclasses import asdict
 from pathlib import Path
 
@@ -223,6 +224,19 @@ def test_a_shard_that_raises_once_is_retried_and_the_manifest_is_complete(tmp_pa
     assert not (tmp_path / collect.LOCK_NAME).exists()
 
 
+@pytest.mark.parametrize("fail_times, done", [(2, True), (3, False)])
+def test_a_shard_is_collected_again_up_to_retries_times(tmp_path, monkeypatch, fail_times, done):
+    failures: list[str] = []
+    monkeypatch.setattr(collect, "collect_shard", fake_shard(failures, fail_times=fail_times))
+    cfg = CollectConfig(out=str(tmp_path), retries=2, **TINY)
+    if done:
+        assert collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))["manifest"]["complete"]
+    else:
+        with pytest.raises(RuntimeError, match="crashed in train-0000000-0000000.h5"):
+            collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))
+    assert failures == ["train-0000000-0000000.h5"] * fail_times  # 1 try + 2 retries at most
+
+
 def test_without_retries_a_failed_shard_ends_the_run_with_a_valid_partial_dataset(tmp_path, monkeypatch):
     failures: list[str] = []
     monkeypatch.setattr(collect, "collect_shard", fake_shard(failures, fail_times=1))
@@ -241,11 +255,15 @@ def test_a_second_driver_on_the_folder_is_refused(tmp_path, monkeypatch):
 
     monkeypatch.setattr(collect, "collect_shard", fake_shard())
     cfg = CollectConfig(out=str(tmp_path), **TINY)
-    with driver_lock(tmp_path / collect.LOCK_NAME):  # the first driver, still running
-        with pytest.raises(LockHeldError, match=f"pid {os.getpid()}"):
+    with driver_lock(tmp_path / collect.LOCK_NAME):  # the first driver, still running, writing a shard
+        (tmp_path / "train-0000000-0000000.h5.tmp").write_bytes(b"half a shard")
+        before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+        with pytest.raises(LockHeldError, match=f"pid {os.getpid()} on {socket.gethostname()}"):
             collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))
-        assert not list(tmp_path.glob("*.h5")) and not (tmp_path / "manifest.json").exists()  # nothing written
+        # Nothing written, nothing removed: the first driver's .tmp and lock are as they were.
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
     assert collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))["manifest"]["complete"]
+    assert not list(tmp_path.glob("*.tmp"))  # the next driver redoes a dead one's shard
 
 
 def test_the_cli_reports_a_held_lock_as_an_error(tmp_path, capsys):
@@ -263,12 +281,20 @@ def test_resuming_with_another_config_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(collect, "collect_shard", fake_shard())
     cfg = CollectConfig(out=str(tmp_path), **{**TINY, "split_scenes": (3, 1, 0)}, splits=("val",))
     collect.collect(cfg, CandidateSlotsFactory(cfg.candidates))  # the val shard only
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     for changed, message in [(dict(seed=1), "seed: 0 there, 1 here"),
                              (dict(settle_steps=5), "settle_steps: 10 there, 5 here"),
-                             (dict(candidates=("expert", "expert", "failure", "failure")), "candidates: ")]:
+                             (dict(split_scenes=(3, 2, 0)), "split_scenes: [3, 1, 0] there, [3, 2, 0] here"),
+                             (dict(env_ids=("TMSPPick-v1",)),
+                              "env_ids: ['TMSPPick-v1', 'TMSPPlace-v1', 'TMSPPush-v1'] there, ['TMSPPick-v1'] here"),
+                             (dict(candidates=("expert", "expert", "failure", "failure")),
+                              "candidates: ['expert', 'noise', 'failure', 'failure'] there, "
+                              "['expert', 'expert', 'failure', 'failure'] here")]:
         other = CollectConfig(**{**asdict(cfg), **changed})
-        with pytest.raises(ValueError, match=f"collected with another config \\({message}"):
+        with pytest.raises(ValueError) as refused:
             collect.collect(other, CandidateSlotsFactory(other.candidates))
+        assert f"collected with another config ({message}): resuming would mix two datasets" in str(refused.value)
+        assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # refused before writing
     # How a run goes is not what it collects: other workers, retries, splits and shard of n resume
     # (shard 0 of 3 is train-0 and the val shard already there: one shard to collect, in this process).
     same = CollectConfig(**{**asdict(cfg), "workers": 2, "retries": 0, "splits": ("train", "val"),
