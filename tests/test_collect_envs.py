@@ -85,9 +85,9 @@ def test_the_cli_builds_the_perturbed_planner_with_instructions_and_env_kwargs(t
     (["--policy", "motion_planner", "--env-kwargs", "[1]"], "--env-kwargs must be a JSON object, got [1]"),
 ])
 def test_the_cli_refuses_bad_policy_options(tmp_path, capsys, args, message):
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exited:
         parse_args(["--out", str(tmp_path), *args])
-    assert message in capsys.readouterr().err
+    assert exited.value.code == 2 and message in capsys.readouterr().err
 
 
 def fake_env(env_id: str, seed: int = 3, family: str | None = None, instruction: str | None = None):
@@ -165,3 +165,48 @@ def test_a_shard_whose_every_scene_lacks_a_plan_is_a_clear_error(tmp_path, monke
         collect.collect_shard(job, cfg, lambda e, r: None)
     assert str(error.value) == ("no scene of shard train-0000000-0000000.h5 had a plan (seeds [0]); "
                                 "collect with more --scenes-per-shard")
+
+
+class PlanlessSceneEnv:
+    """Just what ``collect_scene`` reads of an env (its observation is the scene seed)."""
+
+    def __init__(self):
+        self.unwrapped, self.spec, self.seed = self, SimpleNamespace(id="TMSPPick-v1"), None
+
+    def reset(self, seed):
+        self.seed = seed
+
+    def get_obs(self):
+        return self.seed
+
+    def close(self):
+        pass
+
+
+def test_a_policy_without_a_plan_skips_its_scene_in_the_real_shard_loop(tmp_path, monkeypatch):
+    """``NoProposalError`` from the policy, through the real ``collect_scene`` / ``collect_shard`` /
+    manifest: that scene alone is skipped and counted (the simulator replaced, nothing else)."""
+    from tmsp_gym.policy import Chunk, NoProposalError
+
+    monkeypatch.setattr(collect, "make_env", lambda env_id, **kwargs: PlanlessSceneEnv())
+    monkeypatch.setattr(collect, "render_frame", lambda env: (np.full((16, 16, 3), env.seed % 200, np.uint8),
+                                                             np.eye(3), np.eye(3, 4)))
+    monkeypatch.setattr(collect, "Snapshot", lambda env: SimpleNamespace(restore=lambda: None))
+    monkeypatch.setattr(collect, "get_family", lambda env: "pick")
+    monkeypatch.setattr(collect, "get_instruction", lambda env, instructions: "pick it")
+    monkeypatch.setattr(collect, "run_chunk", lambda env, actions, settle: (np.zeros((len(actions), 8), np.float32), True))
+    planless = 1  # the scene index whose policy finds no plan
+
+    def policy(env, rng):
+        def propose(obs, feedback=None):
+            if obs == planless:
+                raise NoProposalError("no plan")
+            return Chunk(np.zeros((4, 7), np.float32), np.zeros((4, 8), np.float32), "pd_ee_pose")
+        return SimpleNamespace(propose=propose)
+
+    cfg = CollectConfig(out=str(tmp_path), **{**TINY, "split_scenes": (3, 1, 0), "scenes_per_shard": 3})
+    summary = collect.collect(cfg, policy)
+    assert summary["timing"]["scenes_without_plan"] == 1 and summary["samples_collected"] == 3 * 4
+    manifest = summary["manifest"]
+    assert manifest["splits"]["train"]["scenes"] == 2 and manifest["splits"]["train"]["scenes_without_plan"] == 1
+    assert validate_dataset(tmp_path)["ok"]
