@@ -82,8 +82,9 @@ def test_cli_parses_camera_jitter_and_the_manifest_records_it(tmp_path, capsys):
     assert cfg.camera_jitter == CameraJitter(yaw_deg=(15, 20), pitch_deg=(15, 20), shift_m=(0.10, 0.13))
     recorded = write_manifest(cfg)["config"]["camera_jitter"]
     assert json.loads(json.dumps(recorded)) == dict(yaw_deg=[15, 20], pitch_deg=[15, 20], shift_m=[0.10, 0.13])
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exited:
         parse_args(["--out", str(tmp_path), "--camera-jitter", "15,15"])
+    assert exited.value.code == 2
     assert "--camera-jitter: camera jitter must be YAW,PITCH,SHIFT" in capsys.readouterr().err
 
 

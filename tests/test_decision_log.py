@@ -161,13 +161,15 @@ def test_a_folder_of_another_kind_is_refused(tmp_path):
     dataset.mkdir()
     (dataset / "manifest.json").write_text("{}")
     (dataset / "collect_config.json").write_text("{}")
-    with pytest.raises(LogFolderError, match="holds a collected dataset"):
+    with pytest.raises(LogFolderError, match=f"log_dir {dataset} holds a collected dataset"):
         make(dataset)
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")
-    with pytest.raises(LogFolderError, match="holds other files"):
+    with pytest.raises(LogFolderError, match=f"log_dir {other} holds other files"):
         DecisionLog(other)
+    assert sorted(p.name for p in dataset.iterdir()) == ["collect_config.json", "manifest.json"]  # untouched
+    assert [p.name for p in other.iterdir()] == ["notes.txt"]
     mixed = tmp_path / "mixed"
     DecisionLog(mixed)
     (mixed / "train-0000000-0000009.h5").write_text("")
@@ -176,10 +178,14 @@ def test_a_folder_of_another_kind_is_refused(tmp_path):
     assert (mixed / MARKER).is_file()
 
 
-@pytest.mark.parametrize("options, message", [(dict(log_every=0), "log_every"), (dict(log_split="dev"), "log_split")])
+@pytest.mark.parametrize("options, message", [
+    (dict(log_every=0), "Expect `log_every` >= 1 (an integer), got 0"),
+    (dict(log_split="dev"), "Expect `log_split` one of ('train', 'val', 'test'), got 'dev'"),
+])
 def test_bad_log_options_are_refused(options, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError) as refused:
         FilterConfig(log_dir="x", **options)
+    assert str(refused.value) == message
 
 
 def test_shards_without_the_optional_arrays_still_read_and_all_or_none_is_required(tmp_path):
@@ -206,3 +212,22 @@ def test_writers_open_at_once_claim_their_own_runs(tmp_path):
         log.close()
     assert sorted(p.name for p in tmp_path.glob("*.h5")) == ["train-log-0000-00000.h5", "train-log-0001-00000.h5"]
     assert validate_dataset(tmp_path)["ok"] and DecisionLog(tmp_path).run == 2
+
+
+def test_a_writer_claims_its_run_only_while_it_holds_the_folders_lock(tmp_path):
+    """Another writer holding the lock (as while it claims a run or writes) makes a new one wait:
+    so two writers never read the same run count."""
+    import threading
+
+    from tmsp_gym.decision_log import folder_lock
+
+    DecisionLog(tmp_path)  # run 0
+    claimed: list[int] = []
+    with folder_lock(tmp_path):
+        waiting = threading.Thread(target=lambda: claimed.append(DecisionLog(tmp_path).run))
+        waiting.start()
+        waiting.join(timeout=0.3)
+        assert waiting.is_alive() and claimed == []  # blocked on the lock, nothing claimed
+        assert json.loads((tmp_path / MARKER).read_text())["runs"] == 1
+    waiting.join(timeout=5)
+    assert claimed == [1]
