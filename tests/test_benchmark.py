@@ -246,10 +246,12 @@ def test_a_second_driver_on_the_same_log_is_refused(fake_predictor, tmp_path):
     from tmsp_gym.fanout import LockHeldError
 
     path = tmp_path / "r.json.episodes.jsonl"
-    Path(f"{path}.lock").write_text(json.dumps(dict(pid=os.getpid(), host=socket.gethostname())))  # a live driver
-    with pytest.raises(LockHeldError, match="being written by another driver"):
+    lock = Path(f"{path}.lock")
+    lock.write_text(json.dumps(dict(pid=os.getpid(), host=socket.gethostname())))  # a live driver
+    with pytest.raises(LockHeldError, match=f"being written by another driver: pid {os.getpid()} on {socket.gethostname()}"):
         run(log_path=path)
-    assert not path.exists()
+    assert not path.exists()  # nothing written
+    assert json.loads(lock.read_text()) == dict(pid=os.getpid(), host=socket.gethostname())  # the holder's lock stays
 
 
 def test_a_log_of_other_code_is_refused(fake_predictor, tmp_path, monkeypatch):

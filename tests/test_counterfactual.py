@@ -4,11 +4,13 @@ that a successful chunk fails under every alternative."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 import torch
 
+import tmsp.features
 from tests.test_data import make_dataset
 from tmsp.data import load_manifest
 from tmsp.features import (
@@ -107,20 +109,28 @@ def test_the_test_view_holds_only_the_negatives(tmp_path):
     assert len(neg["tensors"]["traj"]) == successes
 
 
-def test_missing_stale_or_malformed_sidecar_is_a_clear_error(tmp_path):
+def test_missing_stale_or_malformed_sidecar_is_a_clear_error(tmp_path, monkeypatch):
     make_dataset(tmp_path)
     feats = fake_features(tmp_path, "train")
-    with pytest.raises(FileNotFoundError, match="counterfactual_instructions.py"):
+    hint = f"run: python scripts/counterfactual_instructions.py --data {tmp_path}"
+    with pytest.raises(FileNotFoundError, match=f"is missing: counterfactual negatives needs it; {hint}"):
         with_counterfactuals(feats, tmp_path, "train")
     make_counterfactuals(tmp_path)
-    assert not list((tmp_path / "features").glob("*.tmp*"))  # written atomically
+    sidecar = tmp_path / "features" / COUNTERFACTUAL_FILE
+    assert not list((tmp_path / "features").glob("*.tmp*"))
+    written = sidecar.read_bytes()
     manifest = load_manifest(tmp_path)
     (tmp_path / "manifest.json").write_text(json.dumps({**manifest, "note": "changed"}))
-    with pytest.raises(ValueError, match="stale"):
+    with pytest.raises(ValueError, match=re.escape(f"manifest.json than {tmp_path}'s (stale); {hint}")):
         with_counterfactuals(feats, tmp_path, "train")
-    with pytest.raises(ValueError, match="one row each"):
+    with pytest.raises(ValueError, match="counterfactuals need one row each: 2 seeds, 1 kinds"):
         save_counterfactuals(tmp_path, [1, 2], ["a"], ["x", "y"], np.zeros((2, 3, 4)), np.zeros((2, 3), bool))
-    assert (tmp_path / "features" / COUNTERFACTUAL_FILE).is_file()  # the bad call left the old file
+    assert sidecar.read_bytes() == written  # the refused call left the old file
+    with monkeypatch.context() as m:  # killed between the write and the rename: the old file stays whole
+        m.setattr(tmsp.features.os, "replace", lambda *args: (_ for _ in ()).throw(OSError("killed")))
+        with pytest.raises(OSError, match="killed"):
+            save_counterfactuals(tmp_path, [1], ["a"], ["x"], np.zeros((1, 3, 4)), np.zeros((1, 3), bool))
+    assert sidecar.read_bytes() == written
 
 
 def test_counterfactual_metrics_count_rejections_below_the_threshold():

@@ -165,6 +165,8 @@ def test_train_tmsp_options_build_the_config_the_flags_always_meant():
 
 @pytest.mark.parametrize("args, message", [
     (["--init-from", "ckpt", "--dropout", "0.2"], "leave out --variant, --set and the model's options (given: ['dropout'])"),
+    (["--init-from", "ckpt", "--set", "dropout=0"], "leave out --variant, --set and the model's options (given: [])"),
+    (["--init-from", "ckpt", "--variant", "no_traj"], "leave out --variant, --set and the model's options (given: [])"),
     (["--variant", "grounded"], "argument --variant: invalid choice: 'grounded'"),
     (["--select-by", "f1"], "argument --select-by: invalid choice: 'f1'"),
 ])

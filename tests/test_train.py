@@ -289,5 +289,7 @@ def test_init_from_starts_at_the_checkpoints_weights(dataset, other_dataset, tmp
 
 def test_init_from_refuses_another_model_config(dataset, tmp_path):
     source = run(dataset, tmp_path / "source")["checkpoint"]
-    with pytest.raises(ValueError, match=r"model config differs in \['d_model'\]"):
+    there = ModelConfig.for_variant("full").d_model
+    with pytest.raises(ValueError) as refused:
         run(dataset, tmp_path / "tuned", init_from=source, model=ModelConfig.for_variant("full", d_model=32))
+    assert f"its model config differs in ['d_model'] ([{there}] there, [32] here)" in str(refused.value)
