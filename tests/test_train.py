@@ -208,7 +208,7 @@ def test_killed_then_resumed_run_equals_an_uninterrupted_one(dataset, uninterrup
     assert [step for step, _ in event_scalars(out)["val_loss"]] == list(range(EPOCHS))  # in the events too
 
 
-def test_resume_checks_the_config(dataset, uninterrupted, tmp_path):
+def test_resume_checks_the_config(dataset, uninterrupted, tmp_path, monkeypatch):
     reference, reference_out = uninterrupted
     out = tmp_path / "copy"
     out.mkdir()
@@ -216,6 +216,11 @@ def test_resume_checks_the_config(dataset, uninterrupted, tmp_path):
     (out / "last" / STATE_FILE).write_bytes((reference_out / "last" / STATE_FILE).read_bytes())
     with pytest.raises(ValueError, match=r"another train config; differing fields: lr \(saved 0.0003, now 0.001\)"):
         run(dataset, out, epochs=EPOCHS, patience=EPOCHS, lr=1e-3)
+    with monkeypatch.context() as m:  # the dataset's manifest changed since the state was saved
+        m.setattr(tmsp.train, "manifest_hash", lambda root: "c" * 64)
+        with pytest.raises(ValueError, match=r"the datasets changed since it was saved \(manifest sha256 expected "
+                                             r"\['[0-9a-f]{64}'\], got \['c{64}'\]\)"):
+            run(dataset, out, epochs=EPOCHS, patience=EPOCHS)
     # A finished run resumes with nothing left to train (threads may differ), and ends the same.
     again = run(dataset, out, epochs=EPOCHS, patience=EPOCHS, num_threads=2)
     assert again["best_epoch"] == reference["best_epoch"] and log_rows(out) == []  # no epoch was re-run
