@@ -277,3 +277,34 @@ def test_only_given_options_reach_the_namespace_and_the_help_keeps_the_defaults(
     a = p.parse_args(["--seed", "1", "--no-use-image"])
     assert not hasattr(a, "d_model") and a.use_image is False and a.seed == 1
     assert config_from_args(Renamed, a, d_model=8) == Renamed(d_model=8, use_image=False)  # the rest: defaults
+
+
+def test_library_code_never_prints_nor_configures_logging():
+    """Only scripts talk to the user: no ``print(...)``, ``logging.basicConfig(...)`` or root-logger
+    set-up in tmsp, tmsp_gym or agents, except the scripts' own helper ``tmsp.cli.setup_logging``."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    found = []
+    for path in sorted(p for package in ("tmsp", "tmsp_gym", "agents") for p in (root / package).rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        allowed = {id(n) for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and f.name == "setup_logging"
+                   and path.name == "cli.py" for n in ast.walk(f)}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and id(node) not in allowed:
+                func = node.func
+                name = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else ""
+                if name in ("print", "basicConfig") or (name == "getLogger" and not node.args):
+                    found.append(f"{path.relative_to(root)}:{node.lineno} {name}")
+    assert found == []
+
+
+def test_make_test_runs_ruff_over_every_package_and_mypy_before_pytest():
+    recipe = Path(__file__).resolve().parents[1].joinpath("Makefile").read_text().split("\ntest:", 1)[1].split("\n\n")[0]
+    lines = [line.strip() for line in recipe.splitlines()[1:]]
+    assert lines[:2] == ["$(PY) -m ruff check tmsp tmsp_gym agents scripts tests", "$(PY) -m mypy"]
+    assert lines[2].startswith("$(PY) -m pytest")
+    import tomllib
+
+    mypy = tomllib.loads(Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text())["tool"]["mypy"]
+    assert mypy["files"] == ["tmsp", "tmsp_gym", "agents", "scripts"]
