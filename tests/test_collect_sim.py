@@ -118,7 +118,7 @@ def assert_checksums_are_the_files(root: Path) -> None:
     }
 
 
-POLL_S = 0.005  # how often the kill test looks at the output folder
+POLL_S = 0.005  # how often the kill test looks at the output folder (1 ms while a shard write is awaited)
 
 
 class Watched:
@@ -140,13 +140,13 @@ class Watched:
         path = self.out / "manifest.json"
         return len(json.loads(path.read_text())["shards"]) if path.exists() else 0
 
-    def wait(self, until, timeout_s: float = 300.0) -> float:
+    def wait(self, until, poll_s: float = POLL_S, timeout_s: float = 300.0) -> float:
         """Poll until ``until()`` holds; the monotonic time it was seen. Fails if the collector ends first."""
         deadline = time.monotonic() + timeout_s
         while not until():
             assert self.proc.poll() is None, f"the collector ended (exit {self.proc.returncode}) before the kill"
             assert time.monotonic() < deadline, "the collector made no progress"
-            time.sleep(POLL_S)
+            time.sleep(poll_s)
         return time.monotonic()
 
     def stop(self) -> None:
@@ -180,8 +180,8 @@ def kill_inside_a_shard_write(out: Path, shards: list[str], rng: np.random.Gener
     run = Watched(out)
     for k in range(int(rng.integers(0, 2)), len(shards) - 1):
         tmp = f"{shards[k]}.tmp"
-        run.wait(lambda tmp=tmp: tmp in run.names())
-        time.sleep(rng.uniform(0, 0.002))
+        run.wait(lambda tmp=tmp: tmp in run.names(), poll_s=0.001)  # the write lasts ~10 ms
+        time.sleep(rng.uniform(0, 0.001))
         run.stop()
         if tmp in run.names():
             run.kill()
