@@ -71,6 +71,9 @@ def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):
     first, second = json.loads(out.read_text()), json.loads(again.read_text())
     assert counts(first) == counts(second)
     assert first["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"] == second["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"]
+    # Every proposal's p_success and outcome, of every cell and mode, equal
+    proposals = [{cell: data["proposals"] for cell, data in run["cells"].items()} for run in (first, second)]
+    assert proposals[0] == proposals[1] and all(proposals[0][c][m]["p"] for c in proposals[0] for m in proposals[0][c])
 
 
 def test_a_run_cut_short_resumes_to_the_same_counts(first_run, tmp_path):
