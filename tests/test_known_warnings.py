@@ -41,6 +41,7 @@ def test_cuda_fallback_dropped_with_a_vulkan_driver_and_explained_once(ms_logger
         assert not ms_logger.filter(record(FALLBACK))
         assert not ms_logger.filter(record(FALLBACK))
     assert len(caplog.records) == 1 and "/some/icd.json" in caplog.records[0].getMessage()
+    assert caplog.records[0].levelno == logging.INFO  # explained at INFO: quiet unless -v
 
 
 def test_cuda_fallback_kept_without_a_driver(ms_logger, monkeypatch):
