@@ -9,13 +9,18 @@ each on two cores).
 
 from __future__ import annotations
 
+import argparse
 import ast
+import importlib
+import re
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
+
+from tmsp import cli
 
 REPO = Path(__file__).resolve().parent.parent
 SCRIPTS = sorted(p for p in (REPO / "scripts").glob("*.py") if not p.name.startswith("_"))
@@ -78,6 +83,41 @@ def test_help_exits_0_and_shows_defaults(help_runs, script):
         assert "default" in r.stdout
     if script.name in FAST_HELP:
         assert not imported & set(HEAVY_MODULES), f"--help imports {sorted(imported & set(HEAVY_MODULES))}"
+
+
+def parser_of(script: Path, monkeypatch) -> argparse.ArgumentParser:
+    """The parser ``script``'s main builds (through ``tmsp.cli.make_parser``, captured as it is made)."""
+    module = importlib.import_module(f"scripts.{script.stem}")
+    made = []
+
+    def capture(*args, **kwargs):
+        made.append(cli.make_parser(*args, **kwargs))
+        return made[-1]
+
+    assert getattr(module, "make_parser", None) is cli.make_parser, f"{script.name} must build its parser with tmsp.cli.make_parser"
+    monkeypatch.setattr(module, "make_parser", capture)
+    with pytest.raises(SystemExit):
+        module.main(["--help"])
+    return made[-1]
+
+
+def shows_its_default(action: argparse.Action, help_text: str) -> bool:
+    """Whether the formatted help names ``action``'s default, where it has one a user can type."""
+    flag = action.nargs == 0 and not isinstance(action, argparse.BooleanOptionalAction)
+    if action.default in (None, argparse.SUPPRESS) or flag or action.default in ((), []):
+        return True
+    if "default" in (action.help or ""):  # a help that describes its default itself (the shipped one, ...)
+        return True
+    shown = cli.shown_default(action.default).replace("%%", "%")
+    return f"(default: {shown})" in help_text
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_help_names_the_default_of_every_option_that_has_one(script, monkeypatch, capsys):
+    parser = parser_of(script, monkeypatch)
+    capsys.readouterr()
+    help_text = re.sub(r"-\s+", "-", " ".join(parser.format_help().split()))  # argparse wraps at spaces and hyphens
+    assert [a.dest for a in parser._actions if not shows_its_default(a, help_text)] == []
 
 
 def one_error_line(r: subprocess.CompletedProcess) -> str:
