@@ -124,17 +124,17 @@ def write_operating_point(checkpoint: str, devs: list[tuple[str, dict]], result:
 
 
 def describe(result: RiskControlResult, sources: list[dict[str, Any]]) -> str:
-    """What was chosen, on what, with what it did on the calibration proposals."""
+    """On what it was chosen, what it did on the calibration proposals, and last what was chosen."""
     used = ", ".join(f"blocks {s['blocks']} ({s['mode']} mode, {s['proposals']} proposals)" for s in sources)
     cut = result.failure_rejection_rate
     return (f"calibration: {used}; {result.successes} would succeed, {result.failures} would fail\n"
-            f"chosen: threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} "
-            f"({result.valid_points} of {result.tested_points} points valid)\n"
             f"on the calibration proposals: {result.false_rejection_rate:.1%} false rejections "
             f"({result.false_rejections}/{result.successes}, p = {result.p_value:.3g}), "
             f"{'-' if cut is None else f'{cut:.0%}'} of failures rejected\n"
             f"guarantee: false-rejection rate <= {result.alpha:g} with probability >= {result.confidence:g}, "
-            "for episodes exchangeable with these")
+            "for episodes exchangeable with these\n"
+            f"chosen: threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} "
+            f"({result.valid_points} of {result.tested_points} points valid)")
 
 
 def main(argv=None) -> int:

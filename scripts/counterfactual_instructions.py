@@ -43,7 +43,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.json:
         write_json_atomic(a.json, reports)
     wrong = sum(sum(r.get("alternative_success", {}).values()) for r in reports)
+    print(summary_line(reports, wrong) + (f" -> {a.json}" if a.json else ""))
     return 1 if wrong else 0
+
+
+def summary_line(reports: list[dict], wrong: int) -> str:
+    """What the run did over every dataset, in one line."""
+    n = f"{len(reports)} dataset{'s' * (len(reports) != 1)}"
+    if "replayed" in reports[0]:
+        replayed = sum(r["replayed"] for r in reports)
+        reproduced = sum(r["label_reproduced"] for r in reports)
+        return (f"counterfactual_instructions: {replayed} successes replayed in {n}, {reproduced} reproduced; "
+                f"{wrong} alternatives succeed too")
+    alternatives = sum(r["alternatives"] for r in reports)
+    return f"counterfactual_instructions: {alternatives} alternatives for {sum(r['scenes'] for r in reports)} scenes in {n}"
 
 
 if __name__ == "__main__":

@@ -46,7 +46,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(json.dumps(report, indent=1))
     if a.json:
         write_json_atomic(a.json, report)
+    print(summary_line(report, a.json))
     return 0
+
+
+def summary_line(report: dict, json_path: str | None) -> str:
+    """The figures of all scenes in one line: family accuracy and, per map, top-cell accuracy and median error."""
+    every = report["all"]
+    maps = [f"{name} cell {m['cell_accuracy']:.3f}, median {m['median_px']:.1f} px"
+            for name in ("target", "destination") if (m := every[name])["labels"]]
+    return (f"eval_locator: {report['count']} scenes, family {every['family_accuracy']:.3f}; {'; '.join(maps)}"
+            + (f" -> {json_path}" if json_path else ""))
 
 
 if __name__ == "__main__":

@@ -87,13 +87,14 @@ def main(argv=None) -> int:
                            "all": {"n": int(len(result["labels"])), **_metrics(result["in_vocabulary"], result["labels"])},
                            "classes": {c: class_report(result, c) for c in CLASSES}, **provenance()}
     write_json_atomic(a.json, out)
-    print(f"all n={out['all']['n']} accuracy {out['all']['accuracy']:.3f} AUROC {out['all']['auroc']:.3f}")
     for c, r in out["classes"].items():
         line = f"  {c:<7} n={r['n']:<4} in-vocabulary {r['in_vocabulary']['accuracy']:.3f}/{r['in_vocabulary']['auroc']:.3f}"
         for s in SETTINGS:
             line += (f"  {s} {r[s]['accuracy']:.3f}/{r[s]['auroc']:.3f} (drop {r[s]['accuracy_drop']['drop']:+.3f}, "
                      f"{r[s]['auroc_drop']['drop']:+.3f})")
         print(line)
+    print(f"eval_vocabulary: all n={out['all']['n']} accuracy {out['all']['accuracy']:.3f} "
+          f"AUROC {out['all']['auroc']:.3f} -> {a.json}")
     return 0
 
 

@@ -35,7 +35,10 @@ def main(argv=None) -> int:
     result.update(config=vars(a), **provenance())
     if a.json:
         write_json_atomic(a.json, result)
-    return 0 if report_verdicts(result) else 1
+    flat = report_verdicts(result)
+    print(f"soak: {cfg.decisions} decisions, {cfg.episodes} episodes: {'flat' if flat else 'NOT flat'}"
+          + (f"; results in {a.json}" if a.json else ""))
+    return 0 if flat else 1
 
 
 def report_verdicts(result: dict) -> bool:

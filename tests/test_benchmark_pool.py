@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp_gym.bench_report import markdown_table, report_cells
+from tests.script_output import last_line
+from tmsp_gym.bench_report import markdown_table, rate, report_cells
 from tmsp_gym.benchmark import BenchConfig, config_dict, pool_runs
 
 MODES = ("off", "reject")
@@ -131,4 +132,10 @@ def test_pool_eval_filter_writes_the_pool_and_checks_the_bound_again(tmp_path, c
     assert pooled["bound"]["modes"]["reject"] == dict(
         false_rejection_rate=vs["false_rejection_rate"], interval=vs["false_rejection_rate_ci"],
         bound_held=vs["false_rejection_rate"] <= 0.1, upper_within_alpha=vs["false_rejection_rate_ci"][1] <= 0.1)
-    assert "pool_eval_filter: 2 runs, 5 episodes" in capsys.readouterr().out
+    modes = [m for m in whole["config"]["modes"] if m != "off"]
+    assert modes, whole["config"]["modes"]
+    per_mode = [f"{m}: wasted cut {rate(v['wasted_execution_reduction'], v['wasted_execution_reduction_ci'])}, "
+                f"false rejections {rate(v['false_rejection_rate'], v['false_rejection_rate_ci'])}"
+                for m in modes for v in [whole["pooled"][m]["vs_off"]]]
+    assert last_line(capsys.readouterr().out) == "; ".join(
+        ["pool_eval_filter: 2 runs, 5 episodes per task and policy", *per_mode]) + f" -> {tmp_path / 'pooled.json'}"

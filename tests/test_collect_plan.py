@@ -16,6 +16,7 @@ import tmsp_gym.collect as collect
 import tmsp_gym.collect_manifest as collect_manifest
 from agents.factories import CandidateSlotsFactory, LeadInFactory
 from scripts.collect_dataset import parse_args, policies_for
+from tests.script_output import last_line
 from tests.test_storage import make_scenes
 from tmsp.storage import write_shard
 from tmsp.validate import validate_dataset
@@ -325,3 +326,17 @@ def test_cli_parses_backend_address_and_retries(tmp_path):
     cfg = parse_args(["--out", str(tmp_path), "--backend", "ray", "--address", "auto", "--retries", "1", "--workers", "3"])
     assert (cfg.backend, cfg.address, cfg.retries, cfg.workers) == ("ray", "auto", 1, 3)
     assert parse_args(["--out", str(tmp_path)]).backend == "local"
+
+
+def test_the_cli_ends_with_one_summary_line(tmp_path, monkeypatch, capsys):
+    from scripts.collect_dataset import main
+
+    monkeypatch.setattr(collect, "collect_shard", fake_shard())
+    assert main(["--out", str(tmp_path), "--scenes", "10", "--scenes-per-shard", "4", "--camera-size", "16",
+                 "--no-progress"]) == 0
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    n = {s: manifest["splits"][s]["samples"] for s in ("train", "val", "test")}
+    assert n == dict(train=32, val=4, test=4)  # 10 scenes split 8/1/1, 4 candidates each
+    assert last_line(capsys.readouterr().out) == (  # 18 of the fake labels (drawn with seed 3) are successes
+        "collected 40 samples in 4 shards (0 already done); success 0.45; "
+        f"dataset: train {n['train']}, val {n['val']}, test {n['test']}; complete=True")

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import tmsp.features
+from tests.script_output import last_line
 from tests.test_data import make_dataset
 from tmsp.data import load_manifest
 from tmsp.features import (
@@ -233,8 +234,10 @@ def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(tm
     script = [sys.executable, str(repo / "scripts" / "counterfactual_instructions.py"), "--data", str(out)]
     done = subprocess.run(script, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    report_line, summary_line = done.stdout.strip().splitlines()  # the dataset's report, then the run's summary
+    summary = json.loads(report_line)
     assert summary["scenes"] == 2 and summary["alternatives"] >= 2 and summary["scenes_without"] == 0
+    assert summary_line == f"counterfactual_instructions: {summary['alternatives']} alternatives for 2 scenes in 1 dataset"
     with np.load(out / "features" / COUNTERFACTUAL_FILE) as z:
         assert z["text"].shape == (summary["alternatives"], WIDTH, DIM) and z["text_mask"][:, 0].all()
     report = tmp_path / "verify.json"
@@ -245,6 +248,8 @@ def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(tm
     successes = sum(s.label for name in load_manifest(out)["shards"] for s in _samples(out / name))
     assert got["replayed"] == got["label_reproduced"] == successes > 0
     assert sum(got["alternatives"].values()) >= successes and got["wrong"] == []
+    assert last_line(done.stdout) == (f"counterfactual_instructions: {successes} successes replayed in 1 dataset, "
+                                      f"{successes} reproduced; 0 alternatives succeed too -> {report}")
 
 
 def _samples(path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.script_output import last_line
 from tests.test_predictor import inputs
 from tmsp.checkpoint import save_checkpoint
 from tmsp.config import ModelConfig
@@ -107,7 +108,7 @@ def test_members_that_read_the_trajectory_differently_are_refused(tmp_path):
         TMSPPredictor.from_pretrained(ensemble(tmp_path / "ens", [a, b]))
 
 
-def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path):
+def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path, capsys):
     from scripts.make_ensemble import main
     from tests.test_data import make_dataset
     from tmsp.cli import run_main
@@ -122,6 +123,9 @@ def test_make_ensemble_fits_a_threshold_and_writes_a_whole_folder(tmp_path):
     meta = json.loads((out / ENSEMBLE_FILE).read_text())
     assert meta["members"] == ["members/0", "members/1"] and 0.0 <= meta["threshold"] <= 1.0
     assert meta["metrics"]["val"]["n"] == 4 and meta["metrics"]["test"]["n"] == 4
+    test = meta["metrics"]["test"]
+    assert last_line(capsys.readouterr().out) == (f"wrote {out}: 2 members, threshold {meta['threshold']:.3f}; "
+                                                  f"test accuracy {test['accuracy']:.3f} AUROC {test['auroc']:.3f}")
     assert not (tmp_path / "ens.tmp").exists()
     assert TMSPPredictor.from_pretrained(out).threshold == meta["threshold"]
     assert run_main(main, args) == 2  # the folder exists: refused, untouched

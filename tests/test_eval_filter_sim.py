@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from scripts.eval_filter import summary_line
+from tests.script_output import last_line
 from tmsp_gym.bench_log import log_path_for
 
 pytestmark = pytest.mark.sim
@@ -42,6 +44,7 @@ def test_eval_filter_smoke(first_run):
     run, out, curve = first_run
     assert "| task / policy | mode |" in run.stdout and "eval_filter (dev, blocks [0]):" in run.stdout
     result = json.loads(out.read_text())
+    assert last_line(run.stdout) == summary_line(result)  # the written result's summary, printed last
     assert result["role"] == "dev" and result["blocks"] == [0] and result["errors"] == 0
     assert len(log_path_for(out).read_text().splitlines()) == 1 + 2 * 3 * 2  # header + one line per episode
     assert curve.stat().st_size > 1000

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.script_output import last_json
 from tests.test_ensemble import CAMERA, checkpoint, ensemble
 from tests.test_predictor import inputs
 from tmsp.features import project_to_camera
@@ -337,7 +338,7 @@ def test_every_way_out_of_the_folder_is_refused_for_the_head_and_its_locator(hea
     assert read_head(outside, "head.json").weights.shape == (len(feature_names()),)  # what it names would load
 
 
-def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path):
+def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(tmp_path, capsys):
     from scripts.fit_head import main as fit_head
     from tests.test_data import make_dataset
     from tmsp.cli import run_main
@@ -359,6 +360,9 @@ def test_fit_head_script_writes_a_predictor_folder_that_scores_through_the_head(
     assert written == [(tmp_path / "h.tmp" / "head.json", False), (tmp_path / "h.tmp" / "ensemble.json", False)]
     assert not (tmp_path / "h.tmp").exists()
     head = json.loads((tmp_path / "h" / "head.json").read_text())
+    summary = last_json(capsys.readouterr().out)
+    meta = json.loads((tmp_path / "h" / "ensemble.json").read_text())
+    assert summary == dict(out=str(tmp_path / "h"), l2=head["l2"], test=meta["head_metrics"])
     assert head["fit_chunks"] == 16 and head["locator_metrics"] == dict(note="m")  # train 12 + val 4
     assert head["rest_from"] == [str(tmp_path / "ds")] and len(head["rest"]) == 3
     assert len(head["weights"]) == len(feature_names()) and head["format_version"] == HEAD_VERSION

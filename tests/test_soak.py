@@ -15,6 +15,7 @@ import pytest
 
 import scripts.soak
 from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, chunk
+from tests.script_output import last_line
 from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 from tmsp_gym.soak import SoakConfig, process_resources, soak_decisions, soak_episodes, verdict
 
@@ -138,9 +139,10 @@ def test_the_script_exits_1_when_a_verdict_is_not_flat(monkeypatch, capsys, tmp_
     monkeypatch.setattr(scripts.soak, "run_soak", fake_run_soak(grew))
     out = tmp_path / "soak.json"
     assert scripts.soak.main(["--decisions", "30", "--warmup", "5", "--episodes", "0", "--json", str(out)]) == status
-    printed = capsys.readouterr().out
-    assert printed.startswith("decisions: RSS 1000 -> ")
-    assert printed.rstrip().endswith("flat" if grew is None else f"NOT flat (grew: {grew})")
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 2 and printed[0].startswith("decisions: RSS 1000 -> ")
+    assert printed[0].endswith("flat" if grew is None else f"NOT flat (grew: {grew})")
+    assert printed[-1] == f"soak: 30 decisions, 0 episodes: {'flat' if grew is None else 'NOT flat'}; results in {out}"
     assert json.loads(out.read_text())["decisions_verdict"]["flat"] is (grew is None)
 
 
@@ -158,6 +160,7 @@ def test_soak_script_runs_on_the_real_sim(tmp_path):
     )
     assert done.returncode == 0, done.stdout + done.stderr[-3000:]  # 0: memory, descriptors and threads flat
     assert "decisions: RSS" in done.stdout and "episodes: RSS" in done.stdout
+    assert last_line(done.stdout) == f"soak: 20 decisions, 4 episodes: flat; results in {out}"
     result = json.loads(out.read_text())
     assert [s["decisions"] for s in result["decisions"]] == [4, 8, 12, 16, 20]
     assert [s["episodes"] for s in result["episodes"]] == [1, 2, 3, 4]
