@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,7 @@ from agents.bc import (
     train_bc,
     untried_cells,
 )
+from tests.script_output import last_line
 
 K = np.array([[110.0, 0, 64], [0, 110.0, 64], [0, 0, 1]])
 E = np.array([[0.0, -1, 0, 0.1], [-0.6, 0, -0.8, 0.2], [0.8, 0, -0.6, 0.6]])  # a camera looking down at the table
@@ -55,6 +58,22 @@ def test_training_lowers_the_loss_and_the_checkpoint_round_trips(tmp_path):
         torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0)
     with pytest.raises(FileNotFoundError, match="no BC checkpoint"):
         load_bc(tmp_path / "missing")
+
+
+def test_the_script_ends_with_its_held_out_summary(tmp_path, monkeypatch, capsys):
+    import agents.bc
+    import scripts.train_bc
+
+    held_out = {"TMSPPick-v1": dict(success_rate=0.5, target_error_m_median=0.0123, scenes=2)}
+    monkeypatch.setattr(agents.bc, "collect_bc_data", lambda env_ids, seeds, progress: fake_data())  # no simulator
+    monkeypatch.setattr(scripts.train_bc, "evaluate_bc", lambda net, env_ids, seeds, progress: held_out)
+    out = tmp_path / "bc"
+    assert scripts.train_bc.main(["--out", str(out), "--scenes", "1", "--eval-scenes", "1", "--epochs", "1",
+                                  "--batch-size", "3", "--no-progress"]) == 0
+    seconds = json.loads((out / "metrics.json").read_text())["seconds"]
+    assert last_line(capsys.readouterr().out) == (f"BC policy -> {out} ({seconds:.0f} s); "
+                                                  "held out: TMSPPick-v1: 0.50 success, 1.2 cm")
+    load_bc(out)
 
 
 def test_bad_config_is_refused():

@@ -8,6 +8,7 @@ import pytest
 
 from scripts.choose_threshold import dev_blocks
 from scripts.choose_threshold import main as choose
+from tests.script_output import last_line
 from tmsp.cli import run_main
 from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE, TMSPPredictor
 from tmsp_gym.benchmark import EVAL_SEED_BASE, SEEDS_PER_BLOCK
@@ -61,10 +62,13 @@ def test_the_choice_is_risk_control_on_the_reject_proposals_of_all_runs(tmp_path
     assert json.loads((ckpt / ENSEMBLE_FILE).read_text()) == before
     expected = choose_operating_point(calibration_of(runs, "reject"), RiskControlConfig(alpha=0.1, confidence=0.9))
     out = capsys.readouterr().out
-    assert f"threshold {expected.threshold:.2f}, raise per failure {expected.raise_per_failure:g}" in out
+    assert last_line(out) == (f"chosen: threshold {expected.threshold:.2f}, raise per failure "
+                              f"{expected.raise_per_failure:g} ({expected.valid_points} of {expected.tested_points} points valid)")
     assert "blocks [1, 2] (reject mode, 800 proposals), blocks [3] (reject mode, 800 proposals)" in out
 
     assert choose(["--dev", *devs, "--checkpoint", str(ckpt), "--write"]) == 0
+    assert last_line(capsys.readouterr().out) == (f"wrote threshold {expected.threshold:.2f}, raise per failure "
+                                                  f"{expected.raise_per_failure:g} into {ckpt / ENSEMBLE_FILE}")
     meta = json.loads((ckpt / ENSEMBLE_FILE).read_text())
     assert (meta["threshold"], meta["raise_per_failure"]) == (expected.threshold, expected.raise_per_failure)
     assert meta["threshold_validation"] == before["threshold"]

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from tests.fakes import FakeAdapter, FakeChunkEnv, FakePredictor, chunk, fake_frame
+from tests.script_output import last_line
 from tmsp.holdout import HOLDOUT_EVERY, episode_part, held_out_scenes, is_held_out, needs_holdout
 from tmsp_gym.filter import TMSPSafetyFilter
 from tmsp_gym.filter_core import FilterConfig
@@ -57,7 +58,7 @@ def test_a_log_without_a_held_out_episode_is_a_clear_error(tmp_path):
         episode_part(feats, tmp_path, held_out=True)
 
 
-def test_a_shipped_member_fine_tunes_on_a_decision_log(tmp_path):
+def test_a_shipped_member_fine_tunes_on_a_decision_log(tmp_path, capsys):
     from scripts.train_tmsp import main
 
     log_episodes(tmp_path / "log", range(14), frame_size=128)  # seed 13 is the validation episode
@@ -68,4 +69,7 @@ def test_a_shipped_member_fine_tunes_on_a_decision_log(tmp_path):
     assert results["test"] is None and results["val"]["overall"]["n"] == 3  # episode 13's three chunks
     meta = json.loads((out / "best" / "config.json").read_text())
     assert meta["init_from"] == str(MEMBER) and meta["metrics"]["test"] is None
+    assert last_line(capsys.readouterr().out) == (
+        f"{meta['variant']} seed 0: best epoch {results['best_epoch']}, no test split in --data "
+        f"(threshold {results['threshold']:.2f}); checkpoint {results['checkpoint']}")
     assert (out / "best" / "model.safetensors").is_file() and (tmp_path / "log" / "features").is_dir()

@@ -16,6 +16,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 import tmsp.train
+from tests.script_output import last_line
 from tests.test_data import make_dataset
 from tmsp.config import ModelConfig, TrainConfig
 from tmsp.features import batch_from_features, concat_features, load_or_extract
@@ -249,6 +250,10 @@ def test_sigkilled_script_resumes_to_the_same_result(dataset, uninterrupted, tmp
     reference, reference_out = uninterrupted
     result = json.loads((out / "results.json").read_text())
     assert_same_run(result, out, reference, reference_out, atol=1e-6)  # bitwise in practice
+    t = result["test"]["overall"]
+    assert last_line(second.stdout) == (
+        f"full seed 0: best epoch {result['best_epoch']}, test accuracy {t['accuracy']:.4f}, AUROC {t['auroc']:.4f}, "
+        f"F1 {t['f1']:.4f}, ECE {t['ece']:.4f} (threshold {result['threshold']:.2f}); checkpoint {result['checkpoint']}")
 
 
 def test_extra_repeat_weighs_the_extra_train_split_only(dataset, other_dataset, tmp_path):

@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
+from tests.script_output import last_line
 from tests.test_data import add_checksums, edit_manifest, flip_pixel_byte, make_dataset, sha256
 from tests.test_storage import make_scenes
 from tmsp.storage import read_shard, write_json_atomic, write_shard
@@ -331,8 +332,9 @@ def script(*args: str) -> subprocess.CompletedProcess:
 def test_script_exit_codes_and_json(copy, tmp_path):
     ok = script("--data", str(copy), "--json", str(tmp_path / "ok.json"))
     assert ok.returncode == 0, ok.stderr
-    assert ok.stdout.strip().splitlines()[-1].startswith(f"{copy}: OK")
-    assert json.loads((tmp_path / "ok.json").read_text())["ok"] is True
+    report = json.loads((tmp_path / "ok.json").read_text())
+    assert last_line(ok.stdout) == report["summary"] and report["summary"].startswith(f"{copy}: OK")
+    assert report["ok"] is True
     (copy / VAL).unlink()
     bad = script("--data", str(copy))
     assert bad.returncode == 1, bad.stderr
@@ -355,6 +357,7 @@ def test_record_checksums_then_a_flipped_byte_is_found(copy):
     assert after.pop("shard_sha256") == {n: sha256(copy / n) for n in before["shards"]} and after == before
     assert not list(copy.glob("*.tmp"))
     assert "checksums: 3 of 3 shards verified" in validate_dataset(copy)["summary"]
+    assert last_line(done.stdout) == validate_dataset(copy)["summary"]  # the summary, after the recorded line
     flip_pixel_byte(copy / VAL, index=7)
     found = script("--data", str(copy))
     assert found.returncode == 1

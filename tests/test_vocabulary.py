@@ -9,6 +9,7 @@ import matplotlib.colors as mcolors
 import numpy as np
 import pytest
 
+from tests.script_output import last_line
 from tmsp.lexicon import LEXICON, entries, lexicon_part
 from tmsp.predictor import DEFAULT_CHECKPOINT
 from tmsp.vocabulary import VOCABULARY_FILE, Canonicalizer, read_vocabulary, tokenize, write_vocabulary
@@ -120,6 +121,16 @@ def test_vocabulary_round_trip_and_errors(tmp_path):
         read_vocabulary(tmp_path)
     with pytest.raises(ValueError, match="known_words must be non-empty lower-case strings"):
         write_vocabulary(tmp_path, ["Red"])
+
+
+def test_the_script_writes_the_instruction_vocabulary_and_says_so_last(tmp_path, capsys):
+    from scripts.write_vocabulary import main
+    from tmsp_gym.instructions import instruction_vocabulary
+
+    assert main(["--checkpoint", str(tmp_path)]) == 0
+    words = instruction_vocabulary()
+    assert read_vocabulary(tmp_path).known_words == set(words)
+    assert last_line(capsys.readouterr().out) == f"wrote {tmp_path / VOCABULARY_FILE}: {len(words)} words"
 
 
 @pytest.mark.parametrize(("text", "message"), [
