@@ -51,6 +51,8 @@ def class_report(result: dict[str, Any], cls: str) -> dict[str, Any]:
     """Metrics and drops of one word class's samples."""
     part = result[cls]
     rows = part["samples"]
+    if not len(rows):  # no instruction of the data names a word of this class
+        return {"n": 0, "scenes": 0}
     y, scene, base = result["labels"][rows], result["scene"][rows], result["in_vocabulary"][rows]
     report: dict[str, Any] = {"n": int(len(rows)), "scenes": int(len(np.unique(scene))),
                               "in_vocabulary": _metrics(base, y), "examples": part["instructions"][:5:]}
@@ -88,6 +90,9 @@ def main(argv=None) -> int:
                            "classes": {c: class_report(result, c) for c in CLASSES}, **provenance()}
     write_json_atomic(a.json, out)
     for c, r in out["classes"].items():
+        if not r["n"]:
+            print(f"  {c:<7} n=0    (no instruction names a word of this class)")
+            continue
         line = f"  {c:<7} n={r['n']:<4} in-vocabulary {r['in_vocabulary']['accuracy']:.3f}/{r['in_vocabulary']['auroc']:.3f}"
         for s in SETTINGS:
             line += (f"  {s} {r[s]['accuracy']:.3f}/{r[s]['auroc']:.3f} (drop {r[s]['accuracy_drop']['drop']:+.3f}, "

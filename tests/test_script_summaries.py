@@ -122,6 +122,24 @@ def test_eval_vocabulary_ends_with_the_figures_of_all_samples(dataset, untrained
                                                   f"AUROC {every['auroc']:.3f} -> {out}")
 
 
+def test_eval_vocabulary_reports_a_class_no_instruction_names(dataset, untrained, tmp_path, monkeypatch, capsys):
+    import scripts.eval_vocabulary
+    import tmsp.vocabulary_eval
+
+    def without_places(*args, **kwargs):
+        result = fake_heldout_scores(*args, **kwargs)
+        result["place"] = {"samples": np.array([], dtype=np.int64), "instructions": [], "as_given": np.array([]),
+                           "read": np.array([]), "read_whole_lexicon": np.array([])}
+        return result
+
+    monkeypatch.setattr(tmsp.vocabulary_eval, "heldout_scores", without_places)
+    monkeypatch.setattr(scripts.eval_vocabulary, "BOOTSTRAP_SAMPLES", 20)
+    out = tmp_path / "vocabulary.json"
+    assert scripts.eval_vocabulary.main(["--data", str(dataset), "--checkpoint", str(untrained), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["classes"]["place"] == {"n": 0, "scenes": 0}
+    assert "  place   n=0    (no instruction names a word of this class)" in capsys.readouterr().out.splitlines()
+
+
 def run_result(workers: int, samples_per_s: float) -> dict:
     """What bench_collect.run returns, with made-up figures."""
     return dict(workers=workers, samples_per_s_wall=samples_per_s, samples_per_s_steady=2 * samples_per_s,

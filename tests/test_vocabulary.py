@@ -192,3 +192,7 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
     # the held-out reader holds none of them: a new root word stays unread
     assert 0.1 in colour["read"].tolist()
     assert predictor.vocabulary is None  # the predictor's own reading is put back
+    for scene in ds.scenes:  # no colour named anywhere: an empty class indexes as integers still
+        scene.instruction = "lift the tube"
+    none = heldout_scores(predictor, ds, KNOWN, test_part="b", seed=3)["colour"]
+    assert none["samples"].dtype == np.int64 and none["samples"].size == 0 and none["instructions"] == []

@@ -98,7 +98,7 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
         reworded = _reword_scenes(original, scene, cls, pools, rng)
         samples = [i for i, t in enumerate(reworded) if t is not None]
         texts = [t for t in reworded if t is not None]
-        out[cls] = {"samples": np.array(samples), "instructions": texts,
+        out[cls] = {"samples": np.array(samples, dtype=np.int64), "instructions": texts,
                     "as_given": _scores(predictor, ds, samples, texts, None, batch),
                     "read": _scores(predictor, ds, samples, texts, reader, batch),
                     "read_whole_lexicon": _scores(predictor, ds, samples, texts, Canonicalizer(known), batch)}
