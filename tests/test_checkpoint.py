@@ -107,6 +107,33 @@ def test_a_config_far_larger_than_its_weights_is_refused_before_any_model_is_bui
     assert built == ["meta"]  # its shapes were read without memory; no real model was made
 
 
+def test_weights_whose_header_does_not_match_are_refused_before_their_data_is_read(saved, monkeypatch):
+    import tmsp.checkpoint as checkpoint
+
+    folder, _ = saved
+    meta = json.loads((folder / META).read_text())
+    meta["model"]["ff_dim"] += 1
+    (folder / META).write_text(json.dumps(meta))
+    read = []
+    monkeypatch.setattr(checkpoint, "load_file", lambda path: read.append(path))
+    with pytest.raises(ValueError, match="does not match its config: missing \\[\\], unexpected \\[\\], wrong shapes \\["):
+        load_checkpoint(folder)
+    assert read == []  # the header alone was read
+
+
+def test_a_weights_file_over_the_cap_is_refused_before_it_is_read(saved, monkeypatch):
+    import tmsp.checkpoint as checkpoint
+
+    folder, _ = saved
+    size = (folder / WEIGHTS).stat().st_size
+    monkeypatch.setattr(checkpoint, "MAX_WEIGHTS_BYTES", size - 1)
+    monkeypatch.setattr(checkpoint, "safe_open", lambda *a, **k: pytest.fail("the file was opened"))
+    with pytest.raises(ValueError) as error:
+        load_checkpoint(folder)
+    assert str(error.value) == (f"{folder / WEIGHTS} holds {size:,} bytes, more than the {size - 1:,} a checkpoint "
+                                f"may hold")
+
+
 def test_newer_format_and_unknown_keys(saved):
     folder, _ = saved
     meta = json.loads((folder / META).read_text())

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from tmsp.config import ModelConfig, config_to_dict, model_config_from_dict
@@ -28,6 +28,9 @@ from tmsp.storage import fsync_path
 
 CHECKPOINT_VERSION = 1
 WEIGHTS, META = "model.safetensors", "config.json"
+# A weights file above this is refused before it is read: ~500x the shipped member (1.9 MB), so a
+# crafted file cannot make a load exhaust memory.
+MAX_WEIGHTS_BYTES = 1 << 30
 
 
 def save_checkpoint(folder: str | Path, model: TMSPModel, metadata: dict[str, Any]) -> Path:
@@ -138,6 +141,27 @@ def read_versioned_json(path: Path, max_version: int, what: str) -> dict[str, An
     return meta
 
 
+def weights_header(weights: Path) -> dict[str, tuple[int, ...]]:
+    """The tensor shapes the header of the safetensors file ``weights`` lists, read without its data;
+    ValueError for a file over ``MAX_WEIGHTS_BYTES`` or one that is not safetensors."""
+    size = weights.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise ValueError(f"{weights} holds {size:,} bytes, more than the {MAX_WEIGHTS_BYTES:,} a checkpoint may hold")
+    try:
+        with safe_open(str(weights), framework="pt") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights} is not a readable safetensors file ({error}); truncated or not safetensors?") from error
+
+
+def read_weights(weights: Path) -> dict[str, torch.Tensor]:
+    """The tensors of ``weights`` (its header already checked by ``weights_header``)."""
+    try:
+        return load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights} is not a readable safetensors file ({error}); truncated or not safetensors?") from error
+
+
 def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
     """(model in eval mode, metadata). Clear errors for missing, truncated, foreign or mismatched files."""
     folder = pair_folder(folder)
@@ -147,21 +171,18 @@ def load_checkpoint(folder: str | Path) -> tuple[TMSPModel, dict[str, Any]]:
             raise FileNotFoundError(f"checkpoint file {p} is missing (expected {WEIGHTS} and {META} in {folder})")
     meta = read_versioned_json(meta_path, CHECKPOINT_VERSION, "checkpoint")
     cfg: ModelConfig = model_config_from_dict(meta["model"])
-    try:
-        state = load_file(str(weights))
-    except (SafetensorError, OSError, ValueError) as error:
-        raise ValueError(f"{weights} is not a readable safetensors file ({error}); truncated or not safetensors?") from error
+    shapes = weights_header(weights)
     with torch.device("meta"):  # shapes only: a config its weights do not match never allocates its model
-        expected = TMSPModel(cfg).state_dict()
-    missing, unexpected = set(expected) - set(state), set(state) - set(expected)
-    wrong = [k for k in set(expected) & set(state) if expected[k].shape != state[k].shape]
+        expected = {k: tuple(v.shape) for k, v in TMSPModel(cfg).state_dict().items()}
+    missing, unexpected = set(expected) - set(shapes), set(shapes) - set(expected)
+    wrong = [k for k in set(expected) & set(shapes) if expected[k] != shapes[k]]
     if missing or unexpected or wrong:
         raise ValueError(
             f"{weights} does not match its config: missing {sorted(missing)[:5]}, unexpected "
             f"{sorted(unexpected)[:5]}, wrong shapes {sorted(wrong)[:5]}"
         )
     model = TMSPModel(cfg)
-    model.load_state_dict(state)
+    model.load_state_dict(read_weights(weights))
     model.eval()
     return model, meta
 

@@ -18,11 +18,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from tmsp.checkpoint import pair_folder, read_versioned_json, save_weights_and_json
+from tmsp.checkpoint import (
+    pair_folder,
+    read_versioned_json,
+    read_weights,
+    save_weights_and_json,
+    weights_header,
+)
 from tmsp.grounding_maps import (
     TEXT_DIM,
     GroundingMaps,
@@ -262,15 +267,14 @@ def load_locator(folder: str | Path) -> tuple[GroundingLocator, dict[str, Any]]:
     meta = read_versioned_json(folder / META, LOCATOR_VERSION, "locator")
     config = meta.get("config")
     try:
-        model = GroundingLocator(LocatorConfig(**config))  # type: ignore[arg-type]
+        locator_config = LocatorConfig(**config)  # type: ignore[arg-type]
     except TypeError as error:  # not a mapping, or unknown / missing fields
         raise ValueError(f"{folder / META}: 'config' must hold the LocatorConfig fields, got {config!r} ({error})") from None
-    try:
-        state = load_file(str(folder / WEIGHTS))
-    except (SafetensorError, OSError) as error:
-        raise ValueError(f"{folder / WEIGHTS} is not a readable safetensors file ({error}); truncated or not safetensors?") from None
-    expected = model.state_dict()
-    if set(state) != set(expected) or any(state[k].shape != expected[k].shape for k in expected):
+    shapes = weights_header(folder / WEIGHTS)
+    with torch.device("meta"):  # shapes only: a config its weights do not match never allocates its model
+        expected = {k: tuple(v.shape) for k, v in GroundingLocator(locator_config).state_dict().items()}
+    if shapes != expected:
         raise ValueError(f"{folder / WEIGHTS} does not match its config {meta['config']}")
-    model.load_state_dict(state)
+    model = GroundingLocator(locator_config)
+    model.load_state_dict(read_weights(folder / WEIGHTS))
     return model.eval(), meta
