@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -347,6 +348,11 @@ def test_script_exit_codes_and_json(copy, tmp_path):
     assert script("--data", str(tmp_path / "nope")).returncode == 2
 
 
+def untimed(summary: str) -> str:
+    """A validation summary without its wall time (two runs take their own)."""
+    return re.sub(r", [0-9.]+ s$", "", summary)
+
+
 def test_record_checksums_then_a_flipped_byte_is_found(copy):
     before = json.loads((copy / "manifest.json").read_text())
     done = script("--data", str(copy), "--record-checksums")
@@ -357,7 +363,7 @@ def test_record_checksums_then_a_flipped_byte_is_found(copy):
     assert after.pop("shard_sha256") == {n: sha256(copy / n) for n in before["shards"]} and after == before
     assert not list(copy.glob("*.tmp"))
     assert "checksums: 3 of 3 shards verified" in validate_dataset(copy)["summary"]
-    assert last_line(done.stdout) == validate_dataset(copy)["summary"]  # the summary, after the recorded line
+    assert untimed(last_line(done.stdout)) == untimed(validate_dataset(copy)["summary"])  # the summary, after the recorded line
     flip_pixel_byte(copy / VAL, index=7)
     found = script("--data", str(copy))
     assert found.returncode == 1
