@@ -28,7 +28,7 @@ demo: setup
 test: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests
 	$(PY) -m mypy
-	$(PY) -m pytest -q -n 2 --dist loadfile tests < /dev/null
+	$(PY) -m pytest -q -n 2 --dist loadgroup tests < /dev/null
 
 lint: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests

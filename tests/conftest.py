@@ -25,3 +25,14 @@ def sim_env_factory(tmsp_gym_module):
     yield make
     for env in envs:
         env.close()
+
+
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist's ``--dist loadgroup`` (``make test``) the tests of a module that share a
+    module-scoped fixture (a collection, a benchmark run, a built wheel, an env) run in one process,
+    so the fixture is made once; every other test goes to whichever process is free."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d.scope == "module" for group in defs for d in group):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
