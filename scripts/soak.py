@@ -55,5 +55,6 @@ def report_verdicts(result: dict) -> bool:
               f"{'flat' if v['flat'] else 'NOT flat (grew: ' + ', '.join(v['grew']) + ')'}")
     return flat
 
+
 if __name__ == "__main__":
     sys.exit(run_main(main))
