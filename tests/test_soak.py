@@ -4,13 +4,13 @@ predictor, the script's exit status, and the script on the real sim."""
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import scripts.soak
@@ -69,6 +69,9 @@ def test_verdict_flags_growth_after_warmup(samples, grew):
     assert v["rss_after_warmup_mb"] == first_after_warmup["rss_mb"]
 
 
+LEAK_BYTES = 2 * 1024 * 1024
+
+
 class LeakyPredictor(FakePredictor):
     """A fake predictor that leaks one ``kind`` of resource on every call: 2 MB of memory it keeps,
     a file it opens and never closes, or a thread that waits on an Event; ``release`` frees them."""
@@ -76,14 +79,17 @@ class LeakyPredictor(FakePredictor):
     def __init__(self, kind: str | None):
         super().__init__()
         self.kind = kind
-        self.kept: list[np.ndarray] = []
+        self.kept: list[mmap.mmap] = []
         self.files: list = []
         self.threads: list[threading.Thread] = []
         self.stop = threading.Event()
 
     def predict_proba(self, images, instructions, trajectories, **kwargs):
         if self.kind == "rss_mb":
-            self.kept.append(np.ones(2 * 1024 * 1024, np.uint8))  # touched pages: resident
+            # fresh pages mapped and written: the heap could hand back pages freed by earlier tests
+            region = mmap.mmap(-1, LEAK_BYTES)
+            region.write(b"\x01" * LEAK_BYTES)
+            self.kept.append(region)
         elif self.kind == "fds":
             self.files.append(open(os.devnull))  # noqa: SIM115 (the leak under test)
         elif self.kind == "threads":
@@ -93,6 +99,8 @@ class LeakyPredictor(FakePredictor):
         return super().predict_proba(images, instructions, trajectories, **kwargs)
 
     def release(self) -> None:
+        for region in self.kept:
+            region.close()
         self.kept.clear()
         for f in self.files:
             f.close()
