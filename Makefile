@@ -25,9 +25,12 @@ demo: setup
 	mkdir -p runs && $(PY) scripts/eval_filter.py --env-ids TMSPPick-v1 TMSPPlace-v1 TMSPPush-v1 --policies noisy_expert bc \
 		--workers 2 --json runs/eval_filter.json --curve runs/filter_tradeoff.png < /dev/null
 
+# The sources are compiled first: where PYTHONDONTWRITEBYTECODE is set, every process the tests start
+# would compile the packages again on import (half a second each).
 test: setup
 	$(PY) -m ruff check tmsp tmsp_gym agents scripts tests
 	$(PY) -m mypy
+	$(PY) -m compileall -q tmsp tmsp_gym agents scripts tests > /dev/null
 	$(PY) -m pytest -q -n 2 --dist loadgroup tests < /dev/null
 
 lint: setup

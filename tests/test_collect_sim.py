@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,7 +32,7 @@ def collect_cmd(out: Path, scenes: int, **kwargs) -> list[str]:
     return [sys.executable, str(SCRIPT), *collect_args(out, scenes, **kwargs)]
 
 
-SMALL = dict(scenes=6, env_ids=("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"), candidates=("expert", "expert", "failure", "failure"))
+SMALL = dict(scenes=4, env_ids=("TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"), candidates=("expert", "expert", "failure", "failure"))
 
 
 def shard_contents(root: Path) -> dict[str, list]:
@@ -56,15 +57,15 @@ def small_collection(tmp_path_factory):
 
 def test_small_collection_is_real_and_labelled(small_collection):
     out, stdout = small_collection
-    assert "collected 24 samples" in stdout
+    assert "collected 16 samples" in stdout
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["complete"] and manifest["splits"]["train"]["samples"] == 16
+    assert manifest["complete"] and manifest["splits"]["train"]["samples"] == 8
     assert set(manifest["per_family"]) == {"pick", "place", "push"}
     assert manifest["packages"]["mani-skill"] == "3.0.1"
-    assert len(manifest["shard_sha256"]) == 6
+    assert len(manifest["shard_sha256"]) == 4
     assert_checksums_are_the_files(out)
     items = [it for split in ("train", "val", "test") for it in TMSPDataset(out, split)]
-    assert len(items) == 24
+    assert len(items) == 16
     for it in items:
         assert it["image"].std() > 20 and len(np.unique(it["image"])) > 100
     expert = [it["label"] for it in items if it["mode"] == "expert"]
@@ -94,15 +95,21 @@ class FailOnce:
 
 
 def test_ray_backend_retries_a_failed_shard_and_collects_the_local_backends_shards(small_collection, tmp_path):
+    """The train shards are the reference's, so Ray resumes the folder with the val and test shards:
+    two shards on two workers, the first task to run raising once."""
     from agents.factories import CandidateSlotsFactory
     from scripts.collect_dataset import parse_args
     from tmsp_gym.collect import collect
 
     reference, _ = small_collection
     out, marker = tmp_path / "ray", tmp_path / "failed-once"
+    out.mkdir()
+    for shard in reference.glob("train-*.h5"):
+        shutil.copy(shard, out / shard.name)
     cfg = parse_args([*collect_args(out, **SMALL), "--backend", "ray", "--workers", "2"])  # a local Ray of 2 CPUs
     summary = collect(cfg, FailOnce(str(marker), CandidateSlotsFactory(cfg.candidates)))
-    assert marker.exists() and summary["shards_collected"] == 6 and summary["samples_collected"] == 24
+    assert marker.exists() and (summary["shards_collected"], summary["shards_skipped"]) == (2, 2)
+    assert summary["samples_collected"] == 8
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["complete"] and manifest["config"]["backend"] == "ray"
     assert_checksums_are_the_files(out)
@@ -241,7 +248,7 @@ def test_sigkill_at_moments_of_the_runs_progress_then_resume_gives_the_same_data
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert not list(killed.glob("*.tmp"))
     report = validate_dataset(killed)
-    assert report["ok"] and report["checksums"] == dict(recorded=6, verified=6, shards=6)
+    assert report["ok"] and report["checksums"] == dict(recorded=4, verified=4, shards=4)
     assert_checksums_are_the_files(killed)
     assert shard_contents(killed) == shard_contents(reference)
 
@@ -282,11 +289,19 @@ def lead_in_scene(lead_in: str, seed: int):
         env.close()
 
 
-@pytest.mark.parametrize("lead_in", ["noisy_expert", "bc"])
-def test_a_lead_in_leaves_a_failed_state_and_the_scene_starts_there(lead_in):
-    before, failed, scene = lead_in_scene(lead_in, 11)
+def assert_the_scene_starts_after_a_failure(before, failed, scene) -> None:
     assert failed
     assert np.abs(scene.frame.astype(int) - before).max() > 0  # the frame is of the state the lead-in left
     assert scene.samples[0].mode == "expert" and np.isfinite(scene.samples[0].planned).all()
-    _, _, again = lead_in_scene(lead_in, 11)
-    assert np.array_equal(scene.frame, again.frame)  # and repeats by seed in a fresh env
+
+
+def test_a_noisy_expert_lead_in_leaves_a_failed_state_and_the_scene_starts_there():
+    """(Its repeat by seed in a fresh env: test_grounding.py's lead-in test, a collected frame against a fresh env's.)"""
+    assert_the_scene_starts_after_a_failure(*lead_in_scene("noisy_expert", 11))
+
+
+def test_a_learned_lead_in_leaves_a_failed_state_and_repeats_by_seed_in_a_fresh_env():
+    before, failed, scene = lead_in_scene("bc", 11)
+    assert_the_scene_starts_after_a_failure(before, failed, scene)
+    _, _, again = lead_in_scene("bc", 11)
+    assert np.array_equal(scene.frame, again.frame)

@@ -219,18 +219,15 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
 
 
 @pytest.mark.sim
-def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(tmp_path):
+def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(place_collection, tmp_path):
+    import shutil
     import subprocess
     import sys
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
     out = tmp_path / "ds"
-    collect = [sys.executable, str(repo / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "2",
-               "--seed", "7", "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1",
-               "--candidates", "expert", "expert", "failure"]
-    done = subprocess.run(collect, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    shutil.copytree(place_collection, out)  # the script adds a features folder to the dataset
     script = [sys.executable, str(repo / "scripts" / "counterfactual_instructions.py"), "--data", str(out)]
     done = subprocess.run(script, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]

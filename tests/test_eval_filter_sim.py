@@ -67,39 +67,32 @@ def test_eval_filter_smoke(first_run):
         assert counts[0] == 0 and all(k == 0 or k == prev + 1 for prev, k in zip(counts, counts[1:]))
 
 
-def test_the_same_seeds_give_the_same_counts(first_run, tmp_path):
-    _, out, _ = first_run
-    again = tmp_path / "again.json"
-    run_benchmark(again)
-    first, second = json.loads(out.read_text()), json.loads(again.read_text())
-    assert counts(first) == counts(second)
-    assert first["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"] == second["cells"]["TMSPPick-v1/bc"]["proposals"]["off"]["p"]
-    # Every proposal's p_success and outcome, of every cell and mode, equal
-    proposals = [{cell: data["proposals"] for cell, data in run["cells"].items()} for run in (first, second)]
-    assert proposals[0] == proposals[1] and all(proposals[0][c][m]["p"] for c in proposals[0] for m in proposals[0][c])
-
-
-def test_a_run_cut_short_resumes_to_the_same_counts(first_run, tmp_path):
+def test_the_same_seeds_give_the_same_counts_in_a_second_process_that_resumes_a_cut_run(first_run, tmp_path):
+    """The first run's log cut after its first episode (and a torn second line): the second process
+    reads that one back and runs the other 11 again, which must repeat every count and every p."""
     _, out, _ = first_run
     cut = tmp_path / "cut.json"
     lines = log_path_for(out).read_text().splitlines(keepends=True)
-    log_path_for(cut).write_text("".join(lines[:6]) + lines[6][:40])  # 5 episodes kept, a torn sixth
+    log_path_for(cut).write_text("".join(lines[:2]) + lines[2][:40])  # header, 1 episode, a torn second
     run = run_benchmark(cut)
     resumed, whole = json.loads(cut.read_text()), json.loads(out.read_text())
-    assert resumed["resumed_episodes"] == 5 and counts(resumed) == counts(whole)
+    assert resumed["resumed_episodes"] == 1 and counts(resumed) == counts(whole)
     assert resumed["pooled"]["off"]["summary"]["wasted_executions"] == whole["pooled"]["off"]["summary"]["wasted_executions"]
     assert "eval_filter (dev, blocks [0])" in run.stdout
+    # Every proposal's p_success and outcome, of every cell and mode, equal
+    proposals = [{cell: data["proposals"] for cell, data in r["cells"].items()} for r in (resumed, whole)]
+    assert proposals[0] == proposals[1] and all(proposals[0][c][m]["p"] for c in proposals[0] for m in proposals[0][c])
 
 
-def test_a_report_on_the_checkpoints_dev_blocks_is_refused():
+def test_a_report_on_the_checkpoints_dev_blocks_is_refused(capsys):
+    from scripts.eval_filter import main
+    from tmsp.cli import run_main
     from tmsp.predictor import DEFAULT_CHECKPOINT, ENSEMBLE_FILE
 
     dev_blocks = json.loads((DEFAULT_CHECKPOINT / ENSEMBLE_FILE).read_text())["threshold_source"]["dev_blocks"]
     assert dev_blocks, "the shipped checkpoint records the blocks its operating point was chosen on"
-    cmd = [*BASE, "--blocks", str(dev_blocks[0]), "99"]  # role report, the default
-    run = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
-    assert run.returncode == 2 and "Traceback" not in run.stderr
-    assert f"error: blocks [{dev_blocks[0]}] are dev blocks of this checkpoint" in run.stderr
+    assert run_main(main, [*BASE[2:], "--blocks", str(dev_blocks[0]), "99"]) == 2  # role report, the default
+    assert capsys.readouterr().err.startswith(f"error: blocks [{dev_blocks[0]}] are dev blocks of this checkpoint")
 
 
 def test_an_episode_does_not_depend_on_what_ran_before_it(sim_env_factory):

@@ -112,13 +112,8 @@ def test_the_glimpses_read_the_image_levels_and_the_trajectory():
 
 # ----- the real simulator ------------------------------------------------------------------------
 @pytest.mark.sim
-def test_the_locators_scenes_are_the_collected_frames(tmp_path):
-    out = tmp_path / "ds"
-    collect = [sys.executable, str(REPO / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "2",
-               "--seed", "7", "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1",
-               "--candidates", "expert", "failure"]
-    done = subprocess.run(collect, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+def test_the_locators_scenes_are_the_collected_frames(place_collection):
+    out = place_collection
     # The locator's training scenes come from the same reset and render as the collector's frames.
     from tmsp.storage import read_shard
     from tmsp_gym.grounding import grounding_scene

@@ -2,9 +2,9 @@
 failures (a missing folder, a nonexistent checkpoint, a bad value) end in one ``error:`` line on
 stderr with exit status 2, never a traceback.
 
-New scripts in scripts/ are covered by the glob. The --help runs go four at a time: the scripts whose
-options take their defaults from the packages' config dataclasses import ManiSkill for it (seconds
-each on two cores).
+New scripts in scripts/ are covered by the glob. The scripts whose options take their defaults from
+the packages' config dataclasses import ManiSkill for --help (seconds each on two cores): their
+--help runs go one after another in one process.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import ast
 import importlib
+import json
 import re
 import subprocess
 import sys
@@ -53,9 +54,21 @@ def has_defaults(script: Path) -> bool:
 
 @pytest.fixture(scope="module")
 def help_runs() -> dict[str, subprocess.CompletedProcess]:
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        done = pool.map(lambda p: run([str(p.relative_to(REPO)), "--help"], importtime=True), SCRIPTS)
-        return {p.name: r for p, r in zip(SCRIPTS, done)}
+    """Each FAST_HELP script's --help in a process of its own (to see what it imports); the others'
+    one after another in one process (tests/help_all.py), so torch and ManiSkill are imported once."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        fast = [p for p in SCRIPTS if p.name in FAST_HELP]
+        runs = dict(zip((p.name for p in fast), pool.map(lambda p: run([rel(p), "--help"], importtime=True), fast)))
+    heavy = [p for p in SCRIPTS if p.name not in FAST_HELP]
+    together = run([rel(REPO / "tests" / "help_all.py"), *map(rel, heavy)])
+    assert together.returncode == 0 and not together.stderr, together.stderr[-2000:]
+    for p, r in zip(heavy, json.loads(together.stdout).values()):
+        runs[p.name] = subprocess.CompletedProcess([rel(p), "--help"], r["returncode"], r["stdout"], r["stderr"])
+    return runs
+
+
+def rel(path: Path) -> str:
+    return str(path.relative_to(REPO))
 
 
 def split_importtime(stderr: str) -> tuple[set[str], list[str]]:

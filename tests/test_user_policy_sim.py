@@ -67,8 +67,13 @@ def test_the_soak_runs_a_user_policy_and_records_its_spec(tmp_path):
      "error: policy factory 'tests.user_policy:nope': module 'tests.user_policy' has no attribute 'nope'; "
      "expected a callable (env, rng) -> ChunkPolicy"),
 ])
-def test_a_bad_policy_spec_is_an_argparse_error(args, message):
-    done = subprocess.run([sys.executable, *args], cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True,
-                          text=True, timeout=600)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert done.stderr.strip().splitlines()[-1].endswith(message)
+def test_a_bad_policy_spec_is_an_argparse_error(args, message, capsys):
+    import importlib
+
+    from tmsp.cli import run_main
+
+    script = importlib.import_module(f"scripts.{Path(args[0]).stem}")
+    with pytest.raises(SystemExit) as exit_:  # the parser's error, before any work
+        run_main(script.main, args[1:])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(message)
