@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
 # Session fixtures that cost a simulation: the tests using one run in one process (see below).
 SHARED_FIXTURES = ("place_collection",)
 
@@ -38,12 +35,14 @@ def sim_env_factory(tmsp_gym_module):
 @pytest.fixture(scope="session")
 def place_collection(tmp_path_factory) -> Path:
     """A real 2-scene TMSPPlace collection (seed 7; candidates expert, expert, failure), made by the
-    script. Read-only: a test that writes into a dataset copies it first."""
+    script's main in this process. Read-only: a test that writes into a dataset copies it first."""
+    from scripts.collect_dataset import main
+    from tmsp.cli import run_main
+
     out = tmp_path_factory.mktemp("place") / "ds"
-    cmd = [sys.executable, str(REPO / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "2", "--seed", "7",
-           "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1", "--candidates", "expert", "expert", "failure"]
-    done = subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    argv = ["--out", str(out), "--scenes", "2", "--seed", "7", "--scenes-per-shard", "1", "--no-progress",
+            "--env-ids", "TMSPPlace-v1", "--candidates", "expert", "expert", "failure"]
+    assert run_main(main, argv) == 0
     return out
 
 
@@ -51,12 +50,25 @@ def pytest_collection_modifyitems(items):
     """Under pytest-xdist's ``--dist loadgroup`` (``make test``) the tests of a module that share a
     module-scoped fixture (a collection, a benchmark run, a built wheel, an env) run in one process,
     so the fixture is made once, and so do the tests sharing one of ``SHARED_FIXTURES``; every other
-    test goes to whichever process is free."""
+    test goes to whichever process is free.
+
+    The costly work goes first: these groups, then the other simulation tests, then the rest (kept in
+    file order within each). A process that is free takes the next test, so the quick ones at the
+    end even out the two processes' finish instead of one waiting on the other's last simulation."""
     for item in items:
-        info = getattr(item, "_fixtureinfo", None)
-        defs = info.name2fixturedefs if info is not None else {}
-        shared = [name for name in SHARED_FIXTURES if name in defs]
-        if shared:
-            item.add_marker(pytest.mark.xdist_group(shared[0]))
-        elif any(d.scope == "module" for group in defs.values() for d in group):
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+        group = shared_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: 0 if item.get_closest_marker("xdist_group") else 1 if item.get_closest_marker("sim") else 2)
+
+
+def shared_group(item) -> str | None:
+    """The xdist group of a test that shares a costly fixture with others; None for one that does not."""
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs if info is not None else {}
+    shared = [name for name in SHARED_FIXTURES if name in defs]
+    if shared:
+        return shared[0]
+    if any(d.scope == "module" for group in defs.values() for d in group):
+        return item.module.__name__
+    return None

@@ -4,13 +4,11 @@ project the world onto the pixels where it is seen."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.script_output import main_output
 from tmsp.features import project_to_camera
 from tmsp.storage import read_shard
 from tmsp_gym.camera import CameraJitter, jitter_camera
@@ -18,7 +16,6 @@ from tmsp_gym.make import make_env
 from tmsp_gym.sim import render_frame
 
 pytestmark = pytest.mark.sim
-REPO = Path(__file__).resolve().parent.parent
 BAND = "15:20,15:20,0.10:0.13"
 
 
@@ -44,13 +41,10 @@ def assert_projects_where_seen(env, actors, intrinsics, extrinsics, min_pixels: 
     assert np.linalg.norm(projected - seen) < 2.0, (projected, seen)
 
 
-def test_jittered_scenes_differ_and_their_stored_cameras_project_onto_the_objects(tmp_path):
+def test_jittered_scenes_differ_and_their_stored_cameras_project_onto_the_objects(tmp_path, capsys):
     out = tmp_path / "ds"
-    cmd = [sys.executable, str(REPO / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "2",
-           "--seed", "3", "--no-progress", "--env-ids", "TMSPPick-v1", "--candidates", "expert",
-           "--camera-jitter", BAND]
-    done = subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "2", "--seed", "3", "--no-progress", "--env-ids",
+                                    "TMSPPick-v1", "--candidates", "expert", "--camera-jitter", BAND], capsys)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["camera_jitter"] == dict(yaw_deg=[15, 20], pitch_deg=[15, 20], shift_m=[0.10, 0.13])
     scenes = [sc for path in sorted(out.glob("*.h5")) for sc in read_shard(path)]

@@ -303,7 +303,8 @@ def test_make_test_runs_ruff_over_every_package_and_mypy_before_pytest():
     recipe = Path(__file__).resolve().parents[1].joinpath("Makefile").read_text().split("\ntest:", 1)[1].split("\n\n")[0]
     lines = [line.strip() for line in recipe.splitlines()[1:]]
     assert lines[:2] == ["$(PY) -m ruff check tmsp tmsp_gym agents scripts tests", "$(PY) -m mypy"]
-    assert lines[2].startswith("$(PY) -m pytest")
+    assert lines[2] == "$(PY) -m compileall -q tmsp tmsp_gym agents scripts tests > /dev/null"
+    assert lines[3].startswith("$(PY) -m pytest")
     import tomllib
 
     mypy = tomllib.loads(Path(__file__).resolve().parents[1].joinpath("pyproject.toml").read_text())["tool"]["mypy"]

@@ -4,29 +4,23 @@ perturbations through the command line, and a chunk longer than the task's own t
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.script_output import main_output
 from tmsp.storage import read_shard
 from tmsp_gym.instructions import BUILTIN_INSTRUCTIONS
 
 pytestmark = pytest.mark.sim
-REPO = Path(__file__).resolve().parent.parent
 
 
-def test_the_perturbed_motion_planner_collects_a_valid_stock_dataset(tmp_path):
+def test_the_perturbed_motion_planner_collects_a_valid_stock_dataset(tmp_path, capsys):
     from tmsp.validate import validate_dataset
 
     out = tmp_path / "stock"
-    done = subprocess.run([sys.executable, "scripts/collect_dataset.py", "--out", str(out), "--scenes", "2",
-                           "--env-ids", "PickCube-v1", "--policy", "motion_planner", "--perturb",
-                           "--num-candidates", "3", "--no-progress"],
-                          cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "2", "--env-ids", "PickCube-v1", "--policy",
+                                    "motion_planner", "--perturb", "--num-candidates", "3", "--no-progress"], capsys)
     report = validate_dataset(out)
     assert report["ok"], report["problems"]
     manifest = json.loads((out / "manifest.json").read_text())

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import tmsp.features
-from tests.script_output import last_line
+from tests.script_output import last_line, main_output
 from tests.test_data import make_dataset
 from tmsp.data import load_manifest
 from tmsp.features import (
@@ -219,34 +219,26 @@ def test_a_checkpoint_is_scored_on_the_swapped_instructions_through_the_product_
 
 
 @pytest.mark.sim
-def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(place_collection, tmp_path):
+def test_the_script_writes_and_verifies_the_alternatives_of_a_real_collection(place_collection, tmp_path, capsys):
     import shutil
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    repo = Path(__file__).resolve().parents[1]
     out = tmp_path / "ds"
     shutil.copytree(place_collection, out)  # the script adds a features folder to the dataset
-    script = [sys.executable, str(repo / "scripts" / "counterfactual_instructions.py"), "--data", str(out)]
-    done = subprocess.run(script, cwd=repo, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    report_line, summary_line = done.stdout.strip().splitlines()  # the dataset's report, then the run's summary
+    stdout = main_output("counterfactual_instructions", ["--data", str(out)], capsys)
+    report_line, summary_line = stdout.strip().splitlines()  # the dataset's report, then the run's summary
     summary = json.loads(report_line)
     assert summary["scenes"] == 2 and summary["alternatives"] >= 2 and summary["scenes_without"] == 0
     assert summary_line == f"counterfactual_instructions: {summary['alternatives']} alternatives for 2 scenes in 1 dataset"
     with np.load(out / "features" / COUNTERFACTUAL_FILE) as z:
         assert z["text"].shape == (summary["alternatives"], WIDTH, DIM) and z["text_mask"][:, 0].all()
     report = tmp_path / "verify.json"
-    done = subprocess.run(script + ["--verify", "10", "--json", str(report)], cwd=repo, stdin=subprocess.DEVNULL,
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    stdout = main_output("counterfactual_instructions", ["--data", str(out), "--verify", "10", "--json", str(report)], capsys)
     (got,) = json.loads(report.read_text())
     successes = sum(s.label for name in load_manifest(out)["shards"] for s in _samples(out / name))
     assert got["replayed"] == got["label_reproduced"] == successes > 0
     assert sum(got["alternatives"].values()) >= successes and got["wrong"] == []
-    assert last_line(done.stdout) == (f"counterfactual_instructions: {successes} successes replayed in 1 dataset, "
-                                      f"{successes} reproduced; 0 alternatives succeed too -> {report}")
+    assert last_line(stdout) == (f"counterfactual_instructions: {successes} successes replayed in 1 dataset, "
+                                 f"{successes} reproduced; 0 alternatives succeed too -> {report}")
 
 
 def _samples(path):

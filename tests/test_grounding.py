@@ -2,22 +2,19 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from tests.script_output import main_output
 from tmsp.config import ModelConfig
 from tmsp.data import load_manifest
 from tmsp.grounding_maps import GroundingMaps, grounding_label_count, grounding_loss
 from tmsp.model import TMSPModel
 from tmsp_gym.grounding import project_uv, task_positions
 
-REPO = Path(__file__).resolve().parent.parent
 K = np.array([[100.0, 0.0, 64.0], [0.0, 100.0, 64.0], [0.0, 0.0, 1.0]])
 E = np.eye(3, 4)  # world = camera
 
@@ -132,13 +129,11 @@ def test_the_locators_scenes_are_the_collected_frames(place_collection):
 
 
 @pytest.mark.sim
-def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path):
+def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path, capsys):
     out = tmp_path / "ds"
-    collect = [sys.executable, str(REPO / "scripts" / "collect_dataset.py"), "--out", str(out), "--scenes", "1",
-               "--seed", "8", "--scenes-per-shard", "1", "--no-progress", "--env-ids", "TMSPPlace-v1",
-               "--candidates", "expert", "--lead-in", "noisy_expert"]
-    done = subprocess.run(collect, cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--seed", "8", "--scenes-per-shard", "1",
+                                    "--no-progress", "--env-ids", "TMSPPlace-v1", "--candidates", "expert",
+                                    "--lead-in", "noisy_expert"], capsys)
     from agents.factories import LeadInFactory
     from tmsp.storage import read_shard
     from tmsp_gym.grounding import grounding_scene

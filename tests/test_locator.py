@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from tests.script_output import last_json, last_line
+from tests.script_output import last_json, last_line, main_output
 from tmsp.locator import (
     FAMILIES,
     GroundingLocator,
@@ -24,8 +21,6 @@ from tmsp.locator import (
     scene_features,
     train_locator,
 )
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def peaked(cells: dict[tuple[int, int], float], size: int = 16) -> torch.Tensor:
@@ -125,44 +120,35 @@ def test_bad_configs_and_families_are_refused():
 
 
 @pytest.mark.sim
-def test_collect_and_train_scripts_end_to_end(tmp_path):
+def test_collect_and_train_scripts_end_to_end(tmp_path, capsys):
     scenes = tmp_path / "g.npz"
-    run = dict(cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=600)
-    done = subprocess.run([sys.executable, "scripts/collect_grounding.py", "--out", str(scenes), "--scenes", "6"], **run)
-    assert done.returncode == 0, done.stderr[-3000:]
-    summary = last_json(done.stdout)
+    summary = last_json(main_output("collect_grounding", ["--out", str(scenes), "--scenes", "6"], capsys))
     assert summary.keys() == {"out", "scenes", "lead_in", "seconds"} and (summary["out"], summary["scenes"]) == (str(scenes), 6)
     z = np.load(scenes)
     assert z["frames"].shape == (6, 128, 128, 3) and list(z["families"][:3]) == ["pick", "place", "push"]
     assert np.isnan(z["dest_uv"][0]).all() and np.isfinite(z["dest_uv"][1:3]).all()  # a pick names no destination
-    done = subprocess.run([sys.executable, "scripts/train_locator.py", "--scenes", str(scenes), "--out",
-                           str(tmp_path / "loc"), "--epochs", "1", "--threads", "1"], **run)
-    assert done.returncode == 0, done.stderr[-3000:]
-    metrics = last_json(done.stdout)
+    train = ["--epochs", "1", "--threads", "1"]
+    metrics = last_json(main_output("train_locator", ["--scenes", str(scenes), "--out", str(tmp_path / "loc"), *train], capsys))
     assert metrics.keys() == {"best_epoch", "val_loss", "val", "train_scenes", "val_scenes"}
     assert metrics["train_scenes"] == 6 - metrics["val_scenes"]
     load_locator(tmp_path / "loc")
     assert list(tmp_path.glob("g.features-*.safetensors"))  # the features are cached for the next run
     # Frames after a failed chunk: a second file, trained on beside the first, then measured alone.
     after = tmp_path / "after.npz"
-    done = subprocess.run([sys.executable, "scripts/collect_grounding.py", "--out", str(after), "--scenes", "3",
-                           "--seed-offset", "50", "--lead-in", "noisy_expert"], **run)
-    assert done.returncode == 0, done.stderr[-3000:]
+    main_output("collect_grounding", ["--out", str(after), "--scenes", "3", "--seed-offset", "50", "--lead-in", "noisy_expert"],
+                capsys)
     assert not np.array_equal(np.load(after)["frames"][0], z["frames"][0])
-    done = subprocess.run([sys.executable, "scripts/train_locator.py", "--scenes", str(scenes), str(after), "--out",
-                           str(tmp_path / "loc2"), "--epochs", "1", "--threads", "1"], **run)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert last_json(done.stdout)["train_scenes"] + 1 == 9  # 6 + 3, one held out
+    both = ["--scenes", str(scenes), str(after), "--out", str(tmp_path / "loc2"), *train]
+    assert last_json(main_output("train_locator", both, capsys))["train_scenes"] + 1 == 9  # 6 + 3, one held out
     report_path = tmp_path / "report.json"
-    done = subprocess.run([sys.executable, "scripts/eval_locator.py", "--locator", str(tmp_path / "loc2"), "--scenes",
-                           str(after), "--json", str(report_path), "--threads", "1"], **run)
-    assert done.returncode == 0, done.stderr[-3000:]
+    stdout = main_output("eval_locator", ["--locator", str(tmp_path / "loc2"), "--scenes", str(after), "--json",
+                                          str(report_path), "--threads", "1"], capsys)
     report = json.loads(report_path.read_text())
     assert report["count"] == 3 and report["all"]["target"]["labels"] == 3
     every = report["all"]
     maps = [f"{name} cell {every[name]['cell_accuracy']:.3f}, median {every[name]['median_px']:.1f} px"
             for name in ("target", "destination")]  # the place scene labels a destination
-    assert last_line(done.stdout) == (f"eval_locator: 3 scenes, family {every['family_accuracy']:.3f}; "
+    assert last_line(stdout) == (f"eval_locator: 3 scenes, family {every['family_accuracy']:.3f}; "
                                       f"{'; '.join(maps)} -> {report_path}")
     assert report["pick"]["destination"] == {"labels": 0} and report["place"]["destination"]["labels"] == 1
 

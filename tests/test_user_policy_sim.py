@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.script_output import main_output
 from tmsp.storage import read_shard
 
 pytestmark = pytest.mark.sim
@@ -17,18 +18,11 @@ REPO = Path(__file__).resolve().parent.parent
 SPEC = "tests.user_policy:make_policy"
 
 
-def run(args: list[str]) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, *args], cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                          timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done
-
-
-def test_eval_filter_runs_a_user_policy_beside_a_project_one(tmp_path):
+def test_eval_filter_runs_a_user_policy_beside_a_project_one(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    run(["scripts/eval_filter.py", "--env-ids", "TMSPPick-v1", "--policies", "expert", "--policy", SPEC,
+    main_output("eval_filter", ["--env-ids", "TMSPPick-v1", "--policies", "expert", "--policy", SPEC,
          "--episodes", "1", "--budget", "1", "--max-proposals", "2", "--modes", "off", "reject", "--blocks", "50",
-         "--json", str(out), "--no-progress"])
+         "--json", str(out), "--no-progress"], capsys)
     result = json.loads(out.read_text())
     assert result["config"]["policies"] == ["expert", SPEC]
     cell = result["cells"][f"TMSPPick-v1/{SPEC}"]
@@ -37,10 +31,10 @@ def test_eval_filter_runs_a_user_policy_beside_a_project_one(tmp_path):
     assert len(cell["proposals"]["off"]["p"]) == 1 and 0.0 <= cell["proposals"]["off"]["p"][0] <= 1.0
 
 
-def test_collect_dataset_collects_a_user_policys_candidates(tmp_path):
+def test_collect_dataset_collects_a_user_policys_candidates(tmp_path, capsys):
     out = tmp_path / "ds"
-    run(["scripts/collect_dataset.py", "--out", str(out), "--scenes", "1", "--env-ids", "TMSPPick-v1",
-         "--policy", SPEC, "--num-candidates", "2", "--no-progress"])
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--env-ids", "TMSPPick-v1",
+                                    "--policy", SPEC, "--num-candidates", "2", "--no-progress"], capsys)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["complete"] and manifest["policy"] == SPEC and manifest["config"]["candidates"] == [SPEC, SPEC]
     (scene,) = [s for name in manifest["shards"] for s in read_shard(out / name)]
