@@ -13,12 +13,14 @@ setup: $(STAMP) .vulkan/lvp_icd.json
 	bash tmsp_gym/fetch_vulkan.sh .vulkan
 
 # Exact versions from constraints.txt (pyproject.toml has ranges). torch first: an unpinned torch
-# pulled in by another package would be a multi-GB CUDA build.
+# pulled in by another package would be a multi-GB CUDA build. The bytecode is compiled after, on
+# every core (pip compiles package by package on one); torch's one Python 3.12 file is left out.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt torch
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	$(PY) -m pip install -q --no-compile -c constraints.txt torch
+	$(PY) -m pip install -q --no-compile -c constraints.txt -e '.[dev]'
+	$(PY) -m compileall -q -j 0 -x py312_intrinsics $(VENV)/lib > /dev/null
 	touch $(STAMP)
 
 demo: setup

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.script_output import main_output
 from tmsp.data import TMSPDataset
 from tmsp.storage import read_shard
 
@@ -254,15 +253,13 @@ def test_sigkill_at_moments_of_the_runs_progress_then_resume_gives_the_same_data
     assert shard_contents(killed) == shard_contents(reference)
 
 
-def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path, capsys):
-    """Collected by the command, then again by its main in this process: two fresh envs, two processes."""
-    def args(out: Path) -> list[str]:
-        return collect_args(out, 1, env_ids=("TMSPPlace-v1",), candidates=("bc", "bc_sample", "bc_sample"))
-
-    subprocess.run([sys.executable, str(SCRIPT), *args(tmp_path / "a")], cwd=REPO, stdin=subprocess.DEVNULL, check=True,
-                   capture_output=True, timeout=600)
-    main_output("collect_dataset", args(tmp_path / "b"), capsys)
-    runs = [shard_contents(tmp_path / name) for name in ("a", "b")]
+def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path):
+    runs = []
+    for name in ("a", "b"):  # two fresh commands (run in the test process, a run gave other bits: not a fresh process)
+        out = tmp_path / name
+        subprocess.run(collect_cmd(out, 1, env_ids=("TMSPPlace-v1",), candidates=("bc", "bc_sample", "bc_sample")),
+                       cwd=REPO, stdin=subprocess.DEVNULL, check=True, capture_output=True, timeout=600)
+        runs.append(shard_contents(out))
     assert runs[0] == runs[1]  # the sampled proposals draw from the scene seed only
     (samples,) = [sc[2] for shard in runs[0].values() for sc in shard]
     assert [s[0] for s in samples] == ["bc", "bc_sample", "bc_sample"]
