@@ -255,7 +255,7 @@ def test_sigkill_at_moments_of_the_runs_progress_then_resume_gives_the_same_data
 
 def test_bc_candidates_are_the_policy_proposals_and_repeat_by_seed(tmp_path):
     runs = []
-    for name in ("a", "b"):  # two fresh commands (run in the test process, a run gave other bits: not a fresh process)
+    for name in ("a", "b"):  # two fresh commands: a run inside the test process, after other tests, gave other bits
         out = tmp_path / name
         subprocess.run(collect_cmd(out, 1, env_ids=("TMSPPlace-v1",), candidates=("bc", "bc_sample", "bc_sample")),
                        cwd=REPO, stdin=subprocess.DEVNULL, check=True, capture_output=True, timeout=600)
