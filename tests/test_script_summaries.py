@@ -151,6 +151,7 @@ def test_bench_collect_ends_with_the_speed_up(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(bench, "run", lambda w, scenes, seed, progress: run_result(w, {1: 2.0, 2: 3.0}[w]))
     monkeypatch.setattr(bench, "stage_medians", lambda scenes, seed, progress: dict(k=4, ms_per_scene_median={}))
+    monkeypatch.setattr(bench, "first_frames", lambda repeats: dict(median_first_frame_s=dict(sapien=7.0, zero=1.0)))
     out = tmp_path / "bench.json"
     assert bench.main(["--scenes", "1", "--json", str(out), "--no-progress"]) == 0
     assert [r["workers"] for r in json.loads(out.read_text())["runs"]] == [1, 2]

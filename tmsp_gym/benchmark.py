@@ -227,7 +227,7 @@ def record_episode(job: EpisodeJob, play: Callable[[EpisodeJob], tuple[dict, dic
 
 
 def _warm_up(env, predictor) -> None:
-    """A process's first render compiles shaders (~10 s): pay it before anything is timed."""
+    """A process's first render builds SAPIEN's shaders (about a second): pay it before anything is timed."""
     env.reset(seed=0)
     frame, k, e = render_frame(env)
     predictor.predict_proba(frame[None], ["warm up"], [np.zeros((2, 8), np.float32)], cameras=[(k, e)])

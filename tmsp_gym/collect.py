@@ -231,7 +231,7 @@ def collect_shard(job: ShardJob, cfg: CollectConfig, candidates: PolicyFactory,
     Each shard gets fresh envs: PhysX keeps a little history across resets (contact caches), so a
     shard collected after other work could differ at 1e-7 from the same shard collected first. Fresh
     envs make every shard depend on its seeds only, so a resumed or re-sharded run reproduces it
-    bit for bit. (Only the first env of a process compiles shaders; later ones take ~0.3 s.)
+    bit for bit. (A fresh env costs ~0.3 s; only a process's first frame builds SAPIEN's shaders.)
     """
     timing: dict[str, float] = {}
     envs: dict[str, Any] = {}

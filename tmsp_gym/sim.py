@@ -5,6 +5,7 @@ snapshots, and the base camera's frame."""
 from __future__ import annotations
 
 import copy
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -17,7 +18,40 @@ from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
 
 def sensor_frames(env, sensor: str = "base_camera") -> np.ndarray:
     """(N, H, W, 3) uint8: what camera ``sensor`` of each sub-env sees now (renders)."""
+    skip_the_brdf_table(env)
     return env.unwrapped.get_sensor_images()[sensor]["rgb"].cpu().numpy().astype(np.uint8)
+
+
+# SAPIEN's rasterizing shaders read a 512x512 BRDF table only to weight the environment map's light,
+# and without an environment map that light is black whatever the table holds. SAPIEN still computes
+# the table at a process's first render, on the CPU under lavapipe: 6-7 s. A zero table in its place
+# gives the same frames, bit for bit (tests/test_render_sim.py).
+_SCENES_WITH_ZERO_TABLE: weakref.WeakSet = weakref.WeakSet()
+_zero_table: list = []
+
+
+def skip_the_brdf_table(env) -> None:
+    """Give every camera of ``env``'s scene a zero BRDF table, at the scene's first frame, where SAPIEN
+    renders on the CPU and no sub-scene has an environment map (where one has, the table is left to
+    SAPIEN). An environment map set after that is refused (ValueError)."""
+    base = env.unwrapped
+    scene = base.scene
+    lit = any(sub.render_system.get_cubemap() is not None for sub in scene.sub_scenes)
+    if scene in _SCENES_WITH_ZERO_TABLE:
+        if lit:
+            raise ValueError("an environment map was set on a scene after its first frame, which the scene's cameras "
+                             "render with a zero BRDF table (right only without one): set it before the first frame")
+        return
+    if lit or not base.backend.render_device.is_cpu():
+        return
+    import sapien
+
+    if not _zero_table:  # made on first use: a texture needs the render device SAPIEN opens with a scene
+        _zero_table.append(sapien.render.RenderTexture(np.zeros((1, 1, 2), np.float16), 2, format="R16G16Sfloat"))
+    for sensor in [*base._sensors.values(), *base._human_render_cameras.values()]:
+        for camera in getattr(getattr(sensor, "camera", None), "_render_cameras", ()):
+            camera.set_texture("BRDFLUT", _zero_table[0])
+    _SCENES_WITH_ZERO_TABLE.add(scene)
 
 
 def sensor_cameras(env, sensor: str = "base_camera") -> tuple[np.ndarray, np.ndarray]:

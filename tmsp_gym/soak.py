@@ -27,7 +27,7 @@ from tmsp_gym.policy import PolicyFactory
 
 @dataclass
 class SoakConfig:
-    """How long to soak. The first ``warmup`` decisions (allocator, caches, shader compilation)
+    """How long to soak. The first ``warmup`` decisions (allocator, caches, the first render)
     are excluded from the memory trend; ``rss_tolerance_mb`` is how much growth counts as flat."""
 
     decisions: int = 10_000  # filter decisions (scored, not executed)
