@@ -70,9 +70,7 @@ def stage_medians(scenes: int, seed: int, progress: bool = False) -> dict:
 
     cfg = CollectConfig(out="unused")
     envs = {e: tmsp_gym.make_env(e) for e in DEFAULT_ENV_IDS}
-    t0 = time.perf_counter()
     render_frame(envs[DEFAULT_ENV_IDS[0]])
-    first_render_s = time.perf_counter() - t0
     stages: dict[str, list[float]] = {"reset": [], "render": [], "execute_k": [], "snapshot_restore": []}
     for i in tqdm(range(scenes), desc="stages", unit="scene", disable=not progress):
         env = envs[DEFAULT_ENV_IDS[i % 3]]
@@ -94,7 +92,7 @@ def stage_medians(scenes: int, seed: int, progress: bool = False) -> dict:
             stages[k].append(v * 1e3)
     for env in envs.values():
         env.close()
-    return dict(first_render_s=first_render_s, k=len(cfg.candidates),
+    return dict(k=len(cfg.candidates),
                 ms_per_scene_median={k: float(np.median(v)) for k, v in stages.items()})
 
 
