@@ -11,6 +11,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import sapien
 import torch
 
 from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
@@ -27,7 +28,6 @@ def sensor_frames(env, sensor: str = "base_camera") -> np.ndarray:
 # the table at a process's first render, on the CPU under lavapipe: 6-7 s. A zero table in its place
 # gives the same frames, bit for bit (tests/test_render_sim.py).
 _SCENES_WITH_ZERO_TABLE: weakref.WeakSet = weakref.WeakSet()
-_zero_table: list = []
 
 
 def skip_the_brdf_table(env) -> None:
@@ -44,13 +44,10 @@ def skip_the_brdf_table(env) -> None:
         return
     if lit or not base.backend.render_device.is_cpu():
         return
-    import sapien
-
-    if not _zero_table:  # made on first use: a texture needs the render device SAPIEN opens with a scene
-        _zero_table.append(sapien.render.RenderTexture(np.zeros((1, 1, 2), np.float16), 2, format="R16G16Sfloat"))
+    table = sapien.render.RenderTexture(np.zeros((1, 1, 2), np.float16), 2, format="R16G16Sfloat")
     for sensor in [*base._sensors.values(), *base._human_render_cameras.values()]:
         for camera in getattr(getattr(sensor, "camera", None), "_render_cameras", ()):
-            camera.set_texture("BRDFLUT", _zero_table[0])
+            camera.set_texture("BRDFLUT", table)
     _SCENES_WITH_ZERO_TABLE.add(scene)
 
 
