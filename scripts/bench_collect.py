@@ -142,8 +142,9 @@ def main(argv=None) -> int:
     if a.first_frame_child:  # one of first_frames' processes: its result on stdout
         print(json.dumps(first_frame(a.first_frame_child)))
         return 0
-    if a.scenes < 1 or min(a.workers) < 1:
-        p.error(f"--scenes and --workers must be >= 1, got {a.scenes} and {a.workers}")
+    if a.scenes < 1 or min(a.workers) < 1 or a.first_frame_repeats < 1:
+        p.error(f"--scenes, --workers and --first-frame-repeats must be >= 1, got {a.scenes}, {a.workers} "
+                f"and {a.first_frame_repeats}")
     setup_logging(a.verbose)
     prepare_outputs(a.json)
     from tmsp.storage import write_json_atomic

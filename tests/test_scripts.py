@@ -172,6 +172,8 @@ def test_eval_json_that_is_not_json(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["scripts/evaluate_tmsp.py"], "the following arguments are required: --data, --json"),
     (["scripts/results_table.py", "--runs", "r", "--json", "t.json", "--bogus"], "unrecognized arguments: --bogus"),
+    (["scripts/bench_collect.py", "--json", "b.json", "--first-frame-repeats", "0"],
+     "--scenes, --workers and --first-frame-repeats must be >= 1, got 24, [1, 2] and 0"),
 ])
 def test_bad_arguments_are_argparse_errors(args, message):
     r = run(args)
