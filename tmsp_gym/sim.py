@@ -25,8 +25,8 @@ def sensor_frames(env, sensor: str = "base_camera") -> np.ndarray:
 
 # SAPIEN's rasterizing shaders read a 512x512 BRDF table only to weight the environment map's light,
 # and without an environment map that light is black whatever the table holds. SAPIEN still computes
-# the table at a process's first render, on the CPU under lavapipe: 6-7 s. A zero table in its place
-# gives the same frames, bit for bit (tests/test_render_sim.py).
+# the table at the first render of each render context, on the CPU under lavapipe: 6-7 s. A zero table
+# in its place gives the same frames, bit for bit (tests/test_render_sim.py).
 _SCENES_WITH_ZERO_TABLE: weakref.WeakSet = weakref.WeakSet()
 
 
