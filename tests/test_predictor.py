@@ -141,6 +141,19 @@ def test_the_shipped_checkpoint_loads_and_scores():
     assert predictor.predict_proba(images, ["hoist the cobalt canister"], trajs) != read
 
 
+def test_the_text_encoders_word_vectors_are_unit_and_do_not_depend_on_the_batch():
+    from tmsp import encoders
+
+    enc = encoders.TextEncoder()
+    both = enc.embed_words(["crimson", "a sea-green tin can"])
+    alone = enc.embed_words(["a sea-green tin can"])
+    assert both.shape == (2, 384) and both.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(both, axis=1), 1.0, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(alone[0], both[1], rtol=0, atol=1e-5)
+    red, blue = enc.embed_words(["red", "blue"])
+    assert both[0] @ red > both[0] @ blue  # the pretrained encoder knows what crimson is
+
+
 def test_the_instruction_cache_is_bounded_and_changes_no_value(monkeypatch):
     from tmsp import encoders
 

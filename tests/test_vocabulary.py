@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from types import SimpleNamespace
 
 import matplotlib.colors as mcolors
 import numpy as np
@@ -47,15 +48,73 @@ def test_unknown_lexicon_words_are_read_as_their_concepts(reader, text, read):
     ("grab the cherry-toned orb", "grab the red orb"),
     ("push the bluey ball to the reddish tiles", "push the blue ball to the red square"),
     ("take the blood-red box", "take the red box"),
-    ("lift the sky-ish cube", "lift the sky-ish cube"),  # "sky" names no colour in the lexicon
+    ("lift the sky-ish cube", "lift the cube"),  # "sky" names no colour: an unread modifier, dropped
 ])
 def test_words_made_from_lexicon_words_are_read_as_their_concepts(reader, text, read):
     assert reader(text) == read
 
 
-def test_a_word_outside_vocabulary_and_lexicon_stays_and_a_phrase_is_read_whole(reader):
-    assert reader("lift the wooden block") == "lift the wooden block"  # "wooden": no lexicon entry
+def test_a_phrase_is_read_whole(reader):
     assert reader("lift the toy block") == "lift the cube"  # "toy block": a phrase of the lexicon
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("lift the wooden block", "lift the block"),  # a modifier before a noun: dropped
+    ("could you pick up the sea foam one?", "could you pick up the one?"),  # a run of them
+    ("grab the red zorblat", "grab the red object"),  # the noun of the object
+    ("push the ball to the red dais", "push the ball to the red square"),  # the noun of a destination
+    ("put the cube next to the green gizmo", "put the cube next to the green object"),  # an object, not a place
+    ("put the red cube blorp the yellow pad", "put the red cube onto the yellow pad"),  # a relation to a place
+    ("put the red cube blorp the blue ball", "put the red cube next to the blue ball"),  # ... to an object
+    ("place the cube blorp the blue zorblat", "place the cube onto the blue square"),  # both unknown: a place
+    ("set the block down blorp the black sphere", "set the block down next to the black sphere"),
+    ("please carefully pick up the cube", "please carefully pick up the cube"),  # in no slot: left
+    ("lift the cube gently", "lift the cube gently"),
+])
+def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reader, text, read):
+    assert reader(text) == read
+
+
+class FakeWordVectors:
+    """Unit vectors: the words of ``table`` as given, every other word on an axis of its own."""
+
+    def __init__(self, table: dict[str, list[float]]):
+        self.table = {w: np.array(v, dtype=float) / np.linalg.norm(v) for w, v in table.items()}
+        self.axes: dict[str, int] = {}
+        self.calls: list[list[str]] = []
+
+    def __call__(self, words: list[str]) -> np.ndarray:
+        self.calls.append(list(words))
+        out = np.zeros((len(words), 1024))
+        for i, w in enumerate(words):
+            if w in self.table:
+                out[i, : len(self.table[w])] = self.table[w]
+            else:
+                out[i, 3 + self.axes.setdefault(w, len(self.axes))] = 1.0
+        return out
+
+
+def test_an_unknown_modifier_is_read_as_the_known_colour_word_its_vector_lies_near():
+    from tmsp.vocabulary import COLOUR_MATCH
+
+    near, far = COLOUR_MATCH + 0.05, COLOUR_MATCH - 0.05
+    vectors = FakeWordVectors({"red": [1, 0, 0], "zzredish": [near, (1 - near**2) ** 0.5, 0],
+                               "zzfar": [far, 0, (1 - far**2) ** 0.5]})
+    reader = Canonicalizer(KNOWN, embed=vectors)
+    assert reader("grab the zzredish cube") == "grab the red cube"
+    assert reader("grab the zzfar cube") == "grab the cube"
+    assert reader("lift the zzredish ball") == "lift the red ball"
+    assert len(vectors.calls) == 3  # the colour words once, then each new modifier once
+    assert Canonicalizer(KNOWN)("grab the zzredish cube") == "grab the cube"  # no vectors: dropped
+
+
+def test_the_text_encoder_reads_a_colour_word_the_reader_was_not_given():
+    from tmsp.encoders import TextEncoder
+
+    without = {p: (c, k) for p, c, k in entries() if p not in ("vermillion", "wooden")}
+    reader = Canonicalizer(KNOWN, without, embed=TextEncoder().embed_words)
+    assert reader("lift the vermillion cylinder") == "lift the red cylinder"
+    assert reader("lift the wooden cylinder") == "lift the cylinder"
 
 
 def test_every_phrase_names_one_concept():
@@ -162,6 +221,7 @@ class WordCheckingPredictor:
     def __init__(self):
         self.vocabulary = None
         self.read: list[str] = []
+        self.text_encoder = SimpleNamespace(embed_words=FakeWordVectors({}))
 
     def predict_proba(self, images, instructions, trajectories, cameras=None, start_images=None):
         texts = [self.vocabulary(t) if self.vocabulary else t for t in instructions]
@@ -181,6 +241,7 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
         scene.instruction = text
     predictor = WordCheckingPredictor()
     result = heldout_scores(predictor, ds, KNOWN, test_part="b", seed=3)
+    read_held_out = predictor.read[12 + 8 : 12 + 16]  # after the own instructions and the colour's "as given"
     assert result["in_vocabulary"].tolist() == [0.9] * 12
     test_words = unseen_phrases(KNOWN, "b")
     colour = result["colour"]
@@ -189,8 +250,9 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
         assert any(p in text for p, (cls, _) in test_words.items() if cls == "colour"), text
     assert colour["as_given"].tolist() == [0.1] * 8  # the new words are unknown to the model
     assert colour["read_whole_lexicon"].tolist() == [0.9] * 8  # the whole lexicon holds them
-    # the held-out reader holds none of them: a new root word stays unread
-    assert 0.1 in colour["read"].tolist()
+    # the held-out reader holds none of them: a new root word is dropped, unread
+    colours = {w for p, cls, _ in entries() if cls == "colour" for w in tokenize(p)}
+    assert any(not set(tokenize(t)) & colours for t in read_held_out), read_held_out
     assert predictor.vocabulary is None  # the predictor's own reading is put back
     for scene in ds.scenes:  # no colour named anywhere: an empty class indexes as integers still
         scene.instruction = "lift the tube"

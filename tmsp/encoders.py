@@ -77,6 +77,17 @@ class TextEncoder(nn.Module):
         mask = torch.arange(self.max_tokens)[None, :] < lengths[:, None]
         return feats, mask
 
+    @torch.no_grad()
+    def embed_words(self, words: list[str]) -> np.ndarray:
+        """(N, 384) unit vectors: the mean feature of each word's (or phrase's) own tokens, special
+        tokens left out. What the encoder knows of a word it was never trained with, to compare it
+        with the words it was."""
+        feats, mask = self(words)
+        mask[:, 0] = False  # [CLS]
+        mask[torch.arange(len(words)), mask.sum(1)] = False  # [SEP], the last real token
+        mean = (feats * mask[..., None]).sum(1) / mask.sum(1, keepdim=True).clamp(min=1)
+        return torch.nn.functional.normalize(mean, dim=1).cpu().numpy()
+
     def token_count(self, text: str) -> int:
         """Number of tokenizer ids of ``text``, special tokens included."""
         return len(self.tokenizer(text)["input_ids"])

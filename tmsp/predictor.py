@@ -70,6 +70,8 @@ class TMSPPredictor:
         self.head = head
         if head is not None:
             head.locator.to(self.device)
+        if vocabulary is not None and vocabulary.embed is None:
+            vocabulary.embed = self.text_encoder.embed_words  # reads colour words it never saw
         self.vocabulary = vocabulary
 
     @classmethod

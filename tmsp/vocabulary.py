@@ -2,21 +2,24 @@
 
 A checkpoint records its training vocabulary (``vocabulary.json``: every word of its training
 instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction that lies outside it
-and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word; words it
-knows, and words neither it nor the lexicon knows, are left as they are. An instruction of training
-words only comes back unchanged, so the predictor scores it exactly as before. The rewrite is
-context-free: it trusts the lexicon, and a word outside both stays a word the model never saw.
+and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
+outside both is read by where it stands: a modifier before a noun is read as the nearest known colour
+word by the text encoder's word vectors, or dropped when none is near; an unknown noun becomes
+"object" (or "square" for a destination); an unknown relation is told by the noun after it. An
+instruction of training words only comes back unchanged, so the predictor scores it exactly as before.
 """
 
 from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
+import numpy as np
+
 from tmsp.checkpoint import read_versioned_json
-from tmsp.lexicon import canonical_word, entries
+from tmsp.lexicon import LEXICON, canonical_word, entries
 from tmsp.storage import write_json_atomic
 
 VOCABULARY_FILE = "vocabulary.json"
@@ -25,6 +28,16 @@ MAX_PHRASE_WORDS = 4  # the longest lexicon phrase, in words
 # Endings that make a colour word of a colour word ("cherry-toned", "bluish", "greeny") and of a noun its plural.
 COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tinted", "-hued", "-ish", "ish", "ey", "y")
 PLURAL_ENDINGS = ("es", "s")
+ARTICLES = ("the", "a", "an")
+OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
+OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
+DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
+# Cosine similarity of the text encoder's word vectors at which an unknown modifier is read as the
+# nearest known colour word (below it, it is dropped). Chosen on the lexicon's half "a" read with half
+# "b": 96 % of the words over it named the right colour, 37 % were over it, and no non-colour modifier.
+COLOUR_MATCH = 0.6
+COLOUR_MEMO_SIZE = 4096
+RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
 _TOKEN = re.compile(r"[a-z]+(?:[-'][a-z]+)*|\S")
 
 
@@ -39,13 +52,16 @@ def words_of(texts: Iterable[str]) -> set[str]:
 
 
 class Canonicalizer:
-    """Rewrites lexicon words outside ``known_words`` into the canonical words of their concepts.
+    """Rewrites lexicon words outside ``known_words`` into the canonical words of their concepts,
+    and other unknown words by their slot (the module's docstring).
 
     ``phrases`` maps a lexicon phrase to its (class, concept); None: the whole of ``tmsp.lexicon``
-    (a held-out measurement passes one part of it).
+    (a held-out measurement passes one part of it). ``embed``: words -> (N, d) unit vectors (the
+    predictor gives its text encoder's ``embed_words``); None: an unknown modifier is dropped.
     """
 
-    def __init__(self, known_words: Iterable[str], phrases: dict[str, tuple[str, str]] | None = None):
+    def __init__(self, known_words: Iterable[str], phrases: dict[str, tuple[str, str]] | None = None,
+                 embed: Callable[[list[str]], np.ndarray] | None = None):
         self.known_words = frozenset(known_words)
         if not self.known_words:
             raise ValueError("known_words must hold the training vocabulary, got none")
@@ -53,6 +69,29 @@ class Canonicalizer:
             phrases = {phrase: (cls, concept) for phrase, cls, concept in entries()}
         self.phrases = {tuple(tokenize(p)): canonical_word(cls, concept) for p, (cls, concept) in phrases.items()}
         self.words = {p: c for p, c in phrases.items() if len(tokenize(p)) == 1}  # one-word phrase -> (class, concept)
+        self._learn_slots()
+        # The colour words it knows, to which an unknown modifier is compared (``read_colour``).
+        anchors = {p: c for p, (cls, c) in phrases.items() if cls == "colour"} | self._known_colours
+        self.colour_anchors = sorted(anchors.items())
+        self.embed = embed
+        self._anchor_vectors: np.ndarray | None = None
+        self._colour_memo: dict[str, str | None] = {}
+
+    def _learn_slots(self) -> None:
+        """The classes of the known and canonical words, which tell an unknown word's slot."""
+        known = {tuple(tokenize(p)): (cls, concept) for p, cls, concept in entries()
+                 if all(t in self.known_words for t in tokenize(p))}
+        for cls, concepts in LEXICON.items():
+            for concept, (word, _) in concepts.items():
+                known[tuple(tokenize(word))] = (cls, concept)
+        self.canonical = {t for span in known for t in span}
+        self.word_class = {span[0]: cls for span, (cls, _) in known.items() if len(span) == 1}
+        self._known_colours = {span[0]: c for span, (cls, c) in known.items() if len(span) == 1 and cls == "colour"}
+        self.areas = {span[0] for span, (cls, c) in known.items() if len(span) == 1 and cls == "place" and c == "area"}
+        self.nouns = self.areas | {w for w, cls in self.word_class.items() if cls == "shape"} | set(OTHER_NOUNS)
+        self.relations = {span: c for span, (cls, c) in known.items() if cls == "place" and c != "area"}
+        self.area_word = canonical_word("place", "area")
+        self.onto_words, self.next_to_words = canonical_word("place", "on"), canonical_word("place", "next_to")
 
     def __call__(self, text: str) -> str:
         """``text`` with each unknown lexicon phrase replaced; unchanged if every word is known."""
@@ -64,7 +103,7 @@ class Canonicalizer:
             span, word = self._match(tokens, i)
             out.append(word if span else tokens[i])
             i += max(span, 1)
-        return _join(out)
+        return _join(self._read_slots(tokenize(_join(out))))
 
     def _match(self, tokens: list[str], start: int) -> tuple[int, str]:
         """(length, canonical word) of the longest lexicon phrase at ``start`` holding an unknown word; (0, "") if none."""
@@ -74,6 +113,86 @@ class Canonicalizer:
                 return n, self.phrases[span]
         derived = None if tokens[start] in self.known_words else self._derive(tokens[start])
         return (1, derived) if derived else (0, "")
+
+    def _read_slots(self, tokens: list[str]) -> list[str]:
+        """``tokens`` with each run of words neither known nor in the lexicon read by where it stands.
+        After an article or a colour word it is a modifier the model cannot read (a colour word) if a
+        noun follows, and is dropped; else it is the noun ("object", or "square" for a destination).
+        After an object and before an article it is the relation, told by the noun after it ("onto" a
+        place, "next to" an object). Any other run ("please", "carefully") stays. Nouns are read first,
+        so a relation can be told by a noun that was unknown too."""
+        out = list(tokens)
+        for start, end in reversed(self._unknown_runs(out)):
+            if not self._is_relation(out, start, end):
+                out[start:end] = self._modifier_or_noun(out[:start], out[start:end], out[end:])
+        for start, end in reversed(self._unknown_runs(out)):
+            noun = next((t for t in out[end:] if t in self.nouns), None)
+            if self._is_relation(out, start, end) and noun is not None:
+                out[start:end] = tokenize(self.onto_words if noun in self.areas else self.next_to_words)
+        return out
+
+    def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
+        prev = before[-1] if before else None
+        if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
+            return run
+        if after and after[0] in self.nouns:
+            colour = self.read_colour(" ".join(run))
+            return [colour] if colour else []
+        return [self.area_word if self._is_destination(before) else OBJECT_WORD]
+
+    def _is_destination(self, before: list[str]) -> bool:
+        """Whether the noun after ``before`` ends a destination: past its article and colour words
+        comes "to", "into", "towards", a relation of the "on" concept (not "next to"), or a relation
+        the reader cannot tell (most destinations in the task families are places)."""
+        j = len(before)
+        while j and (before[j - 1] in ARTICLES or self.word_class.get(before[j - 1]) == "colour"):
+            j -= 1
+        for n in range(min(MAX_PHRASE_WORDS, j), 0, -1):
+            relation = self.relations.get(tuple(before[j - n : j]))
+            if relation is not None:
+                return relation == "on"
+        start = j
+        while start and self._unknown(before[start - 1]):
+            start -= 1
+        if start < j:
+            return self._is_relation([*before[:j], ARTICLES[0]], start, j)
+        return j > 0 and before[j - 1] in DESTINATION_PREPOSITIONS
+
+    def _unknown_runs(self, tokens: list[str]) -> list[tuple[int, int]]:
+        """(start, end) of each run of consecutive words neither known nor canonical."""
+        runs, i = [], 0
+        while i < len(tokens):
+            end = i
+            while end < len(tokens) and self._unknown(tokens[end]):
+                end += 1
+            if end > i:
+                runs.append((i, end))
+            i = end + 1
+        return runs
+
+    def _is_relation(self, tokens: list[str], start: int, end: int) -> bool:
+        """Whether the run ``tokens[start:end]`` stands between an object and an article."""
+        prev = tokens[start - 1] if start else None
+        return (prev in self.nouns or prev in RELATION_LEAD_INS) and end < len(tokens) and tokens[end] in ARTICLES
+
+    def read_colour(self, phrase: str) -> str | None:
+        """The canonical colour word whose known words ``embed`` puts nearest ``phrase``, if its cosine
+        similarity is at least ``COLOUR_MATCH``; None below it, or without ``embed``."""
+        if self.embed is None:
+            return None
+        if phrase not in self._colour_memo:
+            if len(self._colour_memo) >= COLOUR_MEMO_SIZE:  # bounded: a long run meets new words
+                self._colour_memo.clear()
+            if self._anchor_vectors is None:
+                self._anchor_vectors = self.embed([w for w, _ in self.colour_anchors])
+            similarity = self._anchor_vectors @ self.embed([phrase])[0]
+            best = int(np.argmax(similarity))
+            self._colour_memo[phrase] = (canonical_word("colour", self.colour_anchors[best][1])
+                                         if similarity[best] >= COLOUR_MATCH else None)
+        return self._colour_memo[phrase]
+
+    def _unknown(self, token: str) -> bool:
+        return token[0].isalpha() and token not in self.known_words and token not in self.canonical
 
     def _derive(self, word: str) -> str | None:
         """The canonical word of a word made from a lexicon word: a colour compound or ending

@@ -87,8 +87,9 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
     build_part = "a" if test_part == "b" else "b"
     pools = pools_of(unseen_phrases(known, test_part))
     # The reader knows the training vocabulary's concepts and the other half of the lexicon.
+    embed = predictor.text_encoder.embed_words
     reader = Canonicalizer(known, {p: (c, k) for p, c, k in entries()
-                                   if lexicon_part(p) == build_part or all(t in known for t in tokenize(p))})
+                                   if lexicon_part(p) == build_part or all(t in known for t in tokenize(p))}, embed)
     original = [ds[i]["instruction"] for i in range(len(ds))]
     scene = np.array([ds.index[i][0] for i in range(len(ds))])
     out: dict[str, Any] = {"labels": ds.labels(), "scene": scene,
@@ -101,7 +102,7 @@ def heldout_scores(predictor: TMSPPredictor, ds: TMSPDataset, known_words: Itera
         out[cls] = {"samples": np.array(samples, dtype=np.int64), "instructions": texts,
                     "as_given": _scores(predictor, ds, samples, texts, None, batch),
                     "read": _scores(predictor, ds, samples, texts, reader, batch),
-                    "read_whole_lexicon": _scores(predictor, ds, samples, texts, Canonicalizer(known), batch)}
+                    "read_whole_lexicon": _scores(predictor, ds, samples, texts, Canonicalizer(known, embed=embed), batch)}
     return out
 
 
