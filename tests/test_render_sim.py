@@ -1,6 +1,7 @@
-"""The zero BRDF table the frames are rendered with (tmsp_gym.sim.skip_the_brdf_table): the frames of
-SAPIEN's own table, bit for bit, on a project task and a stock one; SAPIEN's own where an environment
-map lights the scene; and a map set after the first frame refused."""
+"""The frames the predictor reads (tmsp_gym.sim.sensor_frames). The zero BRDF table they are rendered
+with (skip_the_brdf_table): the frames of SAPIEN's own table, bit for bit, on a project task and a
+stock one; SAPIEN's own where an environment map lights the scene; a map set after the first frame
+refused. And a goal the task hides from its cameras, shown."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 import sapien
 
-from tmsp_gym.sim import sensor_frames
+from tmsp_gym.sim import sensor_cameras, sensor_frames
 
 pytestmark = pytest.mark.sim
 
@@ -30,13 +31,28 @@ def light_with_an_environment_map(env, folder) -> None:
         sub.render_system.set_cubemap(sapien.render.RenderCubemap(*faces))
 
 
-@pytest.mark.parametrize("env_id", ["TMSPPick-v1", "PickCube-v1"])
+@pytest.mark.parametrize("env_id", ["TMSPPick-v1", "PushCube-v1"])
 def test_a_zero_table_renders_the_frames_of_sapiens_own(sim_env_factory, env_id):
     own, zero = sim_env_factory(env_id), sim_env_factory(env_id)
     for seed in (1, 2):
         own.reset(seed=seed)
         zero.reset(seed=seed)
         np.testing.assert_array_equal(sensor_frames(zero), sapiens_own_frame(own))
+
+
+def test_the_frame_shows_the_goal_that_the_task_hides_from_its_cameras_and_hides_it_again(sim_env_factory):
+    env = sim_env_factory("PickCube-v1")
+    env.reset(seed=4)
+    without_goal = sapiens_own_frame(env)[0]
+    frame = sensor_frames(env)[0]
+    np.testing.assert_array_equal(sapiens_own_frame(env)[0], without_goal)  # the policy's own view: unchanged
+    k, e = (a[0] for a in sensor_cameras(env))
+    x, y, depth = k @ e @ np.append(env.unwrapped.goal_site.pose.p[0].numpy(), 1.0)
+    rows, cols = np.nonzero(np.any(frame != without_goal, axis=-1))
+    assert len(rows) >= 4, "the goal marker covers no pixel"
+    assert abs(cols.mean() - x / depth) < 3 and abs(rows.mean() - y / depth) < 3  # where the goal is
+    marker = frame[rows, cols].astype(int)
+    assert marker[:, 1].mean() > marker[:, 0].mean() + 40 and marker[:, 1].mean() > marker[:, 2].mean() + 40  # green
 
 
 def test_an_environment_map_keeps_sapiens_table_and_one_set_late_is_refused(sim_env_factory, tmp_path):

@@ -18,9 +18,22 @@ from tmsp_gym.trajectory import canonical_quaternions, read_tcp_state
 
 
 def sensor_frames(env, sensor: str = "base_camera") -> np.ndarray:
-    """(N, H, W, 3) uint8: what camera ``sensor`` of each sub-env sees now (renders)."""
+    """(N, H, W, 3) uint8: what camera ``sensor`` of each sub-env sees now (renders), with the goal
+    markers a task hides from its cameras shown (``_hidden_objects``, e.g. PickCube's goal): an
+    instruction names the goal, and a chunk's success cannot be told from a frame that lacks it.
+    They are hidden again after, so the policy's own observations are unchanged."""
     skip_the_brdf_table(env)
-    return env.unwrapped.get_sensor_images()[sensor]["rgb"].cpu().numpy().astype(np.uint8)
+    base = env.unwrapped
+    hidden = list(base._hidden_objects)
+    base._hidden_objects = []  # else the sensor render hides them again
+    for obj in hidden:
+        obj.show_visual()
+    try:
+        return base.get_sensor_images()[sensor]["rgb"].cpu().numpy().astype(np.uint8)
+    finally:
+        base._hidden_objects = hidden
+        for obj in hidden:
+            obj.hide_visual()
 
 
 # SAPIEN's rasterizing shaders read a 512x512 BRDF table only to weight the environment map's light,
