@@ -132,7 +132,7 @@ class Canonicalizer:
         return out
 
     def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
-        prev = before[-1] if before else None
+        prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
             return run
         if after and after[0] in self.nouns:
@@ -154,8 +154,8 @@ class Canonicalizer:
         start = j
         while start and self._unknown(before[start - 1]):
             start -= 1
-        if start < j:
-            return self._is_relation([*before[:j], ARTICLES[0]], start, j)
+        if start < j:  # an unknown run before the phrase: a relation if an object stands before it
+            return self._is_relation([*before[:j], ARTICLES[0]], start, j)  # the phrase may lack its article
         return j > 0 and before[j - 1] in DESTINATION_PREPOSITIONS
 
     def _unknown_runs(self, tokens: list[str]) -> list[tuple[int, int]]:
@@ -172,7 +172,7 @@ class Canonicalizer:
 
     def _is_relation(self, tokens: list[str], start: int, end: int) -> bool:
         """Whether the run ``tokens[start:end]`` stands between an object and an article."""
-        prev = tokens[start - 1] if start else None
+        prev = tokens[start - 1] if start else ""
         return (prev in self.nouns or prev in RELATION_LEAD_INS) and end < len(tokens) and tokens[end] in ARTICLES
 
     def read_colour(self, phrase: str) -> str | None:
