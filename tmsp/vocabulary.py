@@ -34,7 +34,8 @@ OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
 # Cosine similarity of the text encoder's word vectors at which an unknown modifier is read as the
 # nearest known colour word (below it, it is dropped). Chosen on the lexicon's half "a" read with half
-# "b": 96 % of the words over it named the right colour, 37 % were over it, and no non-colour modifier.
+# "b": of its 49 root colour words (none made from another by a rule) 8 came over it, 7 of them right,
+# and none of 30 non-colour modifiers ("wooden", "small", ...).
 COLOUR_MATCH = 0.6
 COLOUR_MEMO_SIZE = 4096
 RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
