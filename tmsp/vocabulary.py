@@ -127,8 +127,8 @@ class Canonicalizer:
             if not self._is_relation(out, start, end):
                 out[start:end] = self._modifier_or_noun(out[:start], out[start:end], out[end:])
         for start, end in reversed(self._unknown_runs(out)):
-            noun = next((t for t in out[end:] if t in self.nouns), None)
-            if self._is_relation(out, start, end) and noun is not None:
+            noun = next((t for t in out[end:] if t in self.nouns), None) if self._is_relation(out, start, end) else None
+            if noun is not None:
                 out[start:end] = tokenize(self.onto_words if noun in self.areas else self.next_to_words)
         return out
 
@@ -156,7 +156,7 @@ class Canonicalizer:
         while start and self._unknown(before[start - 1]):
             start -= 1
         if start < j:  # an unknown run before the phrase: a relation if an object stands before it
-            return self._is_relation([*before[:j], ARTICLES[0]], start, j)  # the phrase may lack its article
+            return self._after_an_object(before, start)
         return j > 0 and before[j - 1] in DESTINATION_PREPOSITIONS
 
     def _unknown_runs(self, tokens: list[str]) -> list[tuple[int, int]]:
@@ -173,8 +173,12 @@ class Canonicalizer:
 
     def _is_relation(self, tokens: list[str], start: int, end: int) -> bool:
         """Whether the run ``tokens[start:end]`` stands between an object and an article."""
+        return self._after_an_object(tokens, start) and end < len(tokens) and tokens[end] in ARTICLES
+
+    def _after_an_object(self, tokens: list[str], start: int) -> bool:
+        """Whether an object's noun, or a word that may follow it ("down"), stands before ``tokens[start]``."""
         prev = tokens[start - 1] if start else ""
-        return (prev in self.nouns or prev in RELATION_LEAD_INS) and end < len(tokens) and tokens[end] in ARTICLES
+        return prev in self.nouns or prev in RELATION_LEAD_INS
 
     def read_colour(self, phrase: str) -> str | None:
         """The canonical colour word whose known words ``embed`` puts nearest ``phrase``, if its cosine
