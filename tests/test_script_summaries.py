@@ -97,7 +97,7 @@ def test_results_table_ends_with_the_variants_and_what_it_left_out(tmp_path, cap
     assert last_line(capsys.readouterr().out) == f"results_table: 1 variants from 3 runs -> {out}; not in the table: grounded"
 
 
-def fake_heldout_scores(predictor, ds, known_words, *, test_part, seed):
+def fake_heldout_scores(predictor, ds, known_words, *, test_part, test_words, seed):
     """What ``tmsp.vocabulary_eval.heldout_scores`` returns, every class rewording every sample."""
     from tmsp.lexicon import CLASSES
 

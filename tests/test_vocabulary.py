@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import defaultdict
 from types import SimpleNamespace
 
-import matplotlib.colors as mcolors
 import numpy as np
 import pytest
 
 from tests.script_output import last_line
+from tmsp.colour_names import colour_concept
 from tmsp.lexicon import LEXICON, entries, lexicon_part
 from tmsp.predictor import DEFAULT_CHECKPOINT
 from tmsp.vocabulary import VOCABULARY_FILE, Canonicalizer, read_vocabulary, tokenize, write_vocabulary
@@ -48,7 +49,8 @@ def test_unknown_lexicon_words_are_read_as_their_concepts(reader, text, read):
     ("grab the cherry-toned orb", "grab the red orb"),
     ("push the bluey ball to the reddish tiles", "push the blue ball to the red square"),
     ("take the blood-red box", "take the red box"),
-    ("lift the sky-ish cube", "lift the cube"),  # "sky" names no colour: an unread modifier, dropped
+    ("lift the sky-ish cube", "lift the blue cube"),  # "sky": a colour of a colour table
+    ("lift the wood-ish cube", "lift the cube"),  # "wood" names no colour: an unread modifier, dropped
 ])
 def test_words_made_from_lexicon_words_are_read_as_their_concepts(reader, text, read):
     assert reader(text) == read
@@ -60,7 +62,11 @@ def test_a_phrase_is_read_whole(reader):
 
 @pytest.mark.parametrize(("text", "read"), [
     ("lift the wooden block", "lift the block"),  # a modifier before a noun: dropped
-    ("could you pick up the sea foam one?", "could you pick up the one?"),  # a run of them
+    ("could you pick up the cork bark one?", "could you pick up the one?"),  # a run of them
+    ("could you pick up the sea foam one?", "could you pick up the green one?"),  # a colour table's name
+    ("grab the periwinkle cube", "grab the blue cube"),
+    ("pick up the sky blue ball", "pick up the blue ball"),  # a shade of a known colour
+    ("pick up the zzpale blue ball", "pick up the blue ball"),
     ("grab the red zorblat", "grab the red object"),  # the noun of the object
     ("push the ball to the red dais", "push the ball to the red square"),  # the noun of a destination
     ("put the cube next to the green gizmo", "put the cube next to the green object"),  # an object, not a place
@@ -131,33 +137,16 @@ def test_every_concept_has_words_on_both_halves_outside_the_training_vocabulary(
     assert {lexicon_part(p) for p, _, _ in entries()} == {"a", "b"}
 
 
-def _hue(rgb) -> tuple[float, float, float]:
-    """(lightness, chroma, hue in degrees) of an sRGB colour in CIELAB."""
-    lin = np.where(np.asarray(rgb) > 0.04045, ((np.asarray(rgb) + 0.055) / 1.055) ** 2.4, np.asarray(rgb) / 12.92)
-    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
-    xyz = m @ lin / np.array([0.9505, 1.0, 1.089])
-    f = np.where(xyz > 0.008856, np.cbrt(xyz), 7.787 * xyz + 16 / 116)
-    lab = 116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])
-    return lab[0], float(np.hypot(lab[1], lab[2])), float(np.degrees(np.arctan2(lab[2], lab[1])) % 360)
-
-
-def test_colour_words_of_a_colour_table_have_the_hue_of_their_concept():
-    table = {k.removeprefix("xkcd:"): v for k, v in mcolors.XKCD_COLORS.items()}
-    hues = {c: _hue(mcolors.to_rgb(table[c]))[2] for c in ("red", "green", "blue", "yellow", "orange", "purple")}
-    checked = 0
+def test_colour_words_of_a_colour_table_are_read_by_it_as_their_concept():
+    misread, checked = [], 0
     for concept, (_, words) in LEXICON["colour"].items():
         for word in words:
-            key = word.replace("-", " ")
-            if key not in table:
-                continue
-            lightness, chroma, hue = _hue(mcolors.to_rgb(table[key]))
-            checked += 1
-            if concept in ("white", "black"):
-                assert (lightness > 80) if concept == "white" else (lightness < 30), (word, lightness)
-            else:
-                nearest = min(hues, key=lambda c: min(abs(hue - hues[c]), 360 - abs(hue - hues[c])))
-                assert nearest == concept, (word, hue, nearest)
-    assert checked >= 60
+            read = colour_concept(word)
+            checked += read is not None
+            if read not in (None, concept):
+                misread.append((word, concept, read))
+    assert checked >= 90
+    assert misread == [("ivory", "white", "yellow")]  # a pale yellow in the xkcd table
 
 
 def test_reword_replaces_only_the_words_of_its_class():
@@ -258,3 +247,64 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
         scene.instruction = "lift the tube"
     none = heldout_scores(predictor, ds, KNOWN, test_part="b", seed=3)["colour"]
     assert none["samples"].dtype == np.int64 and none["samples"].size == 0 and none["instructions"] == []
+
+
+def test_heldout_scores_with_a_word_list_read_it_with_the_whole_lexicon(tmp_path):
+    from tests.test_data import make_dataset
+    from tmsp.data import TMSPDataset
+    from tmsp.vocabulary_eval import heldout_scores
+
+    make_dataset(tmp_path)
+    ds = TMSPDataset(tmp_path, "train")
+    for scene, text in zip(ds.scenes, ["pick up the crimson cube", "put the red ball on the navy pad", "lift the tube"]):
+        scene.instruction = text
+    words = {"colour": {"red": ["periwinkle-free-red"], "blue": ["zzblue"]}, "shape": {"cylinder": ["zzpipe"]}}
+    result = heldout_scores(WordCheckingPredictor(), ds, KNOWN, test_words=words, seed=3)
+    colour = result["colour"]
+    assert colour["instructions"][:4] == ["pick up the periwinkle-free-red cube"] * 4
+    assert colour["instructions"][4:] == ["put the periwinkle-free-red ball on the zzblue pad"] * 4
+    assert set(colour) == {"samples", "instructions", "as_given", "read"}  # the whole lexicon is "read" itself
+    assert colour["read"].tolist() == [0.9] * 8  # "-red" heads a compound; "zzblue" is dropped, "the pad" known
+    assert result["shape"]["samples"].tolist() == [8, 9, 10, 11]  # only the tube has a shape of the list
+    assert result["verb"]["samples"].size == 0
+
+
+def _write(tmp_path, words) -> str:
+    path = tmp_path / "words.json"
+    path.write_text(json.dumps(words))
+    return str(path)
+
+
+def test_a_word_list_of_held_out_words_is_read(tmp_path):
+    from tmsp.vocabulary_eval import read_test_words
+
+    words = {"colour": {"red": ["cinnabar"]}, "place": {"next_to": ["to the left of"]}}
+    assert read_test_words(_write(tmp_path, words), KNOWN) == words
+
+
+@pytest.mark.parametrize(("words", "message"), [
+    ([], re.escape("expected {class: {concept: [phrases]}}, got []")),
+    ({"size": {"big": ["huge"]}}, re.escape("'size' must be one of ['colour', 'shape', 'verb', 'place']")),
+    ({"colour": {"pink": ["rose"]}}, "'colour' must be one of .* mapping some of its concepts"),
+    ({"colour": {"red": "cinnabar"}}, "colour/red must list phrases, got \"cinnabar\""),
+    ({"colour": {"red": ["crimson"]}}, "colour/red phrase 'crimson' is not held out"),  # a lexicon phrase
+    ({"shape": {"cube": ["red brick"]}}, "shape/cube phrase 'red brick' is not held out"),  # a training word
+])
+def test_a_word_list_that_is_not_held_out_is_refused(tmp_path, words, message):
+    from tmsp.vocabulary_eval import read_test_words
+
+    with pytest.raises(ValueError, match=message):
+        read_test_words(_write(tmp_path, words), KNOWN)
+
+
+def test_an_unknown_noun_is_read_as_the_known_shape_word_its_vector_lies_near():
+    from tmsp.vocabulary import SHAPE_MATCH
+
+    near, far = SHAPE_MATCH + 0.05, SHAPE_MATCH - 0.05
+    vectors = FakeWordVectors({"ball": [1, 0, 0], "zzorb": [near, (1 - near**2) ** 0.5, 0],
+                               "zzfar": [far, 0, (1 - far**2) ** 0.5]})
+    reader = Canonicalizer(KNOWN, embed=vectors)
+    assert reader("grab the red zzorb") == "grab the red ball"
+    assert reader("grab the red zzfar") == "grab the red object"
+    assert reader("push the cube to the red zzorb") == "push the cube to the red square"  # a destination
+    assert Canonicalizer(KNOWN)("grab the red zzorb") == "grab the red object"  # no vectors: an object

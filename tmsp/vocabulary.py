@@ -3,9 +3,12 @@
 A checkpoint records its training vocabulary (``vocabulary.json``: every word of its training
 instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction that lies outside it
 and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
-outside both is read by where it stands: a modifier before a noun is read as the nearest known colour
-word by the text encoder's word vectors, or dropped when none is near; an unknown noun becomes
-"object" (or "square" for a destination); an unknown relation is told by the noun after it. An
+outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
+value where a colour table names it (``tmsp.colour_names``), else as the nearest known colour word
+by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
+word ("sky blue") is dropped; an unknown noun is read as the nearest known shape word by those
+vectors, or "object" when none is near ("square" for a destination); an unknown relation is told
+by the noun after it. An
 instruction of training words only comes back unchanged, so the predictor scores it exactly as before.
 """
 
@@ -19,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
+from tmsp.colour_names import colour_concept
 from tmsp.lexicon import LEXICON, canonical_word, entries
 from tmsp.storage import write_json_atomic
 
@@ -37,7 +41,12 @@ DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
 # "b": of its 49 root colour words (none made from another by a rule) 8 came over it, 7 of them right,
 # and none of 30 non-colour modifiers ("wooden", "small", ...).
 COLOUR_MATCH = 0.6
-COLOUR_MEMO_SIZE = 4096
+# The same for an unknown noun and the known shape words (below it, the noun is read as "object").
+# Chosen on half "a" read with half "b": of its 20 unknown shape nouns 3 came over it, all right (at
+# 0.5, 7 with 1 wrong), and of 12 other nouns and modifiers ("table", "toy", "wooden") none over 0.4.
+SHAPE_MATCH = 0.55
+MATCH = {"colour": COLOUR_MATCH, "shape": SHAPE_MATCH}
+MEMO_SIZE = 4096
 RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
 _TOKEN = re.compile(r"[a-z]+(?:[-'][a-z]+)*|\S")
 
@@ -58,7 +67,8 @@ class Canonicalizer:
 
     ``phrases`` maps a lexicon phrase to its (class, concept); None: the whole of ``tmsp.lexicon``
     (a held-out measurement passes one part of it). ``embed``: words -> (N, d) unit vectors (the
-    predictor gives its text encoder's ``embed_words``); None: an unknown modifier is dropped.
+    predictor gives its text encoder's ``embed_words``); None: an unknown modifier no colour table
+    names is dropped, and an unknown noun is read as "object".
     """
 
     def __init__(self, known_words: Iterable[str], phrases: dict[str, tuple[str, str]] | None = None,
@@ -71,12 +81,12 @@ class Canonicalizer:
         self.phrases = {tuple(tokenize(p)): canonical_word(cls, concept) for p, (cls, concept) in phrases.items()}
         self.words = {p: c for p, c in phrases.items() if len(tokenize(p)) == 1}  # one-word phrase -> (class, concept)
         self._learn_slots()
-        # The colour words it knows, to which an unknown modifier is compared (``read_colour``).
-        anchors = {p: c for p, (cls, c) in phrases.items() if cls == "colour"} | self._known_colours
-        self.colour_anchors = sorted(anchors.items())
+        # The colour and shape words it knows, to which an unknown modifier or noun is compared (``nearest``).
+        self.anchors = {cls: sorted(({p: c for p, (k, c) in phrases.items() if k == cls} | known).items())
+                        for cls, known in (("colour", self._known_colours), ("shape", self._known_shapes))}
         self.embed = embed
-        self._anchor_vectors: np.ndarray | None = None
-        self._colour_memo: dict[str, str | None] = {}
+        self._anchor_vectors: dict[str, np.ndarray] = {}
+        self._memo: dict[tuple[str, str], str | None] = {}
 
     def _learn_slots(self) -> None:
         """The classes of the known and canonical words, which tell an unknown word's slot."""
@@ -88,6 +98,7 @@ class Canonicalizer:
         self.canonical = {t for span in known for t in span}
         self.word_class = {span[0]: cls for span, (cls, _) in known.items() if len(span) == 1}
         self._known_colours = {span[0]: c for span, (cls, c) in known.items() if len(span) == 1 and cls == "colour"}
+        self._known_shapes = {span[0]: c for span, (cls, c) in known.items() if len(span) == 1 and cls == "shape"}
         self.areas = {span[0] for span, (cls, c) in known.items() if len(span) == 1 and cls == "place" and c == "area"}
         self.nouns = self.areas | {w for w, cls in self.word_class.items() if cls == "shape"} | set(OTHER_NOUNS)
         self.relations = {span: c for span, (cls, c) in known.items() if cls == "place" and c != "area"}
@@ -117,8 +128,8 @@ class Canonicalizer:
 
     def _read_slots(self, tokens: list[str]) -> list[str]:
         """``tokens`` with each run of words neither known nor in the lexicon read by where it stands.
-        After an article or a colour word it is a modifier the model cannot read (a colour word) if a
-        noun follows, and is dropped; else it is the noun ("object", or "square" for a destination).
+        After an article or a colour word it is a modifier if a noun or a colour word follows (read as
+        a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
         place, "next to" an object). Any other run ("please", "carefully") stays. Nouns are read first,
         so a relation can be told by a noun that was unknown too."""
@@ -136,10 +147,14 @@ class Canonicalizer:
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
             return run
+        if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
+            return []
         if after and after[0] in self.nouns:
             colour = self.read_colour(" ".join(run))
             return [colour] if colour else []
-        return [self.area_word if self._is_destination(before) else OBJECT_WORD]
+        if self._is_destination(before):
+            return [self.area_word]
+        return [self.nearest("shape", " ".join(run)) or OBJECT_WORD]
 
     def _is_destination(self, before: list[str]) -> bool:
         """Whether the noun after ``before`` ends a destination: past its article and colour words
@@ -181,20 +196,27 @@ class Canonicalizer:
         return prev in self.nouns or prev in RELATION_LEAD_INS
 
     def read_colour(self, phrase: str) -> str | None:
-        """The canonical colour word whose known words ``embed`` puts nearest ``phrase``, if its cosine
-        similarity is at least ``COLOUR_MATCH``; None below it, or without ``embed``."""
+        """The canonical colour word of ``phrase``: by its RGB value if a colour table names it (or
+        it less a colour ending, "cinnamon-toned"); else ``nearest("colour", phrase)``."""
+        names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
+        concept = next(filter(None, map(colour_concept, names)), None)
+        return canonical_word("colour", concept) if concept is not None else self.nearest("colour", phrase)
+
+    def nearest(self, cls: str, phrase: str) -> str | None:
+        """The canonical word of the ``cls`` concept whose known words ``embed`` puts nearest ``phrase``,
+        if the cosine similarity is at least ``MATCH[cls]``; None below it, or without ``embed``."""
         if self.embed is None:
             return None
-        if phrase not in self._colour_memo:
-            if len(self._colour_memo) >= COLOUR_MEMO_SIZE:  # bounded: a long run meets new words
-                self._colour_memo.clear()
-            if self._anchor_vectors is None:
-                self._anchor_vectors = self.embed([w for w, _ in self.colour_anchors])
-            similarity = self._anchor_vectors @ self.embed([phrase])[0]
+        if (cls, phrase) not in self._memo:
+            if len(self._memo) >= MEMO_SIZE:  # bounded: a long run meets new words
+                self._memo.clear()
+            if cls not in self._anchor_vectors:
+                self._anchor_vectors[cls] = self.embed([w for w, _ in self.anchors[cls]])
+            similarity = self._anchor_vectors[cls] @ self.embed([phrase])[0]
             best = int(np.argmax(similarity))
-            self._colour_memo[phrase] = (canonical_word("colour", self.colour_anchors[best][1])
-                                         if similarity[best] >= COLOUR_MATCH else None)
-        return self._colour_memo[phrase]
+            self._memo[cls, phrase] = (canonical_word(cls, self.anchors[cls][best][1])
+                                       if similarity[best] >= MATCH[cls] else None)
+        return self._memo[cls, phrase]
 
     def _unknown(self, token: str) -> bool:
         return token[0].isalpha() and token not in self.known_words and token not in self.canonical

@@ -1,0 +1,42 @@
+"""Colour names read by their RGB value (tmsp.colour_names)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tmsp.colour_names import ACHROMATIC_CHROMA, basic_colour, cielab, colour_concept
+
+
+@pytest.mark.parametrize(("name", "concept"), [
+    ("periwinkle", "blue"), ("maroon", "red"), ("charcoal", "black"), ("off-white", "white"),
+    ("sky-blue", "blue"), ("skyblue", "blue"), ("sea foam", "green"), ("lemon", "yellow"),
+    ("pumpkin", "orange"), ("lavender", "purple"),
+])
+def test_a_colour_name_is_read_as_its_basic_colour(name, concept):
+    assert colour_concept(name) == concept
+
+
+@pytest.mark.parametrize("name", ["wooden", "zorblat", "", "small"])
+def test_a_word_no_table_holds_is_not_read(name):
+    assert colour_concept(name) is None
+
+
+@pytest.mark.parametrize(("rgb", "concept"), [
+    ((1.0, 0.0, 0.0), "red"), ((0.0, 0.6, 0.0), "green"), ((0.0, 0.0, 1.0), "blue"), ((1.0, 1.0, 0.0), "yellow"),
+    ((1.0, 0.55, 0.0), "orange"), ((0.5, 0.0, 0.5), "purple"), ((0.9, 0.9, 0.9), "white"), ((0.1, 0.1, 0.1), "black"),
+])
+def test_basic_colour_of_an_rgb_value(rgb, concept):
+    assert basic_colour(rgb) == concept
+
+
+def test_a_colour_of_little_chroma_is_read_by_its_lightness():
+    lab = cielab((0.6, 0.58, 0.55))
+    assert np.hypot(lab[1], lab[2]) < ACHROMATIC_CHROMA
+    assert basic_colour((0.6, 0.58, 0.55)) == "white"
+    assert basic_colour((0.3, 0.29, 0.27)) == "black"
+
+
+def test_cielab_of_the_white_point_and_of_black():
+    np.testing.assert_allclose(cielab((1.0, 1.0, 1.0)), [100.0, 0.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(cielab((0.0, 0.0, 0.0)), [0.0, 0.0, 0.0], atol=1e-9)

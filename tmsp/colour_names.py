@@ -1,0 +1,68 @@
+"""Colour names read by their RGB value: a name the lexicon lacks ("cinnabar", "periwinkle") is looked
+up in matplotlib's colour tables (the xkcd colour survey's 949 names, CSS4's 148) and read as the
+basic colour whose hue is nearest in CIELAB, or as white or black when it has almost no hue.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import matplotlib.colors as mcolors
+import numpy as np
+
+CHROMATIC = ("red", "green", "blue", "yellow", "orange", "purple")
+# CIELAB chroma below which a colour is read by its lightness alone (white above 50, else black).
+# Chosen on the lexicon's colour words that the tables hold: 54 of 55 of half "a" are read as their
+# concept at 16 (at 8, 52), and all 44 of half "b".
+ACHROMATIC_CHROMA = 16.0
+
+
+def cielab(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """(L, a, b) of an sRGB colour with channels in [0, 1] (D65 white)."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    linear = np.where(rgb > 0.04045, ((rgb + 0.055) / 1.055) ** 2.4, rgb / 12.92)
+    to_xyz = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = to_xyz @ linear / np.array([0.9505, 1.0, 1.089])
+    f = np.where(xyz > 0.008856, np.cbrt(xyz), 7.787 * xyz + 16 / 116)
+    return np.array([116 * f[1] - 16, 500 * (f[0] - f[1]), 200 * (f[1] - f[2])])
+
+
+def colour_concept(name: str) -> str | None:
+    """The basic colour ("red" ... "purple", "white", "black") a colour name names, by its RGB value;
+    None if neither table holds it. Hyphens may stand for spaces ("sky-blue"), and either for nothing
+    ("sea foam", "seafoam")."""
+    table = _table()
+    keys = (name, name.replace("-", " "), name.replace("-", "").replace(" ", ""))
+    rgb = next((table[k] for k in keys if k in table), None)
+    return None if rgb is None else basic_colour(rgb)
+
+
+def basic_colour(rgb: tuple[float, float, float]) -> str:
+    """The basic colour of an sRGB value: white or black below ``ACHROMATIC_CHROMA``, else the one of
+    ``CHROMATIC`` whose hue (in the xkcd table) is nearest."""
+    lightness, a, b = cielab(rgb)
+    if np.hypot(a, b) < ACHROMATIC_CHROMA:
+        return "white" if lightness > 50 else "black"
+    hues = _basic_hues()
+    hue = _hue(rgb)
+    return min(CHROMATIC, key=lambda c: abs((hue - hues[c] + 180) % 360 - 180))
+
+
+@functools.cache
+def _table() -> dict[str, tuple[float, float, float]]:
+    """name -> RGB, the xkcd names over CSS4's where both hold one."""
+    css = {name: mcolors.to_rgb(value) for name, value in mcolors.CSS4_COLORS.items()}
+    xkcd = {name.removeprefix("xkcd:"): mcolors.to_rgb(value) for name, value in mcolors.XKCD_COLORS.items()}
+    return css | xkcd
+
+
+@functools.cache
+def _basic_hues() -> dict[str, float]:
+    """Hue angle in degrees of each chromatic basic colour, as the xkcd survey names it."""
+    return {c: _hue(_table()[c]) for c in CHROMATIC}
+
+
+def _hue(rgb: tuple[float, float, float]) -> float:
+    """CIELAB hue angle in degrees."""
+    _, a, b = cielab(rgb)
+    return float(np.degrees(np.arctan2(b, a)))
