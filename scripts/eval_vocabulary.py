@@ -14,6 +14,7 @@ of them. Drops carry a 95 % paired bootstrap interval over scenes.
 
 from __future__ import annotations
 
+import logging
 import sys
 from typing import Any
 
@@ -86,6 +87,8 @@ def main(argv=None) -> int:
     from tmsp_gym.provenance import provenance
 
     prepare_outputs(a.json)
+    # The test words are unreadable by design: the predictor's warning per instruction would flood the log.
+    logging.getLogger("tmsp.predictor").setLevel(logging.ERROR)
     predictor = TMSPPredictor.from_pretrained(a.checkpoint)
     known = predictor.vocabulary.known_words if predictor.vocabulary else instruction_vocabulary()
     test_words = read_test_words(a.test_words, known) if a.test_words else None

@@ -203,3 +203,19 @@ def test_a_batch_of_more_distinct_frames_than_the_cache_keeps_is_scored(predicto
     # each frame is scored as it is alone (a cache trimmed before stacking lost the batch's first frames)
     np.testing.assert_allclose(p[:2], predictor.predict_proba(images[:2], ["pick up the red cube"] * 2, trajs[:2]),
                                rtol=0, atol=1e-6)
+
+
+def test_words_the_vocabulary_cannot_read_are_warned_once_per_instruction(predictor, caplog):
+    from tmsp.vocabulary import Canonicalizer
+
+    own, predictor.vocabulary = predictor.vocabulary, Canonicalizer(["pick", "up", "the", "red", "cube"])
+    try:
+        images, _, trajs = inputs(b=3)
+        texts = ["pick up the zorblat cube", "pick up the zorblat cube", "pick up the red cube"]
+        with caplog.at_level("WARNING", logger="tmsp.predictor"):
+            predictor.predict_proba(images, texts, trajs)
+            predictor.predict_proba(images[:1], texts[:1], trajs[:1])
+    finally:
+        predictor.vocabulary = own
+    assert [r.getMessage() for r in caplog.records] == [
+        "instruction 'pick up the zorblat cube': the predictor cannot read 'zorblat' and scores it as 'pick up the cube'"]

@@ -81,6 +81,19 @@ def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reade
     assert reader(text) == read
 
 
+@pytest.mark.parametrize(("text", "unread"), [
+    ("lift the wooden block", ["wooden"]),  # a modifier dropped
+    ("could you pick up the cork bark one?", ["cork", "bark"]),
+    ("grab the red zorblat and the wooden gizmo", ["zorblat", "wooden", "gizmo"]),  # nouns read as "object"
+    ("push the ball to the red dais", []),  # a destination's noun is read as "square"
+    ("please carefully pick up the cube", []),  # in no slot: passed as given
+    ("lift the periwinkle cube", []),  # read by a colour table
+    ("pick up the red cube", []),
+])
+def test_read_names_the_words_it_could_not_read(reader, text, unread):
+    assert reader.read(text) == (reader(text), unread)
+
+
 class FakeWordVectors:
     """Unit vectors: the words of ``table`` as given, every other word on an axis of its own."""
 

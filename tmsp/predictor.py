@@ -15,6 +15,7 @@ members score the same encodings; its p_success is the sigmoid of their mean tem
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -30,10 +31,13 @@ from tmsp.features import trajectory_features, validate_trajectory
 from tmsp.storage import outside_folder
 from tmsp.vocabulary import Canonicalizer, read_vocabulary
 
+log = logging.getLogger(__name__)
+
 # Package data: found the same way in a repository checkout and in an installed wheel. A Path (not a
 # Traversable): the weights load by file name, and wheels install unzipped.
 DEFAULT_CHECKPOINT = Path(str(resources.files("tmsp") / "checkpoints" / "tmsp-default"))
 IMAGE_CACHE_SIZE = 32
+WARNED_INSTRUCTIONS_SIZE = 1024
 ENSEMBLE_FILE = "ensemble.json"
 ENSEMBLE_VERSION = 1
 
@@ -73,6 +77,7 @@ class TMSPPredictor:
         if vocabulary is not None and vocabulary.embed is None:
             vocabulary.embed = self.text_encoder.embed_words  # reads colour words it never saw
         self.vocabulary = vocabulary
+        self._warned_instructions: set[str] = set()
 
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, device: str | torch.device = "cpu", **kwargs) -> TMSPPredictor:
@@ -128,8 +133,21 @@ class TMSPPredictor:
         return list(instructions)
 
     def read_instructions(self, instructions: list[str]) -> list[str]:
-        """The instructions as the model reads them: rewritten by the checkpoint's vocabulary, if any."""
-        return instructions if self.vocabulary is None else [self.vocabulary(t) for t in instructions]
+        """The instructions as the model reads them: rewritten by the checkpoint's vocabulary, if any.
+        Words it cannot read are logged as a warning, once per instruction."""
+        if self.vocabulary is None:
+            return instructions
+        out = []
+        for text in instructions:
+            read, unread = self.vocabulary.read(text)
+            if unread and text not in self._warned_instructions:
+                if len(self._warned_instructions) >= WARNED_INSTRUCTIONS_SIZE:  # bounded: a long run meets new ones
+                    self._warned_instructions.clear()
+                self._warned_instructions.add(text)
+                log.warning("instruction %r: the predictor cannot read %s and scores it as %r",
+                            text, " ".join(repr(w) for w in unread), read)
+            out.append(read)
+        return out
 
     # ----- encoding with caches ----------------------------------------------------------------------
     def _encode_images(self, images: np.ndarray) -> dict[str, torch.Tensor]:

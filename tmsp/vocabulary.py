@@ -107,15 +107,21 @@ class Canonicalizer:
 
     def __call__(self, text: str) -> str:
         """``text`` with each unknown lexicon phrase replaced; unchanged if every word is known."""
+        return self.read(text)[0]
+
+    def read(self, text: str) -> tuple[str, list[str]]:
+        """(``text`` as the model reads it, the words it could not read: modifiers dropped and nouns
+        read as "object"). ``text`` itself, and no words, if every word is known."""
         tokens = tokenize(text)
         if all(t in self.known_words or not t[0].isalpha() for t in tokens):
-            return text
+            return text, []
         out, i = [], 0
         while i < len(tokens):
             span, word = self._match(tokens, i)
             out.append(word if span else tokens[i])
             i += max(span, 1)
-        return _join(self._read_slots(tokenize(_join(out))))
+        unread: list[str] = []
+        return _join(self._read_slots(tokenize(_join(out)), unread)), unread
 
     def _match(self, tokens: list[str], start: int) -> tuple[int, str]:
         """(length, canonical word) of the longest lexicon phrase at ``start`` holding an unknown word; (0, "") if none."""
@@ -126,17 +132,21 @@ class Canonicalizer:
         derived = None if tokens[start] in self.known_words else self._derive(tokens[start])
         return (1, derived) if derived else (0, "")
 
-    def _read_slots(self, tokens: list[str]) -> list[str]:
+    def _read_slots(self, tokens: list[str], unread: list[str]) -> list[str]:
         """``tokens`` with each run of words neither known nor in the lexicon read by where it stands.
         After an article or a colour word it is a modifier if a noun or a colour word follows (read as
         a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
         place, "next to" an object). Any other run ("please", "carefully") stays. Nouns are read first,
-        so a relation can be told by a noun that was unknown too."""
+        so a relation can be told by a noun that was unknown too. The words of a modifier dropped or
+        a noun read as "object" are put in ``unread``, in order."""
         out = list(tokens)
         for start, end in reversed(self._unknown_runs(out)):
             if not self._is_relation(out, start, end):
-                out[start:end] = self._modifier_or_noun(out[:start], out[start:end], out[end:])
+                run, read = out[start:end], self._modifier_or_noun(out[:start], out[start:end], out[end:])
+                if read in ([], [OBJECT_WORD]):
+                    unread[:0] = run
+                out[start:end] = read
         for start, end in reversed(self._unknown_runs(out)):
             noun = next((t for t in out[end:] if t in self.nouns), None) if self._is_relation(out, start, end) else None
             if noun is not None:

@@ -80,8 +80,9 @@ class TMSPSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
     cut to the part that can run with its settle steps before the time limit, and that part is
     scored, audited and executed; ``dropped_steps`` counts what was cut (episode_over when not even
     one action and the settle steps fit). Exceptions raised by the env or the adapter propagate (nothing is executed).
-    Instructions longer than the text encoder's window are truncated by it, with a warning; unknown
-    words are scored (the tokenizer splits them into word pieces). Args:
+    Instructions longer than the text encoder's window are truncated by it, with a warning; words
+    outside the predictor's vocabulary are read as it reads them (``tmsp.vocabulary``), and those it
+    cannot read are logged once per instruction. Args:
         env: a single ManiSkill env (``CPUGymWrapper`` outermost is best) or any env with ``adapter``.
         predictor: a ``tmsp_gym.protocol.SuccessPredictor``; None loads the shipped checkpoint
             (``tmsp.TMSPPredictor.from_pretrained()``).
