@@ -8,8 +8,8 @@ value where a colour table names it (``tmsp.colour_names``), else as the nearest
 by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
 word ("sky blue") is dropped; an unknown noun is read as the nearest known shape word by those
 vectors, or "object" when none is near ("square" for a destination); an unknown relation is told
-by the noun after it. An
-instruction of training words only comes back unchanged, so the predictor scores it exactly as before.
+by the noun after it. An instruction of training words only comes back unchanged, so the
+predictor scores it exactly as before.
 """
 
 from __future__ import annotations
