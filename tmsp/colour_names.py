@@ -43,8 +43,7 @@ def basic_colour(rgb: tuple[float, float, float]) -> str:
     lightness, a, b = cielab(rgb)
     if np.hypot(a, b) < ACHROMATIC_CHROMA:
         return "white" if lightness > 50 else "black"
-    hues = _basic_hues()
-    hue = _hue(rgb)
+    hues, hue = _basic_hues(), _hue(a, b)
     return min(CHROMATIC, key=lambda c: abs((hue - hues[c] + 180) % 360 - 180))
 
 
@@ -59,10 +58,9 @@ def _table() -> dict[str, tuple[float, float, float]]:
 @functools.cache
 def _basic_hues() -> dict[str, float]:
     """Hue angle in degrees of each chromatic basic colour, as the xkcd survey names it."""
-    return {c: _hue(_table()[c]) for c in CHROMATIC}
+    return {c: _hue(*cielab(_table()[c])[1:]) for c in CHROMATIC}
 
 
-def _hue(rgb: tuple[float, float, float]) -> float:
-    """CIELAB hue angle in degrees."""
-    _, a, b = cielab(rgb)
+def _hue(a: float, b: float) -> float:
+    """CIELAB hue angle in degrees of the chroma coordinates (a, b)."""
     return float(np.degrees(np.arctan2(b, a)))
