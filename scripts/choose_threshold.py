@@ -58,7 +58,7 @@ def scored_checkpoint(dev: dict) -> Path:
 
 def check_dev_runs(devs: list[tuple[str, dict]]) -> None:
     """Refuse what is not a benchmark result, report runs, runs of different checkpoints and runs
-    that share an episode block."""
+    that share an episode block of a task."""
     for name, dev in devs:
         missing = [key for key in ("config", "cells") if not isinstance(dev.get(key), dict)]
         if missing:
@@ -69,12 +69,15 @@ def check_dev_runs(devs: list[tuple[str, dict]]) -> None:
     checkpoints = {str(scored_checkpoint(dev)) for _, dev in devs}
     if len(checkpoints) > 1:
         raise ValueError(f"the dev runs scored different checkpoints: {sorted(checkpoints)}")
-    seen: dict[int, str] = {}
+    # A block's episodes are seeded per task, so runs on disjoint tasks may share block numbers.
+    seen: dict[tuple[str, int], str] = {}
     for name, dev in devs:
-        for block in dev_blocks(dev):
-            if block in seen:
-                raise ValueError(f"block {block} is in both {seen[block]} and {name}: give each run its own blocks")
-            seen[block] = name
+        for task in sorted({cell["task"] for cell in dev["cells"].values()}):
+            for block in dev_blocks(dev):
+                if (task, block) in seen:
+                    raise ValueError(f"block {block} of {task} is in both {seen[task, block]} and {name}: "
+                                     "give each run its own blocks")
+                seen[task, block] = name
 
 
 def run_calibration(dev: dict) -> tuple[dict[str, list], dict[str, Any]]:

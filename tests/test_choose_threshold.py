@@ -26,11 +26,12 @@ def proposals(n: int, rng: np.random.Generator) -> dict[str, list]:
                 rejections_before=[0] * n)
 
 
-def dev_run(blocks: list[int], checkpoint: str | None, modes=("off", "reject"), n: int = 400, role: str | None = "dev") -> dict:
+def dev_run(blocks: list[int], checkpoint: str | None, modes=("off", "reject"), n: int = 400, role: str | None = "dev",
+            cells: tuple[str, ...] = CELLS) -> dict:
     """An eval_filter result with what choose_threshold reads: role, config, seeds and proposal logs."""
     rng = np.random.default_rng(blocks[0])
     seeds = [EVAL_SEED_BASE + b * SEEDS_PER_BLOCK + i for b in blocks for i in range(3)]
-    cells = {name: dict(task=name.split("/")[0], proposals={m: proposals(n, rng) for m in modes}) for name in CELLS}
+    cells = {name: dict(task=name.split("/")[0], proposals={m: proposals(n, rng) for m in modes}) for name in cells}
     run = dict(config=dict(checkpoint=checkpoint, seed=blocks[0], modes=list(modes), raise_per_failure=1.5),
                threshold=0.22, seeds=seeds, cells=cells)
     return run if role is None else dict(run, role=role)
@@ -51,6 +52,10 @@ def calibration_of(runs: list[dict], mode: str) -> Calibration:
 def ckpt(tmp_path):
     folder = tmp_path / "ckpt"
     shutil.copytree(DEFAULT_CHECKPOINT, folder)  # the shipped ensemble: ensemble.json
+    meta = json.loads((folder / ENSEMBLE_FILE).read_text())
+    for key in ("threshold_validation", "threshold_source"):  # as before any choice
+        meta.pop(key)
+    (folder / ENSEMBLE_FILE).write_text(json.dumps(meta))
     return folder
 
 
@@ -120,8 +125,9 @@ def test_single_checkpoint_is_written_in_its_config(tmp_path):
 
 @pytest.mark.parametrize("runs, message", [
     ([dev_run([1], None, role="report")], "role 'report'"),
-    ([dev_run([1, 2], None), dev_run([2, 3], None)], "block 2 is in both"),
-    ([dev_run([1], None), dev_run([1], None)], "block 1 is in both"),
+    ([dev_run([1, 2], None), dev_run([2, 3], None)], "block 2 of TMSPPick-v1 is in both"),
+    ([dev_run([1], None), dev_run([1], None)], "block 1 of TMSPPick-v1 is in both"),
+    ([dev_run([1], None), dev_run([1], None, cells=("TMSPPush-v1/noisy_expert",))], "block 1 of TMSPPush-v1 is in both"),
     ([dev_run([1], None), dev_run([2], "elsewhere")], "different checkpoints"),
     ([dev_run([1], None, n=20)], "no operating point keeps false rejections within 0.1"),
     ([dict(pooled={})], "dev0.json is not an eval_filter.py result: no config or cells"),
@@ -135,7 +141,14 @@ def test_runs_that_cannot_calibrate_are_refused(tmp_path, capsys, runs, message)
 def test_the_same_file_twice_repeats_its_blocks(tmp_path, capsys):
     dev = write(tmp_path, "dev.json", dev_run([4], None))
     assert run_main(choose, ["--dev", dev, dev]) == 2
-    assert "block 4 is in both" in capsys.readouterr().err
+    assert "block 4 of TMSPPick-v1 is in both" in capsys.readouterr().err
+
+
+def test_runs_on_other_tasks_may_share_block_numbers(tmp_path, capsys):
+    stock = dev_run([1], None, cells=("PickCube-v1/motion_planner", "PushCube-v1/motion_planner"))
+    devs = [write(tmp_path, "tmsp.json", dev_run([1, 2], None)), write(tmp_path, "stock.json", stock)]
+    assert choose(["--dev", *devs]) == 0
+    assert "blocks [1, 2] (reject mode, 800 proposals), blocks [1] (reject mode, 800 proposals)" in capsys.readouterr().out
 
 
 def test_write_goes_only_into_the_checkpoint_the_runs_scored(tmp_path, ckpt, capsys):

@@ -120,17 +120,21 @@ def test_the_shipped_checkpoint_loads_and_scores():
 
     predictor = TMSPPredictor.from_pretrained()
     assert (DEFAULT_CHECKPOINT / ENSEMBLE_FILE).is_file() and len(predictor.members) == 4
-    # The operating point chosen by risk control on benchmark blocks 40-43 (docs/RESULTS.md).
-    assert predictor.threshold == 0.03 and predictor.raise_per_failure == 1.5
-    assert predictor.metadata["threshold_source"]["dev_blocks"] == [0, 1, 2, 3, 40, 41, 42, 43]
+    # The operating point chosen by risk control on benchmark blocks 40-43 of the TMSP tasks and 40-41
+    # of the stock tasks (docs/RESULTS.md); the blocks earlier checkpoints were designed or reported on
+    # are recorded as analysed.
+    source = predictor.metadata["threshold_source"]
+    assert predictor.threshold == 0.05 and predictor.raise_per_failure == 1.5
+    assert source["dev_blocks"] == [0, 1, 2, 3, 40, 41, 42, 43, 50, 51, 52, 53, 90, 91]
+    assert "PickCube-v1" in source["tasks"] and "TMSPPlace-v1" in source["tasks"]
     assert predictor.head is not None  # the grounding head (tmsp.head), with its locator
     starts = []
     for member in predictor.metadata["members"]:
         single = TMSPPredictor.from_pretrained(DEFAULT_CHECKPOINT / member)
         assert single.metadata["variant"] == "traj_in_image"
         starts.append(single.metadata.get("init_from"))
-    # members 2 and 3 are members 0 and 1 fine-tuned on scenes after a failure
-    assert starts == [None, None, "checkpoints/tmsp-default/members/0", "checkpoints/tmsp-default/members/1"]
+    # each member is the previous shipped member fine-tuned on the stock tasks (git rev:path)
+    assert starts == [f"9e3d539:tmsp/checkpoints/tmsp-default/members/{i}" for i in range(4)]
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
     # words outside the training vocabulary are read as their concepts (tmsp.vocabulary)

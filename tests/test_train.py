@@ -297,6 +297,19 @@ def test_init_from_starts_at_the_checkpoints_weights(dataset, other_dataset, tmp
     assert meta["init_from"] == source
 
 
+def test_a_fine_tune_on_scenes_of_several_cameras_keeps_the_default_camera_it_started_from(dataset, tmp_path,
+                                                                                            monkeypatch):
+    camera = dict(intrinsics=np.eye(3).tolist(), extrinsics=np.eye(3, 4).tolist())
+    monkeypatch.setattr(tmsp.train, "_shared_camera", lambda roots: camera)  # as if its scenes shared one
+    source = run(dataset, tmp_path / "source", variant="camera_traj")["checkpoint"]
+    assert json.loads(Path(source, "config.json").read_text())["camera"] == camera
+    monkeypatch.setattr(tmsp.train, "_shared_camera", lambda roots: None)  # the fine-tune's scenes: several
+    alone = run(dataset, tmp_path / "alone", variant="camera_traj")["checkpoint"]
+    tuned = run(dataset, tmp_path / "tuned", variant="camera_traj", init_from=source)["checkpoint"]
+    assert json.loads(Path(alone, "config.json").read_text())["camera"] is None
+    assert json.loads(Path(tuned, "config.json").read_text())["camera"] == camera
+
+
 def test_init_from_refuses_another_model_config(dataset, tmp_path):
     source = run(dataset, tmp_path / "source")["checkpoint"]
     there = ModelConfig.for_variant("full").d_model

@@ -86,6 +86,15 @@ def _shared_camera(roots) -> dict[str, list] | None:
     return cameras[0] if all(c == cameras[0] for c in cameras) else None
 
 
+def _default_camera(cfg: TrainConfig) -> dict[str, list] | None:
+    """The camera for callers who pass none: the one all training scenes share, else (their cameras
+    differ) that of the checkpoint this one was fine-tuned from, else None."""
+    shared = _shared_camera((cfg.data,) + cfg.extra_data)
+    if shared is None and cfg.init_from is not None:
+        return load_checkpoint(cfg.init_from)[1].get("camera")
+    return shared
+
+
 def _split_features(cfg: TrainConfig, split: str) -> dict:
     repeat = cfg.extra_repeat if split == "train" else 1  # validation stays as collected
     extra = [_dataset_features(cfg, d, split) for d in cfg.extra_data]
@@ -320,7 +329,7 @@ def _metadata(cfg: TrainConfig, state: TrainState, results: dict[str, Any]) -> d
         data_manifest_sha256=manifest_hash(cfg.data),
         data_splits=load_manifest(cfg.data)["splits"],
         extra_data_manifest_sha256=[manifest_hash(d) for d in cfg.extra_data],
-        camera=_shared_camera((cfg.data,) + cfg.extra_data) if cfg.model.camera_traj else None,
+        camera=_default_camera(cfg) if cfg.model.camera_traj else None,
         metrics=dict(val=results["val"]["overall"], test=results["test"] and results["test"]["overall"]),
     )
 
