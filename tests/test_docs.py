@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tmsp.predictor import TMSPPredictor
+
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 MAX_LINES = {"README.md": 260, "docs/RESULTS.md": 420}
@@ -172,4 +174,5 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path):
                          capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-3000:]
     p_success, reason, executed = run.stdout.split()[-3:]
-    assert float(p_success) < 0.03 and reason == "replans_exhausted" and executed == "False", run.stdout
+    threshold = TMSPPredictor.from_pretrained().threshold  # every candidate scored below the shipped point
+    assert float(p_success) < threshold and reason == "replans_exhausted" and executed == "False", run.stdout
