@@ -21,8 +21,8 @@ SPEC = "tests.user_policy:make_policy"
 def test_eval_filter_runs_a_user_policy_beside_a_project_one(tmp_path, capsys):
     out = tmp_path / "bench.json"
     main_output("eval_filter", ["--env-ids", "TMSPPick-v1", "--policies", "expert", "--policy", SPEC, "--episodes", "1",
-                                "--budget", "1", "--max-proposals", "2", "--modes", "off", "reject", "--blocks", "50",
-                                "--json", str(out), "--no-progress"], capsys)
+                                "--budget", "1", "--max-proposals", "2", "--modes", "off", "reject", "--role", "dev",
+                                "--blocks", "0", "--json", str(out), "--no-progress"], capsys)
     result = json.loads(out.read_text())
     assert result["config"]["policies"] == ["expert", SPEC]
     cell = result["cells"][f"TMSPPick-v1/{SPEC}"]
