@@ -18,10 +18,11 @@ from tests.fakes import (
     chunk,
     fake_frame,
 )
-from tmsp.storage import SampleRecord, SceneRecord, read_shard, write_shard
+from tmsp.storage import SampleRecord, SceneRecord, read_shard, shard_labels, write_shard
 from tmsp.validate import validate_dataset
+from tmsp_gym import decision_log
 from tmsp_gym.batched_filter import TMSPBatchedSafetyFilter
-from tmsp_gym.decision_log import MARKER, DecisionLog, LogFolderError
+from tmsp_gym.decision_log import MARKER, DecisionLog, LogFolderError, write_log_manifest
 from tmsp_gym.filter import TMSPSafetyFilter
 from tmsp_gym.filter_core import FilterConfig
 
@@ -112,6 +113,28 @@ def test_a_shard_is_written_every_log_every_samples_and_close_writes_the_rest(tm
                                                                        "train-log-0000-00001.h5"]
     assert [s[2] for s in samples(tmp_path / "log")] == pytest.approx([0.95, 0.97, 0.99])
     assert validate_dataset(tmp_path / "log")["splits"]["train"]["samples"] == 3
+
+
+def test_a_manifest_rewrite_reads_only_the_shards_it_does_not_list(tmp_path, monkeypatch):
+    f = make(tmp_path / "log", log_every=1, audit=True)
+    for p in (0.95, 0.5, 0.97):
+        f.step(chunk(p))
+    f.close()
+    root = tmp_path / "log"
+    kept = json.loads((root / "manifest.json").read_text())
+    assert sorted(kept["shard_counts"]) == kept["shards"] and len(kept["shards"]) == 3
+    read = []
+    monkeypatch.setattr(decision_log, "shard_labels", lambda path: read.append(path.name) or shard_labels(path))
+    write_shard(root / "train-log-0000-00003.h5", [SceneRecord(**{**vars(logged(root)[0]), "seed": 7})])
+    again = write_log_manifest(root)
+    assert read == ["train-log-0000-00003.h5"]  # the listed shards' counts are kept
+    (root / "manifest.json").unlink()
+    read.clear()
+    fresh = write_log_manifest(root)  # no manifest: every shard is read
+    assert len(read) == 4
+    assert {k: v for k, v in again.items() if k != "git_commit"} == {k: v for k, v in fresh.items() if k != "git_commit"}
+    assert fresh["splits"]["train"]["scenes"] == kept["splits"]["train"]["scenes"] + 1
+    assert validate_dataset(root)["ok"]
 
 
 def test_a_write_that_fails_leaves_the_written_shards_and_no_partial_one(tmp_path, monkeypatch):

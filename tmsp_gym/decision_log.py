@@ -185,44 +185,70 @@ def env_names(env: Any) -> tuple[str, str]:
 
 def write_log_manifest(root: str | Path) -> dict[str, Any]:
     """``root/manifest.json`` of the complete shards on disk: counts per split, family and mode, each
-    shard's SHA-256 (kept from the manifest there for shards it already lists), the frame size."""
+    shard's SHA-256 and counts (``shard_counts``), the frame size. A shard is never rewritten once
+    complete, so the checksums and counts of the shards the manifest there lists are kept and only new
+    shards are read: a rewrite after each episode stays cheap in a log of thousands of shards."""
     root = Path(root)
-    names = sorted(p.name for p in root.glob("*.h5") if SHARD.match(p.name) and shard_is_done(p))
-    recorded = _recorded_checksums(root)
+    recorded = _recorded(root)
+    names = sorted(p.name for p in root.glob("*.h5")
+                   if SHARD.match(p.name) and (p.name in recorded["counts"] or shard_is_done(p)))
+    per_shard = {n: recorded["counts"].get(n) or shard_counts(root / n) for n in names}
     counts: dict[str, Counter] = {s: Counter() for s in SPLITS}
     per_family: dict[str, Counter] = {}
     per_mode: dict[str, Counter] = {}
-    env_ids: set[str] = set()
-    for name in names:
-        split = SHARD.match(name)["split"]  # type: ignore[index]
-        shard = shard_labels(root / name)
-        counts[split]["scenes"] += shard["scenes"]
-        for family, label, mode in zip(shard["family"], shard["label"], shard["mode"]):
-            outcome = "success" if label else "failure"
-            counts[split].update(samples=1, **{outcome: 1})
-            per_family.setdefault(family, Counter())[outcome] += 1
-            per_mode.setdefault(mode, Counter())[outcome] += 1
-        env_ids |= {env_id for env_id, _ in shard_episodes(root / name)}
+    for name, shard in per_shard.items():
+        split = counts[SHARD.match(name)["split"]]  # type: ignore[index]
+        split["scenes"] += shard["scenes"]
+        for family, outcomes in shard["per_family"].items():
+            split.update(samples=sum(outcomes.values()), **outcomes)
+            per_family.setdefault(family, Counter()).update(outcomes)
+        for mode, outcomes in shard["per_mode"].items():
+            per_mode.setdefault(mode, Counter()).update(outcomes)
     manifest = dict(
         format="tmsp-shards", format_version=1, kind=KIND, complete=True,
         splits={s: dict(counts[s]) for s in SPLITS},
         per_family={k: dict(v) for k, v in sorted(per_family.items())},
         per_mode={k: dict(v) for k, v in sorted(per_mode.items())},
         shards=names, missing_shards=[],
-        shard_sha256={n: recorded.get(n) or file_sha256(root / n) for n in names},
-        env_ids=sorted(env_ids), env_kwargs=_frame_size(root, names), **provenance(),
+        shard_sha256={n: recorded["sha256"].get(n) or file_sha256(root / n) for n in names},
+        env_ids=sorted({e for shard in per_shard.values() for e in shard["env_ids"]}),
+        env_kwargs=_frame_size(root, names), shard_counts=per_shard, **provenance(),
     )
     write_json_atomic(root / "manifest.json", manifest)
     return manifest
 
 
-def _recorded_checksums(root: Path) -> dict[str, str]:
-    """Checksums of the manifest already there ({} where there is none or it cannot be read)."""
+def shard_counts(path: Path) -> dict[str, Any]:
+    """What the manifest sums from one shard: its scenes, its samples' outcomes per family and per
+    mode, and its env ids."""
+    shard = shard_labels(path)
+    per_family: dict[str, Counter] = {}
+    per_mode: dict[str, Counter] = {}
+    for family, label, mode in zip(shard["family"], shard["label"], shard["mode"]):
+        outcome = "success" if label else "failure"
+        per_family.setdefault(family, Counter())[outcome] += 1
+        per_mode.setdefault(mode, Counter())[outcome] += 1
+    return dict(scenes=shard["scenes"], per_family={k: dict(v) for k, v in per_family.items()},
+                per_mode={k: dict(v) for k, v in per_mode.items()},
+                env_ids=sorted({env_id for env_id, _ in shard_episodes(path)}))
+
+
+COUNT_FIELDS = {"scenes", "per_family", "per_mode", "env_ids"}
+
+
+def _recorded(root: Path) -> dict[str, dict]:
+    """The checksums and the well-formed counts of the manifest already there (empty where there is
+    none, it cannot be read, or a field is not an object): what is not kept is read again."""
     try:
-        recorded = json.loads((root / "manifest.json").read_text()).get("shard_sha256")
-    except (OSError, ValueError, AttributeError):
-        return {}
-    return recorded if isinstance(recorded, dict) else {}
+        manifest = json.loads((root / "manifest.json").read_text())
+    except (OSError, ValueError):
+        manifest = {}
+    if not isinstance(manifest, dict):
+        manifest = {}
+    sha256, counts = manifest.get("shard_sha256"), manifest.get("shard_counts")
+    return dict(sha256=sha256 if isinstance(sha256, dict) else {},
+                counts={n: c for n, c in counts.items() if isinstance(c, dict) and set(c) == COUNT_FIELDS}
+                if isinstance(counts, dict) else {})
 
 
 def _frame_size(root: Path, names: list[str]) -> dict[str, int]:
