@@ -133,7 +133,7 @@ def test_the_shipped_checkpoint_loads_and_scores():
         single = TMSPPredictor.from_pretrained(DEFAULT_CHECKPOINT / member)
         assert single.metadata["variant"] == "traj_in_image"
         starts.append(single.metadata.get("init_from"))
-    # each member is the previous shipped member fine-tuned on the stock tasks (git rev:path)
+    # each member is the TMSP-only predictor's member (git rev:path) fine-tuned on the stock tasks
     assert starts == [f"9e3d539:tmsp/checkpoints/tmsp-default/members/{i}" for i in range(4)]
     p = predictor.predict_proba(*inputs(b=2))
     assert p.shape == (2,) and np.isfinite(p).all()
