@@ -47,6 +47,41 @@ def add(x: int, offset: int) -> int:
     return x + offset
 
 
+def write_pid_then_sleep(task: tuple[str, int]) -> int:
+    """Writes the worker's pid into the task's folder, then works for a minute."""
+    folder, value = task
+    Path(folder, f"{value}.pid").write_text(str(os.getpid()))
+    time.sleep(60)
+    return value
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}").exists() and "zombie" not in Path(f"/proc/{pid}/status").read_text().lower()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_driver_leaves_no_pool_worker_running(tmp_path):
+    driver = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from tests.test_fanout import write_pid_then_sleep as f; "
+         "from tmsp_gym.fanout import run_tasks; run_tasks(f, [(sys.argv[1], i) for i in range(2)], workers=2)",
+         str(tmp_path)], cwd=Path(__file__).resolve().parents[1], stdin=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    workers = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
+    assert len(workers) == 2 and all(alive(w) for w in workers)
+    driver.kill()
+    driver.wait()
+    deadline = time.monotonic() + 20
+    while any(alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(w) for w in workers), "a pool worker outlived its killed driver"
+
+
 def test_local_sequential_runs_in_this_process_in_order():
     seen: list[tuple[int, int]] = []
     out = run_tasks(square, [3, 1, 2], on_result=lambda i, r: seen.append((i, r)))

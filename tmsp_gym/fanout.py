@@ -11,11 +11,14 @@ arrives, so the driver is the only writer of shared files (a manifest, a JSONL l
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import multiprocessing as mp
 import os
+import signal
 import socket
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -29,6 +32,7 @@ BACKENDS = ("local", "ray")
 RAY_MISSING = "backend='ray' needs Ray, an optional extra: pip install 'tmsp-gym[ray]' (or pip install ray)"
 
 OnResult = Callable[[int, Any], None]
+PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h): the signal a process gets when its parent dies
 
 
 def run_tasks(fn: Callable[[Any], Any], tasks: Sequence[Any], *, backend: str = "local", workers: int = 1,
@@ -83,9 +87,20 @@ def run_with_retries(fn: Callable[[Any], Any], task: Any, retries: int) -> Any:
     raise AssertionError("unreachable: the loop returns or raises")
 
 
+def _die_with_driver(driver: int) -> None:
+    """A pool worker's initializer: on Linux the kernel sends it SIGTERM when the driver dies, so a
+    killed driver leaves no worker running on (it would go on simulating for nobody)."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != driver:  # the driver died before the signal was armed
+        os._exit(1)
+
+
 def _run_pool(fn, tasks: list[Any], workers: int, retries: int, arrived: OnResult) -> None:
     # spawn, not fork: a forked child would inherit the parent's simulator and renderer state.
-    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
+                             initializer=_die_with_driver, initargs=(os.getpid(),)) as pool:
         futures: dict[Future, int] = {pool.submit(run_with_retries, fn, t, retries): i for i, t in enumerate(tasks)}
         try:
             pending = set(futures)
