@@ -12,9 +12,16 @@ import pytest
 
 from tests.script_output import last_line
 from tmsp.colour_names import colour_concept
-from tmsp.lexicon import LEXICON, entries, lexicon_part
+from tmsp.lexicon import LEXICON, entries, lexicon_part, root_colour
 from tmsp.predictor import DEFAULT_CHECKPOINT
-from tmsp.vocabulary import VOCABULARY_FILE, Canonicalizer, read_vocabulary, tokenize, write_vocabulary
+from tmsp.vocabulary import (
+    VOCABULARY_FILE,
+    Canonicalizer,
+    defined_colour,
+    read_vocabulary,
+    tokenize,
+    write_vocabulary,
+)
 from tmsp.vocabulary_eval import concept_spans, pools_of, reword, unseen_phrases
 from tmsp_gym.instructions import instruction_vocabulary
 
@@ -79,6 +86,52 @@ def test_a_phrase_is_read_whole(reader):
 ])
 def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reader, text, read):
     assert reader(text) == read
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("lift the snowy ball", "lift the white ball"),  # WordNet: "of the white color of snow"
+    ("put the crow cube onto the cinnabar pad", "put the black cube onto the red pad"),  # "black birds ..."
+    ("grab the bluish-green can", "grab the green can"),  # a compound of colour words: its head
+    ("grab the viridescent cube", "grab the green cube"),  # not in WordNet: its Latin root
+    ("take the xanthic ball", "take the yellow ball"),
+    ("grab the prune orb", "grab the purple orb"),  # "dried plum": a lexicon colour word
+    ("lift the taxi block", "lift the block"),  # no colour in its definitions: dropped
+    ("lift the rubber block", "lift the block"),  # nor in a non-colour modifier's
+])
+def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(reader, text, read):
+    assert reader(text) == read
+
+
+@pytest.mark.parametrize(("found", "concept"), [
+    (["a sauce", "of the white color of snow", "a red thing"], "white"),  # the first definition naming one
+    (["small golden or orange-red fishes"], "red"),  # a compound's last part
+    (["having a reddish tinge; blue later"], "red"),  # an ending of a basic colour word
+    (["a plum-coloured sauce", "dried plum"], None),  # only basic colour words count here
+    ([], None),
+])
+def test_defined_colour_is_the_first_basic_colour_word_of_the_first_definition_with_one(monkeypatch, found, concept):
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    assert defined_colour("anything") == concept
+
+
+@pytest.mark.parametrize(("found", "concept"), [
+    (["dried plum"], "purple"),
+    (["thick spicy sauce made from tomatoes"], "red"),  # a plural
+    (["flesh of a lobster", "any of several edible marine crustaceans"], None),  # the first definition only
+    (["a shrub with dark glossy leaves"], None),  # "dark": in a definition, mostly not the colour
+])
+def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, monkeypatch, found, concept):
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    assert reader._defined_by_lexicon("anything") == concept
+
+
+@pytest.mark.parametrize(("word", "concept"), [
+    ("viridescent", "green"), ("xanthic", "yellow"), ("nigrescent", "black"), ("leucous", "white"),
+    ("xanth", None), ("xanthi", None),  # the root itself and one letter more are not words of it
+    ("rubber", None), ("cyanide", "blue"),
+])
+def test_root_colour_reads_a_latin_or_greek_colour_root(word, concept):
+    assert root_colour(word) == concept
 
 
 @pytest.mark.parametrize(("text", "unread"), [
@@ -231,11 +284,14 @@ class WordCheckingPredictor:
         return np.array([0.9 if set(tokenize(t)) <= KNOWN else 0.1 for t in texts])
 
 
-def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path):
+def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path, monkeypatch):
     from tests.test_data import make_dataset
     from tmsp.data import TMSPDataset
     from tmsp.vocabulary_eval import heldout_scores
 
+    # WordNet and the roots read colour words no lexicon holds; off, a word the reader's half lacks is dropped.
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: [])
+    monkeypatch.setattr("tmsp.vocabulary.root_colour", lambda word: None)
     make_dataset(tmp_path)
     ds = TMSPDataset(tmp_path, "train")
     for scene, text in zip(ds.scenes, ["pick up the crimson cube", "put the red ball on the navy pad",

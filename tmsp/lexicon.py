@@ -78,6 +78,16 @@ LEXICON: dict[str, dict[str, tuple[str, tuple[str, ...]]]] = {
 }
 CLASSES = tuple(LEXICON)
 
+# Latin and Greek roots of colour words ("viridescent", "xanthic", "nigrescent"): a word that starts
+# with one, and is at least two letters longer, names its colour. Only roots of four or more letters
+# that begin few other words an instruction would put before a noun.
+COLOUR_ROOTS = {
+    "xanth": "yellow", "flavesc": "yellow", "chlor": "green", "virid": "green", "cyan": "blue",
+    "caerul": "blue", "cerul": "blue", "erythr": "red", "rubr": "red", "sangui": "red", "porphyr": "purple",
+    "purpur": "purple", "violac": "purple", "leuc": "white", "leuk": "white", "albi": "white", "albe": "white",
+    "nive": "white", "melan": "black", "nigr": "black", "atram": "black",
+}
+
 
 def entries() -> Iterator[tuple[str, str, str]]:
     """Every (phrase, class, concept) of the lexicon."""
@@ -90,6 +100,11 @@ def entries() -> Iterator[tuple[str, str, str]]:
 def canonical_word(cls: str, concept: str) -> str:
     """The word the training vocabulary uses for ``concept`` of ``cls``."""
     return LEXICON[cls][concept][0]
+
+
+def root_colour(word: str) -> str | None:
+    """The colour concept of ``word`` by its Latin or Greek root (``COLOUR_ROOTS``); None if it has none."""
+    return next((c for root, c in COLOUR_ROOTS.items() if word.startswith(root) and len(word) >= len(root) + 2), None)
 
 
 def lexicon_part(phrase: str) -> str:

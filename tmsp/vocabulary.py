@@ -4,8 +4,9 @@ A checkpoint records its training vocabulary (``vocabulary.json``: every word of
 instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction that lies outside it
 and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
 outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
-value where a colour table names it (``tmsp.colour_names``), else as the nearest known colour word
-by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
+value where a colour table names it (``tmsp.colour_names``), else by the colour its WordNet
+definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
+colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
 word ("sky blue") is dropped; an unknown noun is read as the nearest known shape word by those
 vectors, or "object" when none is near ("square" for a destination); an unknown relation is told
 by the noun after it. An instruction of training words only comes back unchanged, so the
@@ -23,8 +24,9 @@ import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
 from tmsp.colour_names import colour_concept
-from tmsp.lexicon import LEXICON, canonical_word, entries
+from tmsp.lexicon import LEXICON, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
+from tmsp.wordnet import definitions
 
 VOCABULARY_FILE = "vocabulary.json"
 VOCABULARY_VERSION = 1
@@ -33,6 +35,9 @@ MAX_PHRASE_WORDS = 4  # the longest lexicon phrase, in words
 COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tinted", "-hued", "-ish", "ish", "ey", "y")
 PLURAL_ENDINGS = ("es", "s")
 ARTICLES = ("the", "a", "an")
+BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "red" -> "red", the words definitions use
+# Lexicon colour words that definitions mostly use in another sense ("dark green leaves").
+AMBIGUOUS_IN_DEFINITIONS = ("dark",)
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -206,11 +211,28 @@ class Canonicalizer:
         return prev in self.nouns or prev in RELATION_LEAD_INS
 
     def read_colour(self, phrase: str) -> str | None:
-        """The canonical colour word of ``phrase``: by its RGB value if a colour table names it (or
-        it less a colour ending, "cinnamon-toned"); else ``nearest("colour", phrase)``."""
+        """The canonical colour word of ``phrase`` (or of it less a colour ending, "cinnamon-toned"),
+        from the first of: its RGB value, where a colour table names it; WordNet's definitions of it;
+        its Latin or Greek root; a lexicon colour word in its first WordNet definition ("prune": "dried
+        plum"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
-        concept = next(filter(None, map(colour_concept, names)), None)
-        return canonical_word("colour", concept) if concept is not None else self.nearest("colour", phrase)
+        for read in (colour_concept, defined_colour, root_colour, self._defined_by_lexicon):
+            concept = next(filter(None, map(read, names)), None)
+            if concept is not None:
+                return canonical_word("colour", concept)
+        return self.nearest("colour", phrase)
+
+    def _defined_by_lexicon(self, word: str) -> str | None:
+        """The colour concept of the first lexicon colour word (or its plural) in the first WordNet
+        definition of ``word``. Only the first: later senses name colours of other things ("lobster":
+        "any of several edible marine crustaceans", where "marine" is a blue)."""
+        first = next(iter(definitions(word)), "")
+        for token in tokenize(first):
+            for stem in (token, *(s for ending in PLURAL_ENDINGS for s in _stems(token, ending))):
+                cls, concept = self.words.get(stem, ("", ""))
+                if cls == "colour" and stem not in AMBIGUOUS_IN_DEFINITIONS:
+                    return concept
+        return None
 
     def nearest(self, cls: str, phrase: str) -> str | None:
         """The canonical word of the ``cls`` concept whose known words ``embed`` puts nearest ``phrase``,
@@ -246,6 +268,28 @@ class Canonicalizer:
                 if self.words.get(stem, ("",))[0] in ("shape", "place"):
                     return canonical_word(*self.words[stem])
         return None
+
+
+def defined_colour(word: str) -> str | None:
+    """The colour concept that WordNet's definitions of ``word`` name: the first basic colour word
+    ("red", "reddish", the "green" of "blue-green") of its first definition that holds one
+    ("snowy": "of the white color of snow"). A definition names the thing's own colour first more
+    often than a part's ("white or yellow flowers"); None if no definition names one."""
+    for definition in definitions(word):
+        for token in tokenize(definition):
+            concept = _basic_colour(token)
+            if concept is not None:
+                return concept
+    return None
+
+
+def _basic_colour(token: str) -> str | None:
+    """The concept of a basic colour word, its ending ("reddish") or a compound's last part ("blue-green")."""
+    for word in dict.fromkeys((token, token.rsplit("-", 1)[-1])):
+        for stem in (word, *(s for ending in COLOUR_ENDINGS for s in _stems(word, ending))):
+            if stem in BASIC_COLOURS:
+                return BASIC_COLOURS[stem]
+    return None
 
 
 def _stems(word: str, ending: str) -> list[str]:
