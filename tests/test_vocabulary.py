@@ -125,6 +125,30 @@ def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, m
     assert reader._defined_by_lexicon("anything") == concept
 
 
+@pytest.mark.parametrize(("text", "read"), [
+    ("lift the cylindrical solid", "lift the cylinder"),  # a shape adjective in the noun phrase
+    ("grab the red bollard", "grab the red cylinder"),  # WordNet: "a strong post ..."
+    ("pick up the blue silo", "pick up the blue cylinder"),  # "a cylindrical tower ..."
+    ("take the white baton", "take the white cylinder"),  # "a thin tapered rod ..."
+    ("grab the red item", "grab the red object"),  # "... that could be enumerated": no shape; "can" is not one
+    ("lift the green keg", "lift the green object"),  # its first definition names no shape: the later ones are not read
+])
+def test_an_unknown_noun_is_read_from_its_shape_adjective_or_its_definition(reader, text, read):
+    assert reader(text) == read
+
+
+@pytest.mark.parametrize(("found", "concept"), [
+    (["a set of data arranged in rows and columns"], None),  # "column": mostly not the shape in a definition
+    (["a globular mass", "a box"], "ball"),
+    (["the quantity contained in a keg", "a small cask or barrel"], None),  # the first definition only
+    (["several drums"], "cylinder"),  # a plural
+    ([], None),
+])
+def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, found, concept):
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    assert reader._defined_shape("anything") == concept
+
+
 @pytest.mark.parametrize(("word", "concept"), [
     ("viridescent", "green"), ("xanthic", "yellow"), ("nigrescent", "black"), ("leucous", "white"),
     ("xanth", None), ("xanthi", None),  # the root itself and one letter more are not words of it

@@ -102,6 +102,14 @@ def canonical_word(cls: str, concept: str) -> str:
     return LEXICON[cls][concept][0]
 
 
+# Adjectives that name a shape: an unknown noun phrase that holds one ("cylindrical solid"), or whose
+# WordNet definition does ("silo": "a cylindrical tower ..."), is read as that shape.
+SHAPE_ADJECTIVES = {
+    "cubic": "cube", "cubical": "cube", "boxlike": "cube", "boxed": "cube",
+    "spherical": "ball", "globular": "ball", "cylindrical": "cylinder", "tubular": "cylinder",
+}
+
+
 def root_colour(word: str) -> str | None:
     """The colour concept of ``word`` by its Latin or Greek root (``COLOUR_ROOTS``); None if it has none."""
     return next((c for root, c in COLOUR_ROOTS.items() if word.startswith(root) and len(word) >= len(root) + 2), None)

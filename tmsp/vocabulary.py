@@ -24,7 +24,7 @@ import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
 from tmsp.colour_names import colour_concept
-from tmsp.lexicon import LEXICON, canonical_word, entries, root_colour
+from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
 from tmsp.wordnet import definitions
 
@@ -36,8 +36,9 @@ COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tint
 PLURAL_ENDINGS = ("es", "s")
 ARTICLES = ("the", "a", "an")
 BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "red" -> "red", the words definitions use
-# Lexicon colour words that definitions mostly use in another sense ("dark green leaves").
-AMBIGUOUS_IN_DEFINITIONS = ("dark",)
+# Lexicon words that definitions mostly use in another sense ("dark green leaves", "something that
+# can be ...", "rows and columns").
+AMBIGUOUS_IN_DEFINITIONS = ("dark", "can", "die", "column")
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -169,7 +170,7 @@ class Canonicalizer:
             return [colour] if colour else []
         if self._is_destination(before):
             return [self.area_word]
-        return [self.nearest("shape", " ".join(run)) or OBJECT_WORD]
+        return [self.read_shape(" ".join(run)) or OBJECT_WORD]
 
     def _is_destination(self, before: list[str]) -> bool:
         """Whether the noun after ``before`` ends a destination: past its article and colour words
@@ -221,6 +222,30 @@ class Canonicalizer:
             if concept is not None:
                 return canonical_word("colour", concept)
         return self.nearest("colour", phrase)
+
+    def read_shape(self, phrase: str) -> str | None:
+        """The canonical shape word of the unknown noun ``phrase``, from the first of: a shape adjective
+        in it ("cylindrical solid"); a shape word in the first WordNet definition of it, or of its
+        last word ("bollard": "a strong post ..."); ``nearest("shape", phrase)``."""
+        words = tokenize(phrase)
+        heads = list(dict.fromkeys((phrase, words[-1])))
+        concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
+                   or next(filter(None, map(self._defined_shape, heads)), None))
+        return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
+
+    def _defined_shape(self, word: str) -> str | None:
+        """The shape concept of the first shape adjective or lexicon shape word (or its plural) in the
+        first WordNet definition of ``word``. Only the first: later senses are often other things
+        ("plate": "... a flat round ..."), as the dev words showed."""
+        first = next(iter(definitions(word)), "")
+        for token in tokenize(first):
+            for stem in (token, *(s for ending in PLURAL_ENDINGS for s in _stems(token, ending))):
+                if stem in SHAPE_ADJECTIVES:
+                    return SHAPE_ADJECTIVES[stem]
+                cls, concept = self.words.get(stem, ("", ""))
+                if cls == "shape" and stem not in AMBIGUOUS_IN_DEFINITIONS:
+                    return concept
+        return None
 
     def _defined_by_lexicon(self, word: str) -> str | None:
         """The colour concept of the first lexicon colour word (or its plural) in the first WordNet
