@@ -39,9 +39,6 @@ BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "
 # Lexicon words that definitions mostly use in another sense ("dark green leaves", "something that
 # can be ...", "rows and columns").
 AMBIGUOUS_IN_DEFINITIONS = ("dark", "can", "die", "column")
-GENERIC_VERBS = ("move", "take", "carry", "bring", "drive", "draw")
-VERB_DEFINITIONS_READ = 2
-VERB_ENDINGS = ("ing", "ed", "es", "s", "d")
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -165,8 +162,7 @@ class Canonicalizer:
     def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
-            verb = self.read_verb(" ".join(run)) if after and after[0] in ARTICLES else None
-            return tokenize(verb) if verb else run
+            return run
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
             return []
         if after and after[0] in self.nouns:
@@ -249,22 +245,6 @@ class Canonicalizer:
                 cls, concept = self.words.get(stem, ("", ""))
                 if cls == "shape" and stem not in AMBIGUOUS_IN_DEFINITIONS:
                     return concept
-        return None
-
-    def read_verb(self, phrase: str) -> str | None:
-        """The canonical verb of the unknown verb ``phrase`` (or of its first word): the concept of
-        the first lexicon verb, in any inflection, in its first two WordNet verb definitions, leaving
-        out the verbs definitions use for any motion ("plunk": "set down with a noise"); None if none."""
-        for form in dict.fromkeys((phrase, tokenize(phrase)[0])):
-            found = definitions(form, ("verb",))
-            for definition in found[:VERB_DEFINITIONS_READ]:
-                for token in tokenize(definition):
-                    for stem in (token, *(s for ending in VERB_ENDINGS for s in _stems(token, ending))):
-                        cls, concept = self.words.get(stem, ("", ""))
-                        if cls == "verb" and stem not in GENERIC_VERBS:
-                            return canonical_word("verb", concept)
-            if found:
-                return None
         return None
 
     def _defined_by_lexicon(self, word: str) -> str | None:

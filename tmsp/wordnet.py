@@ -33,13 +33,13 @@ def data_folder() -> Path:
     )
 
 
-def definitions(word: str, parts: tuple[str, ...] = PARTS_OF_SPEECH) -> list[str]:
+def definitions(word: str) -> list[str]:
     """The definitions of ``word``'s adjective senses, then of its noun senses, each in WordNet's
     order (most frequent first), without their quoted examples; [] if WordNet lacks the word.
     Spaces and hyphens both stand for WordNet's underscores ("egg-yolk", "egg yolk")."""
     lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
     out = []
-    for pos in parts:
+    for pos in PARTS_OF_SPEECH:
         data = _data(pos)
         for offset in _index(pos).get(lemma, ()):
             out.append(_definition(data, offset, pos))
