@@ -162,7 +162,7 @@ class Canonicalizer:
     def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
-            return [] if after and after[0] in ARTICLES else run
+            return run
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
             return []
         if after and after[0] in self.nouns:
