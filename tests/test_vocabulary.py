@@ -122,7 +122,7 @@ def test_defined_colour_is_the_first_basic_colour_word_of_the_first_definition_w
 ])
 def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, monkeypatch, found, concept):
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
-    assert reader._defined_by_lexicon("anything") == concept
+    assert reader._in_first_definition("anything", "colour") == concept
 
 
 @pytest.mark.parametrize(("text", "read"), [
@@ -146,7 +146,7 @@ def test_an_unknown_noun_is_read_from_its_shape_adjective_or_its_definition(read
 ])
 def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, found, concept):
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
-    assert reader._defined_shape("anything") == concept
+    assert reader._in_first_definition("anything", "shape") == concept
 
 
 @pytest.mark.parametrize(("word", "concept"), [

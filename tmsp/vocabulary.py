@@ -7,14 +7,16 @@ outside both is read by where it stands: a modifier before a noun is read as a c
 value where a colour table names it (``tmsp.colour_names``), else by the colour its WordNet
 definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
 colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
-word ("sky blue") is dropped; an unknown noun is read as the nearest known shape word by those
-vectors, or "object" when none is near ("square" for a destination); an unknown relation is told
+word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it or its
+first WordNet definition names, else as the nearest known shape word by those vectors, or "object"
+when none is near ("square" for a destination); an unknown relation is told
 by the noun after it. An instruction of training words only comes back unchanged, so the
 predictor scores it exactly as before.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from collections.abc import Callable, Iterable
@@ -217,7 +219,8 @@ class Canonicalizer:
         its Latin or Greek root; a lexicon colour word in its first WordNet definition ("prune": "dried
         plum"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
-        for read in (colour_concept, defined_colour, root_colour, self._defined_by_lexicon):
+        in_definition = functools.partial(self._in_first_definition, cls="colour")
+        for read in (colour_concept, defined_colour, root_colour, in_definition):
             concept = next(filter(None, map(read, names)), None)
             if concept is not None:
                 return canonical_word("colour", concept)
@@ -230,32 +233,21 @@ class Canonicalizer:
         words = tokenize(phrase)
         heads = list(dict.fromkeys((phrase, words[-1])))
         concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
-                   or next(filter(None, map(self._defined_shape, heads)), None))
+                   or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None))
         return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
 
-    def _defined_shape(self, word: str) -> str | None:
-        """The shape concept of the first shape adjective or lexicon shape word (or its plural) in the
-        first WordNet definition of ``word``. Only the first: later senses are often other things
-        ("plate": "... a flat round ..."), as the dev words showed."""
+    def _in_first_definition(self, word: str, cls: str) -> str | None:
+        """The ``cls`` concept of the first lexicon ``cls`` word (or its plural; for shapes, also a
+        shape adjective) in the first WordNet definition of ``word``. Only the first: later senses
+        are often other things ("lobster": "any of several edible marine crustaceans", where "marine"
+        is a blue; "plate": "... a flat round ...")."""
         first = next(iter(definitions(word)), "")
         for token in tokenize(first):
             for stem in (token, *(s for ending in PLURAL_ENDINGS for s in _stems(token, ending))):
-                if stem in SHAPE_ADJECTIVES:
+                if cls == "shape" and stem in SHAPE_ADJECTIVES:
                     return SHAPE_ADJECTIVES[stem]
-                cls, concept = self.words.get(stem, ("", ""))
-                if cls == "shape" and stem not in AMBIGUOUS_IN_DEFINITIONS:
-                    return concept
-        return None
-
-    def _defined_by_lexicon(self, word: str) -> str | None:
-        """The colour concept of the first lexicon colour word (or its plural) in the first WordNet
-        definition of ``word``. Only the first: later senses name colours of other things ("lobster":
-        "any of several edible marine crustaceans", where "marine" is a blue)."""
-        first = next(iter(definitions(word)), "")
-        for token in tokenize(first):
-            for stem in (token, *(s for ending in PLURAL_ENDINGS for s in _stems(token, ending))):
-                cls, concept = self.words.get(stem, ("", ""))
-                if cls == "colour" and stem not in AMBIGUOUS_IN_DEFINITIONS:
+                kind, concept = self.words.get(stem, ("", ""))
+                if kind == cls and stem not in AMBIGUOUS_IN_DEFINITIONS:
                     return concept
         return None
 
