@@ -9,9 +9,10 @@ definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else 
 colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
 word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it or its
 first WordNet definition names, else as the nearest known shape word by those vectors, or "object"
-when none is near ("square" for a destination); an unknown relation is told
-by the noun after it. An instruction of training words only comes back unchanged, so the
-predictor scores it exactly as before.
+when none is near ("square" for a destination); an unknown relation is told by the noun after it;
+an unknown verb is read from its WordNet definitions where they name a lexicon verb that fits the
+instruction (a pick has no destination), else left as it is. An instruction of training words only
+comes back unchanged, so the predictor scores it exactly as before.
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "
 # Lexicon words that definitions mostly use in another sense ("dark green leaves", "something that
 # can be ...", "rows and columns").
 AMBIGUOUS_IN_DEFINITIONS = ("dark", "can", "die", "column")
+# Lexicon verbs that WordNet's definitions use for any motion ("jolt": "move or cause to move with a
+# sudden jerky motion"); on the dev lists they read pushes as places.
+GENERIC_VERBS = ("move", "take", "carry", "bring", "drive", "draw")
+VERB_DEFINITIONS_READ = 2  # on the dev lists' verbs: 39 of 91 read right and 5 wrong (first only: 27, 4)
+VERB_ENDINGS = ("ing", "ed", "es", "s", "d")
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -145,7 +151,9 @@ class Canonicalizer:
         After an article or a colour word it is a modifier if a noun or a colour word follows (read as
         a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
-        place, "next to" an object). Any other run ("please", "carefully") stays. Nouns are read first,
+        place, "next to" an object). Elsewhere before an article it is the verb, read from its WordNet
+        definitions where they name a lexicon verb that fits the instruction, else left as it is. Any
+        other run ("please", "carefully") stays. Nouns are read first,
         so a relation can be told by a noun that was unknown too. The words of a modifier dropped or
         a noun read as "object" are put in ``unread``, in order."""
         out = list(tokens)
@@ -164,7 +172,9 @@ class Canonicalizer:
     def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
-            return run
+            is_verb = bool(after) and after[0] in ARTICLES
+            verb = self.read_verb(" ".join(run), self._has_destination(after)) if is_verb else None
+            return tokenize(verb) if verb else run
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
             return []
         if after and after[0] in self.nouns:
@@ -235,6 +245,35 @@ class Canonicalizer:
         concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
                    or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None))
         return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
+
+    def read_verb(self, phrase: str, has_destination: bool) -> str | None:
+        """The canonical verb of the unknown verb ``phrase`` (or of its first word): the concept of
+        the first lexicon verb, in any inflection, in its first two WordNet verb definitions, leaving
+        out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if its
+        concept does not fit the instruction: a pick has no destination, a place or a push has one."""
+        for form in dict.fromkeys((phrase, tokenize(phrase)[0])):
+            found = definitions(form, ("verb",))
+            for definition in found[:VERB_DEFINITIONS_READ]:
+                concept = self._first_verb_concept(definition)
+                if concept is not None:
+                    fits = concept == "pull" or (concept == "pick") != has_destination
+                    return canonical_word("verb", concept) if fits else None
+            if found:
+                return None
+        return None
+
+    def _first_verb_concept(self, definition: str) -> str | None:
+        for token in tokenize(definition):
+            for stem in (token, *(s for ending in VERB_ENDINGS for s in _stems(token, ending))):
+                cls, concept = self.words.get(stem, ("", ""))
+                if cls == "verb" and stem not in GENERIC_VERBS:
+                    return concept
+        return None
+
+    def _has_destination(self, after: list[str]) -> bool:
+        """Whether ``after`` holds a destination: a destination preposition or a known relation."""
+        return any(t in DESTINATION_PREPOSITIONS for t in after) or any(
+            tuple(after[i : i + n]) in self.relations for i in range(len(after)) for n in range(1, MAX_PHRASE_WORDS + 1))
 
     def _in_first_definition(self, word: str, cls: str) -> str | None:
         """The ``cls`` concept of the first lexicon ``cls`` word (or its plural; for shapes, also a

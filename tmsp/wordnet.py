@@ -3,8 +3,8 @@
 with no download. ``tmsp.vocabulary`` reads a colour word it does not know from them ("ketchup":
 "thick spicy sauce made from tomatoes"; "snowy": "of the white color of snow").
 
-Only the adjective and noun files are read (a colour word stands before a noun). The database's
-text files are read whole and their line ends normalised: the shipped copy has Windows line ends,
+The adjective, noun and verb files are each read when first needed. The database's text files
+are read whole and their line ends normalised: the shipped copy has Windows line ends,
 so the byte offsets that the index gives into the data files hold only after that.
 """
 
@@ -14,7 +14,7 @@ import functools
 import importlib.util
 from pathlib import Path
 
-PARTS_OF_SPEECH = ("adj", "noun")  # the order in which a word's senses are listed: a modifier's first
+MODIFIER_PARTS = ("adj", "noun")  # the senses a word before or as a noun is read by, a modifier's first
 OFFSET_DIGITS = 8  # a data line starts with its own byte offset, zero-padded
 
 
@@ -33,13 +33,14 @@ def data_folder() -> Path:
     )
 
 
-def definitions(word: str) -> list[str]:
-    """The definitions of ``word``'s adjective senses, then of its noun senses, each in WordNet's
-    order (most frequent first), without their quoted examples; [] if WordNet lacks the word.
-    Spaces and hyphens both stand for WordNet's underscores ("egg-yolk", "egg yolk")."""
+def definitions(word: str, parts: tuple[str, ...] = MODIFIER_PARTS) -> list[str]:
+    """The definitions of ``word``'s senses of each part of speech in ``parts`` (of "adj", "noun",
+    "verb"), in that order and in WordNet's order within each (most frequent first), without their
+    quoted examples; [] if WordNet lacks the word. Spaces and hyphens both stand for WordNet's
+    underscores ("egg-yolk", "egg yolk")."""
     lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
     out = []
-    for pos in PARTS_OF_SPEECH:
+    for pos in parts:
         data = _data(pos)
         for offset in _index(pos).get(lemma, ()):
             out.append(_definition(data, offset, pos))
