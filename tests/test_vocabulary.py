@@ -110,7 +110,7 @@ def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(r
     ([], None),
 ])
 def test_defined_colour_is_the_first_basic_colour_word_of_the_first_definition_with_one(monkeypatch, found, concept):
-    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
     assert defined_colour("anything") == concept
 
 
@@ -121,7 +121,7 @@ def test_defined_colour_is_the_first_basic_colour_word_of_the_first_definition_w
     (["a shrub with dark glossy leaves"], None),  # "dark": in a definition, mostly not the colour
 ])
 def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, monkeypatch, found, concept):
-    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
     assert reader._in_first_definition("anything", "colour") == concept
 
 
@@ -145,8 +145,35 @@ def test_an_unknown_noun_is_read_from_its_shape_adjective_or_its_definition(read
     ([], None),
 ])
 def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, found, concept):
-    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: found)
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
     assert reader._in_first_definition("anything", "shape") == concept
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("plunk the red cube onto the blue pad", "put the red cube onto the blue pad"),  # "set down with a noise"
+    ("could you prod the ball to the zone", "could you push the ball to the zone"),  # "to push against gently"
+    ("uplift the cube", "pick up the cube"),  # "lift up"
+    ("jerk the red can", "pull the red can"),  # "pull, or move with a sudden movement"
+    ("prod the red cube", "prod the red cube"),  # a push needs a destination: left as it is
+    ("hold the red cube", "hold the red cube"),  # its definitions name a place verb, and no destination follows
+    ("zorp the red cube", "zorp the red cube"),  # not in WordNet
+    ("bulldoze the red cube", "bulldoze the red cube"),  # its definitions name no lexicon verb
+])
+def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(reader, text, read):
+    assert reader(text) == read
+
+
+@pytest.mark.parametrize(("found", "destination", "verb"), [
+    (["move or cause to move with a jolt", "shove hard"], True, "push"),  # "move": any motion, passed over
+    (["keep pulling"], False, "pull"),  # an inflection; a pull fits either frame
+    (["lift up"], True, None),  # a pick with a destination does not fit
+    (["make a noise", "be loud", "drag along"], True, None),  # the first two definitions only
+    (["take hold of"], False, None),
+])
+def test_read_verb_takes_the_first_lexicon_verb_of_the_first_two_definitions(reader, monkeypatch, found,
+                                                                              destination, verb):
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
+    assert reader.read_verb("anything", destination) == verb
 
 
 @pytest.mark.parametrize(("word", "concept"), [
@@ -314,7 +341,7 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path, m
     from tmsp.vocabulary_eval import heldout_scores
 
     # WordNet and the roots read colour words no lexicon holds; off, a word the reader's half lacks is dropped.
-    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word: [])
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): [])
     monkeypatch.setattr("tmsp.vocabulary.root_colour", lambda word: None)
     make_dataset(tmp_path)
     ds = TMSPDataset(tmp_path, "train")

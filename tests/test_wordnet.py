@@ -43,3 +43,8 @@ def test_windows_line_ends_are_read_as_unix_ones(tmp_path):
     path = tmp_path / "data.noun"
     path.write_bytes(b"a\r\nb\r\n")
     assert wordnet._read(path) == b"a\nb\n"
+
+
+def test_verb_senses_are_read_when_asked_for():
+    assert definitions("prod", ("verb",))[:2] == ["to push against gently", "urge on; cause to act"]
+    assert "to push against gently" not in definitions("prod")  # by default a modifier's: adjective, noun
