@@ -254,20 +254,12 @@ class Canonicalizer:
         for form in dict.fromkeys((phrase, tokenize(phrase)[0])):
             found = definitions(form, ("verb",))
             for definition in found[:VERB_DEFINITIONS_READ]:
-                concept = self._first_verb_concept(definition)
+                concept = self._first_concept(definition, "verb", VERB_ENDINGS, GENERIC_VERBS)
                 if concept is not None:
                     fits = concept == "pull" or (concept == "pick") != has_destination
                     return canonical_word("verb", concept) if fits else None
             if found:
                 return None
-        return None
-
-    def _first_verb_concept(self, definition: str) -> str | None:
-        for token in tokenize(definition):
-            for stem in (token, *(s for ending in VERB_ENDINGS for s in _stems(token, ending))):
-                cls, concept = self.words.get(stem, ("", ""))
-                if cls == "verb" and stem not in GENERIC_VERBS:
-                    return concept
         return None
 
     def _has_destination(self, after: list[str]) -> bool:
@@ -280,13 +272,17 @@ class Canonicalizer:
         shape adjective) in the first WordNet definition of ``word``. Only the first: later senses
         are often other things ("lobster": "any of several edible marine crustaceans", where "marine"
         is a blue; "plate": "... a flat round ...")."""
-        first = next(iter(definitions(word)), "")
-        for token in tokenize(first):
-            for stem in (token, *(s for ending in PLURAL_ENDINGS for s in _stems(token, ending))):
+        return self._first_concept(next(iter(definitions(word)), ""), cls, PLURAL_ENDINGS, AMBIGUOUS_IN_DEFINITIONS)
+
+    def _first_concept(self, text: str, cls: str, endings: tuple[str, ...], skip: tuple[str, ...]) -> str | None:
+        """The ``cls`` concept of the first word of ``text`` that is, or less one of ``endings`` was,
+        a one-word lexicon ``cls`` phrase not in ``skip``; for shapes, a shape adjective counts too."""
+        for token in tokenize(text):
+            for stem in (token, *(s for ending in endings for s in _stems(token, ending))):
                 if cls == "shape" and stem in SHAPE_ADJECTIVES:
                     return SHAPE_ADJECTIVES[stem]
                 kind, concept = self.words.get(stem, ("", ""))
-                if kind == cls and stem not in AMBIGUOUS_IN_DEFINITIONS:
+                if kind == cls and stem not in skip:
                     return concept
         return None
 
