@@ -81,6 +81,10 @@ def test_a_phrase_is_read_whole(reader):
     ("put the red cube blorp the blue ball", "put the red cube next to the blue ball"),  # ... to an object
     ("place the cube blorp the blue zorblat", "place the cube onto the blue square"),  # both unknown: a place
     ("set the block down blorp the black sphere", "set the block down next to the black sphere"),
+    ("place the cube cheek to cheek with the red ball", "place the cube next to the red ball"),  # across a "to"
+    ("put the red cube blorp of zorp the yellow pad", "put the red cube onto the yellow pad"),  # ... an "of"
+    ("move the cube to uplift the ball", "move the cube to uplift the ball"),  # after the object: no verb
+    ("blorp to uplift the cube", "blorp to pick up the cube"),  # no object before it: the verb, not a relation
     ("please carefully pick up the cube", "please carefully pick up the cube"),  # in no slot: left
     ("lift the cube gently", "lift the cube gently"),
 ])

@@ -62,6 +62,8 @@ SHAPE_MATCH = 0.55
 MATCH = {"colour": COLOUR_MATCH, "shape": SHAPE_MATCH}
 MEMO_SIZE = 4096
 RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
+# Known words a relation may hold between its unknown words ("shoulder to shoulder with").
+RELATION_BRIDGES = ("to", "of")
 _TOKEN = re.compile(r"[a-z]+(?:[-'][a-z]+)*|\S")
 
 
@@ -151,10 +153,10 @@ class Canonicalizer:
         After an article or a colour word it is a modifier if a noun or a colour word follows (read as
         a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
-        place, "next to" an object). Elsewhere before an article it is the verb, read from its WordNet
-        definitions where they name a lexicon verb that fits the instruction, else left as it is. Any
-        other run ("please", "carefully") stays. Nouns are read first,
-        so a relation can be told by a noun that was unknown too. The words of a modifier dropped or
+        place, "next to" an object), and may hold a "to" or "of" ("shoulder to shoulder with"). Before
+        an article and before the object's noun it is the verb, read from its WordNet definitions where
+        they name a lexicon verb that fits the instruction, else left as it is. Any other run ("please",
+        "carefully") stays. Nouns are read first, so a relation can be told by a noun that was unknown too. The words of a modifier dropped or
         a noun read as "object" are put in ``unread``, in order."""
         out = list(tokens)
         for start, end in reversed(self._unknown_runs(out)):
@@ -172,7 +174,8 @@ class Canonicalizer:
     def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
-            is_verb = bool(after) and after[0] in ARTICLES
+            # The verb comes before its object: a run after the object's noun is no verb.
+            is_verb = bool(after) and after[0] in ARTICLES and not any(t in self.nouns for t in before)
             verb = self.read_verb(" ".join(run), self._has_destination(after)) if is_verb else None
             return tokenize(verb) if verb else run
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
@@ -203,14 +206,20 @@ class Canonicalizer:
         return j > 0 and before[j - 1] in DESTINATION_PREPOSITIONS
 
     def _unknown_runs(self, tokens: list[str]) -> list[tuple[int, int]]:
-        """(start, end) of each run of consecutive words neither known nor canonical."""
-        runs, i = [], 0
+        """(start, end) of each run of consecutive words neither known nor canonical; two runs with one
+        of ``RELATION_BRIDGES`` between them are one run where together they stand as a relation."""
+        runs: list[tuple[int, int]] = []
+        i = 0
         while i < len(tokens):
             end = i
             while end < len(tokens) and self._unknown(tokens[end]):
                 end += 1
             if end > i:
-                runs.append((i, end))
+                bridged = bool(runs) and runs[-1][1] == i - 1 and tokens[i - 1] in RELATION_BRIDGES
+                if bridged and self._is_relation(tokens, runs[-1][0], end):
+                    runs[-1] = (runs[-1][0], end)
+                else:
+                    runs.append((i, end))
             i = end + 1
         return runs
 
