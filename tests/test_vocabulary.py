@@ -111,9 +111,16 @@ def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(r
     (["small golden or orange-red fishes"], "red"),  # a compound's last part
     (["having a reddish tinge; blue later"], "red"),  # an ending of a basic colour word
     (["a plum-coloured sauce", "dried plum"], None),  # only basic colour words count here
+    (["a dark purplish red"], "red"),  # the last of a run of colour words: its head
+    (["Eurasian herb having small yellow flowers"], None),  # a part's colour
+    (["shrub bearing white berries", "a black shrub"], "black"),
+    (["black birds having a raucous call"], "black"),  # the thing's colour, before its parts
+    (["a blue or green powder", "a green patina"], "green"),  # alternatives name no one colour
+    (["yellow to red flowers"], None),
+    (["a shade of green tinged with yellow"], "green"),
     ([], None),
 ])
-def test_defined_colour_is_the_first_basic_colour_word_of_the_first_definition_with_one(monkeypatch, found, concept):
+def test_defined_colour_is_the_own_colour_of_the_first_definition_naming_one(monkeypatch, found, concept):
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
     assert defined_colour("anything") == concept
 

@@ -42,6 +42,9 @@ BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "
 # Lexicon words that definitions mostly use in another sense ("dark green leaves", "something that
 # can be ...", "rows and columns").
 AMBIGUOUS_IN_DEFINITIONS = ("dark", "can", "die", "column")
+# Words after which a definition describes a part of the thing, whose colour is not the thing's.
+PART_MARKERS = ("having", "bearing")
+ALTERNATIVES = ("or", "to", "and")  # between two colour words: no one colour ("blue or green", "yellow to red")
 # Lexicon verbs that WordNet's definitions use for any motion ("jolt": "move or cause to move with a
 # sudden jerky motion"); on the dev lists they read pushes as places.
 GENERIC_VERBS = ("move", "take", "carry", "bring", "drive", "draw")
@@ -332,16 +335,28 @@ class Canonicalizer:
 
 
 def defined_colour(word: str) -> str | None:
-    """The colour concept that WordNet's definitions of ``word`` name: the first basic colour word
-    ("red", "reddish", the "green" of "blue-green") of its first definition that holds one
-    ("snowy": "of the white color of snow"). A definition names the thing's own colour first more
-    often than a part's ("white or yellow flowers"); None if no definition names one."""
-    for definition in definitions(word):
-        for token in tokenize(definition):
-            concept = _basic_colour(token)
-            if concept is not None:
-                return concept
-    return None
+    """The colour concept that WordNet's definitions of ``word`` name: that of the first definition
+    naming one colour of the thing itself (``_own_colour``; "snowy": "of the white color of snow");
+    None if none does."""
+    return next(filter(None, map(_own_colour, definitions(word))), None)
+
+
+def _own_colour(definition: str) -> str | None:
+    """The colour a definition gives its thing: the last of the first run of basic colour words
+    ("a dark purplish red": red), read before any part's description ("herb having small yellow
+    flowers", ``PART_MARKERS``, not as the first word); None for none, or for alternatives ("a blue
+    or green powder")."""
+    tokens = tokenize(definition)
+    cut = next((i for i, t in enumerate(tokens) if i and t in PART_MARKERS), len(tokens))  # "having a red tinge": its own
+    colours = [_basic_colour(t) for t in tokens[:cut]]
+    start = next((i for i, c in enumerate(colours) if c), None)
+    if start is None:
+        return None
+    end = start
+    while end + 1 < cut and colours[end + 1]:
+        end += 1
+    joined = end + 2 < cut and tokens[end + 1] in ALTERNATIVES and colours[end + 2] not in (None, colours[end])
+    return None if joined else colours[end]
 
 
 def _basic_colour(token: str) -> str | None:
