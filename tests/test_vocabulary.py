@@ -169,6 +169,10 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("hold the red cube", "hold the red cube"),  # its definitions name a place verb, and no destination follows
     ("zorp the red cube", "zorp the red cube"),  # not in WordNet
     ("bulldoze the red cube", "bulldoze the red cube"),  # its definitions name no lexicon verb
+    ("prise out the red cube", "pick up the red cube"),  # not in WordNet: its particle, before its first word
+    ("nose along the cube onto the pad", "push the cube onto the pad"),
+    ("zorp in the cube", "pull the cube"),
+    ("zorp along the red cube", "zorp along the red cube"),  # a push needs a destination
 ])
 def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(reader, text, read):
     assert reader(text) == read
@@ -180,11 +184,21 @@ def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(rea
     (["lift up"], True, None),  # a pick with a destination does not fit
     (["make a noise", "be loud", "drag along"], True, None),  # the first two definitions only
     (["take hold of"], False, None),
+    ([], False, None),  # a one-word verb WordNet lacks
 ])
 def test_read_verb_takes_the_first_lexicon_verb_of_the_first_two_definitions(reader, monkeypatch, found,
                                                                               destination, verb):
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)
     assert reader.read_verb("anything", destination) == verb
+
+
+@pytest.mark.parametrize(("noun", "shape"), [
+    ("giftbox", "cube"), ("eyeball", "ball"),  # WordNet lacks them, or names no shape in them
+    ("pecan", None), ("toucan", None),  # "can" is mostly another word in compounds
+    ("zorpbo", None),
+])
+def test_a_closed_compound_is_read_by_its_last_part(reader, noun, shape):
+    assert reader._compound_shape(noun) == shape
 
 
 @pytest.mark.parametrize(("word", "concept"), [

@@ -50,6 +50,11 @@ ALTERNATIVES = ("or", "to", "and")  # between two colour words: no one colour ("
 GENERIC_VERBS = ("move", "take", "carry", "bring", "drive", "draw")
 VERB_DEFINITIONS_READ = 2  # on the dev lists' verbs: 39 of 91 read right and 5 wrong (first only: 27, 4)
 VERB_ENDINGS = ("ing", "ed", "es", "s", "d")
+# What the particle of a phrasal verb says it does to the object, where WordNet does not define the
+# phrase: up and out of its place is a pick, towards the robot a pull, onwards a push.
+PARTICLE_CONCEPTS: dict[str | tuple[str, ...], str] = {
+    "up": "pick", "aloft": "pick", "high": "pick", "out": "pick", ("hold", "of"): "pick",
+    "in": "pull", "back": "pull", "along": "push", "forward": "push", "onward": "push", "onwards": "push"}
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -255,23 +260,41 @@ class Canonicalizer:
         words = tokenize(phrase)
         heads = list(dict.fromkeys((phrase, words[-1])))
         concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
-                   or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None))
+                   or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None)
+                   or self._compound_shape(words[-1]))
         return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
 
+    def _compound_shape(self, word: str) -> str | None:
+        """The shape concept of a closed compound whose last part is a one-word lexicon shape word
+        ("giftbox", "lockbox"), each part at least 3 letters; words definitions misuse do not count."""
+        for cut in range(3, len(word) - 2):
+            kind, concept = self.words.get(word[cut:], ("", ""))
+            if kind == "shape" and word[cut:] not in AMBIGUOUS_IN_DEFINITIONS:
+                return concept
+        return None
+
     def read_verb(self, phrase: str, has_destination: bool) -> str | None:
-        """The canonical verb of the unknown verb ``phrase`` (or of its first word): the concept of
-        the first lexicon verb, in any inflection, in its first two WordNet verb definitions, leaving
-        out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if its
-        concept does not fit the instruction: a pick has no destination, a place or a push has one."""
-        for form in dict.fromkeys((phrase, tokenize(phrase)[0])):
-            found = definitions(form, ("verb",))
-            for definition in found[:VERB_DEFINITIONS_READ]:
-                concept = self._first_concept(definition, "verb", VERB_ENDINGS, GENERIC_VERBS)
-                if concept is not None:
-                    fits = concept == "pull" or (concept == "pick") != has_destination
-                    return canonical_word("verb", concept) if fits else None
-            if found:
-                return None
+        """The canonical verb of the unknown verb ``phrase``, from the first of: its WordNet verb
+        definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
+        along"); where WordNet lacks the phrase, the verb definitions of its first word. Definitions
+        are read for the concept of the first lexicon verb, in any inflection, in the first two,
+        leaving out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if
+        its concept does not fit the instruction: a pick has no destination, a place or a push has one."""
+        words = tokenize(phrase)
+        concept = self._defined_verb(phrase)
+        if concept is None and len(words) > 1:
+            concept = PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
+            if concept is None and not definitions(phrase, ("verb",)):
+                concept = self._defined_verb(words[0])
+        if concept is None or (concept != "pull" and (concept == "pick") == has_destination):
+            return None
+        return canonical_word("verb", concept)
+
+    def _defined_verb(self, word: str) -> str | None:
+        for definition in definitions(word, ("verb",))[:VERB_DEFINITIONS_READ]:
+            concept = self._first_concept(definition, "verb", VERB_ENDINGS, GENERIC_VERBS)
+            if concept is not None:
+                return concept
         return None
 
     def _has_destination(self, after: list[str]) -> bool:
