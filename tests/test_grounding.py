@@ -46,6 +46,15 @@ def test_task_positions_and_pick_has_no_destination(family, has_destination):
         assert dest is None and np.isnan(project_uv(dest, K, E, 128)).all()
 
 
+def test_an_env_without_known_positions_is_refused_naming_the_ones_that_have_them():
+    env = SimpleNamespace(unwrapped=SimpleNamespace(spec=SimpleNamespace(id="PokeCube-v1")))
+    with pytest.raises(ValueError) as error:
+        task_positions(env)
+    assert str(error.value) == (
+        "grounding scenes need where the task's target and destination are: the TMSP tasks and ['LiftPegUpright-v1', "
+        "'PickCube-v1', 'PullCube-v1', 'PushCube-v1', 'StackCube-v1'] have them, PokeCube-v1 does not")
+
+
 # ----- the maps and their loss -------------------------------------------------------------------
 def map_inputs(b=4, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -124,6 +133,27 @@ def test_the_locators_scenes_are_the_collected_frames(place_collection):
                 np.testing.assert_array_equal(row["frame"], scene.frame)
                 assert row["instruction"] == scene.instruction and row["family"] == "place"
                 assert np.isfinite(row["target_uv"]).all() and np.isfinite(row["dest_uv"]).all()
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_stock_scenes_show_the_goal_their_words_name_in_the_planners_frame():
+    from agents.factories import MotionPlannerFactory
+    from tmsp_gym.grounding import collect_grounding_scenes
+    from tmsp_gym.make import make_env
+    from tmsp_gym.sim import render_frame
+
+    scenes = collect_grounding_scenes(["PickCube-v1", "LiftPegUpright-v1"], [11, 12])
+    assert list(scenes["families"]) == ["pick", "pick"] and np.isfinite(scenes["target_uv"]).all()
+    assert np.isfinite(scenes["dest_uv"][0]).all() and np.isnan(scenes["dest_uv"][1]).all()  # the peg has no goal
+    u, v = (scenes["dest_uv"][0] * 128).astype(int)
+    r, g, b = scenes["frames"][0][v, u].astype(int)
+    assert g > r + 40 and g > b + 40  # PickCube's green goal, which it hides from its own cameras, is shown
+    env = make_env("PickCube-v1", camera_size=128, **MotionPlannerFactory.env_kwargs)
+    try:
+        env.reset(seed=11)
+        np.testing.assert_array_equal(render_frame(env)[0], scenes["frames"][0])  # the collector's frame
     finally:
         env.close()
 

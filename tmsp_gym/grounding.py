@@ -12,7 +12,7 @@ import numpy as np
 
 from tmsp.features import project_to_camera
 from tmsp_gym.collect import CollectConfig, run_lead_in
-from tmsp_gym.make import get_instruction, make_env
+from tmsp_gym.make import env_id_of, get_family, get_instruction, make_env
 from tmsp_gym.policy import PolicyFactory
 from tmsp_gym.sim import render_frame
 
@@ -31,15 +31,32 @@ def project_uv(xyz: np.ndarray | None, intrinsics: np.ndarray, extrinsics: np.nd
     return project_to_camera(p, intrinsics, extrinsics, image_size)[0, :2]
 
 
+# The stock tasks' attributes holding the object to move and the place its instruction names (None: none).
+STOCK_POSITIONS: dict[str, tuple[str, str | None]] = {
+    "PickCube-v1": ("cube", "goal_site"), "StackCube-v1": ("cubeA", "cubeB"), "PushCube-v1": ("obj", "goal_region"),
+    "PullCube-v1": ("obj", "goal_region"), "LiftPegUpright-v1": ("peg", None)}
+
+
 def task_positions(env) -> tuple[np.ndarray, np.ndarray | None]:
     """The current episode's target object (world xyz) and destination (xyz, or None).
 
-    A pick's ``destination`` is the lift point above the object, which no word names: None.
+    An instructed task's pick has as ``destination`` the lift point above the object, which no word
+    names: None. A stock task's are read from ``STOCK_POSITIONS`` (PickCube's goal is named: "move
+    it to the goal"); another env has no known target, a ValueError naming the ones that do.
     """
-    spec = env.unwrapped.task_spec()
-    target = np.asarray(spec.target_actor.pose.p[0], dtype=np.float64)
-    dest = None if spec.family == "pick" or spec.destination is None else np.asarray(spec.destination, np.float64)
-    return target, dest
+    base = env.unwrapped
+    if hasattr(base, "task_spec"):
+        spec = base.task_spec()
+        target = np.asarray(spec.target_actor.pose.p[0], dtype=np.float64)
+        dest = None if spec.family == "pick" or spec.destination is None else np.asarray(spec.destination, np.float64)
+        return target, dest
+    env_id = env_id_of(env)
+    if env_id not in STOCK_POSITIONS:
+        raise ValueError(f"grounding scenes need where the task's target and destination are: the TMSP tasks and "
+                         f"{sorted(STOCK_POSITIONS)} have them, {env_id} does not")
+    target_name, dest_name = STOCK_POSITIONS[env_id]
+    dest = None if dest_name is None else np.asarray(getattr(base, dest_name).pose.p[0], np.float64)
+    return np.asarray(getattr(base, target_name).pose.p[0], np.float64), dest
 
 
 # ----- scenes for training a locator: frames, instructions and where the words point ----------------
@@ -59,7 +76,7 @@ def grounding_scene(env, seed: int, lead_in: PolicyFactory | None = None) -> dic
     frame, intrinsics, extrinsics = render_frame(env)
     target, dest = task_positions(env)
     size = frame.shape[0]
-    return dict(seed=seed, env_id=env.unwrapped.spec.id, family=env.unwrapped.task_spec().family,
+    return dict(seed=seed, env_id=env_id_of(env), family=get_family(env),
                 instruction=get_instruction(env), frame=frame,
                 target_uv=project_uv(target, intrinsics, extrinsics, size),
                 dest_uv=project_uv(dest, intrinsics, extrinsics, size))
