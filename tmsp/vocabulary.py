@@ -162,10 +162,10 @@ class Canonicalizer:
         a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
         place, "next to" an object), and may hold a "to" or "of" ("shoulder to shoulder with"). Before
-        an article and before the object's noun it is the verb, read from its WordNet definitions where
-        they name a lexicon verb that fits the instruction, else left as it is. Any other run ("please",
-        "carefully") stays. Nouns are read first, so a relation can be told by a noun that was unknown too. The words of a modifier dropped or
-        a noun read as "object" are put in ``unread``, in order."""
+        an article and before the object's noun it is the verb (``read_verb``), else left as it is.
+        Any other run ("please", "carefully") stays. Nouns are read first, so a relation can be told
+        by a noun that was unknown too. The words of a modifier dropped or a noun read as "object" are
+        put in ``unread``, in order."""
         out = list(tokens)
         for start, end in reversed(self._unknown_runs(out)):
             if not self._is_relation(out, start, end):
@@ -291,6 +291,7 @@ class Canonicalizer:
         return canonical_word("verb", concept)
 
     def _defined_verb(self, word: str) -> str | None:
+        """The concept of the first lexicon verb in the first two WordNet verb definitions of ``word``."""
         for definition in definitions(word, ("verb",))[:VERB_DEFINITIONS_READ]:
             concept = self._first_concept(definition, "verb", VERB_ENDINGS, GENERIC_VERBS)
             if concept is not None:
@@ -370,7 +371,8 @@ def _own_colour(definition: str) -> str | None:
     flowers", ``PART_MARKERS``, not as the first word); None for none, or for alternatives ("a blue
     or green powder")."""
     tokens = tokenize(definition)
-    cut = next((i for i, t in enumerate(tokens) if i and t in PART_MARKERS), len(tokens))  # "having a red tinge": its own
+    # A marker that starts the definition describes the thing itself ("having a red tinge").
+    cut = next((i for i, t in enumerate(tokens) if i and t in PART_MARKERS), len(tokens))
     colours = [_basic_colour(t) for t in tokens[:cut]]
     start = next((i for i, c in enumerate(colours) if c), None)
     if start is None:
