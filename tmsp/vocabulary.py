@@ -7,11 +7,12 @@ outside both is read by where it stands: a modifier before a noun is read as a c
 value where a colour table names it (``tmsp.colour_names``), else by the colour its WordNet
 definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
 colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
-word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it or its
-first WordNet definition names, else as the nearest known shape word by those vectors, or "object"
-when none is near ("square" for a destination); an unknown relation is told by the noun after it;
-an unknown verb is read from its WordNet definitions where they name a lexicon verb that fits the
-instruction (a pick has no destination), else left as it is. An instruction of training words only
+word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it, its
+first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
+by those vectors, or "object" when none is near ("square" for a destination); an unknown relation
+is told by the noun after it; an unknown verb is read from its WordNet definitions where they name
+a lexicon verb, or from its particle ("dig out"), where that fits the instruction (a pick has no
+destination), else left as it is. An instruction of training words only
 comes back unchanged, so the predictor scores it exactly as before.
 """
 
@@ -256,7 +257,8 @@ class Canonicalizer:
     def read_shape(self, phrase: str) -> str | None:
         """The canonical shape word of the unknown noun ``phrase``, from the first of: a shape adjective
         in it ("cylindrical solid"); a shape word in the first WordNet definition of it, or of its
-        last word ("bollard": "a strong post ..."); ``nearest("shape", phrase)``."""
+        last word ("bollard": "a strong post ..."); the last part of its last word, a closed compound
+        ("giftbox", ``_compound_shape``); ``nearest("shape", phrase)``."""
         words = tokenize(phrase)
         heads = list(dict.fromkeys((phrase, words[-1])))
         concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
@@ -283,9 +285,9 @@ class Canonicalizer:
         words = tokenize(phrase)
         concept = self._defined_verb(phrase)
         if concept is None and len(words) > 1:
-            concept = PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
-            if concept is None and not definitions(phrase, ("verb",)):
-                concept = self._defined_verb(words[0])
+            in_wordnet = bool(definitions(phrase, ("verb",)))
+            concept = (PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
+                       or (None if in_wordnet else self._defined_verb(words[0])))
         if concept is None or (concept != "pull" and (concept == "pick") == has_destination):
             return None
         return canonical_word("verb", concept)
