@@ -155,7 +155,9 @@ class Snapshot:
     controller's targets and interpolation state (``CONTROLLER_FIELDS``: the target pose of the
     pd_ee_* controllers, the target and start joint positions of pd_joint_pos and the gripper,
     the interpolation step), the robot's joint drive targets, the base env's step counter and the
-    step counters of Gymnasium ``TimeLimit`` wrappers around it."""
+    step counters of Gymnasium ``TimeLimit`` wrappers around it. PhysX's contact caches are outside
+    any state it exposes, so a branch that makes contact where the previous branch did may differ
+    from it slightly (docs/BENCHMARKS.md, the success rule)."""
 
     def __init__(self, env):
         self.env = env.unwrapped
