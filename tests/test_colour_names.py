@@ -17,6 +17,12 @@ def test_a_colour_name_is_read_as_its_basic_colour(name, concept):
     assert colour_concept(name) == concept
 
 
+def test_a_hue_between_two_basic_colours_is_read_as_the_survey_names_it():
+    # Olive and pea lie nearer to yellow's hue than to green's, but the survey calls their hues green
+    # ("olive green", "pea green"); cyan lies nearer to green's, but its neighbours are blues.
+    assert [colour_concept(n) for n in ("olive", "pea", "avocado", "cyan")] == ["green", "green", "green", "blue"]
+
+
 @pytest.mark.parametrize("name", ["wooden", "zorblat", "", "small"])
 def test_a_word_no_table_holds_is_not_read(name):
     assert colour_concept(name) is None

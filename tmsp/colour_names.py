@@ -1,11 +1,13 @@
 """Colour names read by their RGB value: a name the lexicon lacks ("cinnabar", "periwinkle") is looked
 up in matplotlib's colour tables (the xkcd colour survey's 949 names, CSS4's 148) and read as the
-basic colour whose hue is nearest in CIELAB, or as white or black when it has almost no hue.
+basic colour that the survey's names of the nearest hues in CIELAB end in ("olive green", "pea
+green": so olive reads green), or as white or black when it has almost no hue.
 """
 
 from __future__ import annotations
 
 import functools
+from collections import Counter
 
 import matplotlib.colors as mcolors
 import numpy as np
@@ -15,6 +17,10 @@ CHROMATIC = ("red", "green", "blue", "yellow", "orange", "purple")
 # Chosen on the lexicon's colour words that the tables hold: 54 of 55 of half "a" are read as their
 # concept at 16 (at 8, 52), and all 44 of half "b".
 ACHROMATIC_CHROMA = 16.0
+# How many survey names of the nearest hues vote. Chosen on the lexicon's colour words that the tables
+# hold and on the dev word lists': at 9 as many lexicon words are read right as with the nearest
+# basic hue (90 of 91), and 60 of the lists' 67 against 54.
+HUE_NEIGHBOURS = 9
 
 
 def cielab(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
@@ -39,12 +45,14 @@ def colour_concept(name: str) -> str | None:
 
 def basic_colour(rgb: tuple[float, float, float]) -> str:
     """The basic colour of an sRGB value: white or black below ``ACHROMATIC_CHROMA``, else the one of
-    ``CHROMATIC`` whose hue (in the xkcd table) is nearest."""
+    ``CHROMATIC`` that most of the ``HUE_NEIGHBOURS`` survey names nearest in hue end in (a tie goes
+    to the nearer names)."""
     lightness, a, b = cielab(rgb)
     if np.hypot(a, b) < ACHROMATIC_CHROMA:
         return "white" if lightness > 50 else "black"
-    hues, hue = _basic_hues(), _hue(a, b)
-    return min(CHROMATIC, key=lambda c: abs((hue - hues[c] + 180) % 360 - 180))
+    hues, concepts = _named_hues()
+    nearest = np.argsort(np.abs((hues - _hue(a, b) + 180) % 360 - 180), kind="stable")[:HUE_NEIGHBOURS]
+    return Counter(concepts[i] for i in nearest).most_common(1)[0][0]
 
 
 @functools.cache
@@ -56,9 +64,17 @@ def _table() -> dict[str, tuple[float, float, float]]:
 
 
 @functools.cache
-def _basic_hues() -> dict[str, float]:
-    """Hue angle in degrees of each chromatic basic colour, as the xkcd survey names it."""
-    return {c: _hue(*cielab(_table()[c])[1:]) for c in CHROMATIC}
+def _named_hues() -> tuple[np.ndarray, list[str]]:
+    """The hues of the xkcd survey's names whose last word is a chromatic basic colour ("burnt
+    orange"), of chroma at least ``ACHROMATIC_CHROMA``, and those colours."""
+    hues, concepts = [], []
+    for name, value in mcolors.XKCD_COLORS.items():
+        concept = name.removeprefix("xkcd:").split()[-1]
+        _, a, b = cielab(mcolors.to_rgb(value))
+        if concept in CHROMATIC and np.hypot(a, b) >= ACHROMATIC_CHROMA:
+            hues.append(_hue(a, b))
+            concepts.append(concept)
+    return np.array(hues), concepts
 
 
 def _hue(a: float, b: float) -> float:

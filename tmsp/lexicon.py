@@ -82,11 +82,21 @@ CLASSES = tuple(LEXICON)
 # with one, and is at least two letters longer, names its colour. Only roots of four or more letters
 # that begin few other words an instruction would put before a noun.
 COLOUR_ROOTS = {
-    "xanth": "yellow", "flavesc": "yellow", "chlor": "green", "virid": "green", "cyan": "blue",
-    "caerul": "blue", "cerul": "blue", "erythr": "red", "rubr": "red", "sangui": "red", "porphyr": "purple",
-    "purpur": "purple", "violac": "purple", "leuc": "white", "leuk": "white", "albi": "white", "albe": "white",
-    "nive": "white", "melan": "black", "nigr": "black", "atram": "black",
+    "xanth": "yellow", "flavesc": "yellow", "luteo": "yellow", "lutesc": "yellow", "citri": "yellow",
+    "aurea": "yellow", "aureol": "yellow", "vitel": "yellow", "chlor": "green", "virid": "green",
+    "viresc": "green", "verda": "green", "verdur": "green", "prasi": "green", "smaragd": "green",
+    "cyan": "blue", "caerul": "blue", "cerul": "blue", "lazul": "blue", "lazur": "blue", "sapphir": "blue",
+    "erythr": "red", "rubr": "red", "rubesc": "red", "erubesc": "red", "rubicu": "red", "sangui": "red",
+    "coccin": "red", "incarnad": "red", "aurant": "orange", "porphyr": "purple", "purpur": "purple",
+    "violac": "purple", "ianth": "purple", "amethyst": "purple", "leuc": "white", "leuk": "white",
+    "albi": "white", "albe": "white", "nive": "white", "lacteo": "white", "lactesc": "white", "eburn": "white",
+    "melan": "black", "nigr": "black", "atram": "black", "aterrim": "black", "fuligin": "black",
+    "piceo": "black", "tenebr": "black",
 }
+# The tinctures of heraldry, a closed set of colour words that are not English colour words
+# otherwise ("or", gold, is left out: it is the conjunction).
+TINCTURES = {"gules": "red", "vert": "green", "sinople": "green", "sable": "black",
+             "argent": "white", "purpure": "purple", "murrey": "purple", "tenne": "orange"}
 
 
 def entries() -> Iterator[tuple[str, str, str]]:

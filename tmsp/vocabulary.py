@@ -4,8 +4,8 @@ A checkpoint records its training vocabulary (``vocabulary.json``: every word of
 instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction that lies outside it
 and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
 outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
-value where a colour table names it (``tmsp.colour_names``), else by the colour its WordNet
-definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
+value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
+the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
 colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
 word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it, its
 first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
@@ -28,7 +28,7 @@ import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
 from tmsp.colour_names import colour_concept
-from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, canonical_word, entries, root_colour
+from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
 from tmsp.wordnet import definitions
 
@@ -243,12 +243,12 @@ class Canonicalizer:
 
     def read_colour(self, phrase: str) -> str | None:
         """The canonical colour word of ``phrase`` (or of it less a colour ending, "cinnamon-toned"),
-        from the first of: its RGB value, where a colour table names it; WordNet's definitions of it;
-        its Latin or Greek root; a lexicon colour word in its first WordNet definition ("prune": "dried
-        plum"); ``nearest("colour", phrase)``."""
+        from the first of: its RGB value, where a colour table names it; a heraldic tincture
+        ("gules"); WordNet's definitions of it; its Latin or Greek root; a lexicon colour word in its
+        first WordNet definition ("prune": "dried plum"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
-        for read in (colour_concept, defined_colour, root_colour, in_definition):
+        for read in (colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition):
             concept = next(filter(None, map(read, names)), None)
             if concept is not None:
                 return canonical_word("colour", concept)
