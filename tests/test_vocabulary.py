@@ -46,6 +46,10 @@ def test_an_instruction_of_known_words_comes_back_unchanged(reader, text):
     ("propel the sky-blue globe into the amethyst patch", "push the blue ball into the purple square"),
     ("place the square block alongside the lime dowel", "place the square block next to the green cylinder"),
     ("please grab the ruby sphere", "please grab the red sphere"),  # "please" is neither known nor in the lexicon
+    ("roll it to the zone", "push it to the zone"),
+    # A lexicon verb is a verb only before its object: in a noun it is part of the noun.
+    ("put the red toilet roll on the blue pad", "put the red object on the blue pad"),
+    ("push the cube to the drop site", "push the cube to the square"),
 ])
 def test_unknown_lexicon_words_are_read_as_their_concepts(reader, text, read):
     assert reader(text) == read
@@ -174,6 +178,8 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("nose along the cube onto the pad", "push the cube onto the pad"),
     ("zorp in the cube", "pull the cube"),
     ("zorp along the red cube", "zorp along the red cube"),  # a push needs a destination
+    ("drop gently the cube on the pad", "put the cube on the pad"),  # its first word, a lexicon verb
+    ("pluck free the can", "pick up the can"),  # not "pull", the first sense of "pluck" in WordNet
 ])
 def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(reader, text, read):
     assert reader(text) == read

@@ -39,6 +39,7 @@ MAX_PHRASE_WORDS = 4  # the longest lexicon phrase, in words
 COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tinted", "-hued", "-ish", "ish", "ey", "y")
 PLURAL_ENDINGS = ("es", "s")
 ARTICLES = ("the", "a", "an")
+VERB_OBJECTS = (*ARTICLES, "it")  # what follows a verb in an instruction: its object
 BASIC_COLOURS = {canonical_word("colour", c): c for c in LEXICON["colour"]}  # "red" -> "red", the words definitions use
 # Lexicon words that definitions mostly use in another sense ("dark green leaves", "something that
 # can be ...", "rows and columns").
@@ -104,6 +105,7 @@ class Canonicalizer:
         if phrases is None:
             phrases = {phrase: (cls, concept) for phrase, cls, concept in entries()}
         self.phrases = {tuple(tokenize(p)): canonical_word(cls, concept) for p, (cls, concept) in phrases.items()}
+        self.verb_phrases = {tuple(tokenize(p)) for p, (cls, _) in phrases.items() if cls == "verb"}
         self.words = {p: c for p, c in phrases.items() if len(tokenize(p)) == 1}  # one-word phrase -> (class, concept)
         self._learn_slots()
         # The colour and shape words it knows, to which an unknown modifier or noun is compared (``nearest``).
@@ -149,9 +151,12 @@ class Canonicalizer:
         return _join(self._read_slots(tokenize(_join(out)), unread)), unread
 
     def _match(self, tokens: list[str], start: int) -> tuple[int, str]:
-        """(length, canonical word) of the longest lexicon phrase at ``start`` holding an unknown word; (0, "") if none."""
+        """(length, canonical word) of the longest lexicon phrase at ``start`` holding an unknown word; (0, "") if none.
+        A verb counts only before its object ("roll the ball"), not in a noun ("the toilet roll")."""
         for n in range(min(MAX_PHRASE_WORDS, len(tokens) - start), 0, -1):
             span = tuple(tokens[start : start + n])
+            if span in self.verb_phrases and tokens[start + n : start + n + 1] not in ([a] for a in VERB_OBJECTS):
+                continue
             if span in self.phrases and any(t not in self.known_words for t in span):
                 return n, self.phrases[span]
         derived = None if tokens[start] in self.known_words else self._derive(tokens[start])
@@ -278,7 +283,8 @@ class Canonicalizer:
     def read_verb(self, phrase: str, has_destination: bool) -> str | None:
         """The canonical verb of the unknown verb ``phrase``, from the first of: its WordNet verb
         definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
-        along"); where WordNet lacks the phrase, the verb definitions of its first word. Definitions
+        along"); its first word's, where that is a lexicon verb ("drop gently"); where WordNet lacks
+        the phrase, the verb definitions of its first word. Definitions
         are read for the concept of the first lexicon verb, in any inflection, in the first two,
         leaving out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if
         its concept does not fit the instruction: a pick has no destination, a place or a push has one."""
@@ -286,7 +292,9 @@ class Canonicalizer:
         concept = self._defined_verb(phrase)
         if concept is None and len(words) > 1:
             in_wordnet = bool(definitions(phrase, ("verb",)))
+            first = self.words.get(words[0], ("", ""))
             concept = (PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
+                       or (first[1] if first[0] == "verb" else None)
                        or (None if in_wordnet else self._defined_verb(words[0])))
         if concept is None or (concept != "pull" and (concept == "pick") == has_destination):
             return None
