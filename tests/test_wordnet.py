@@ -48,22 +48,3 @@ def test_windows_line_ends_are_read_as_unix_ones(tmp_path):
 def test_verb_senses_are_read_when_asked_for():
     assert definitions("prod", ("verb",))[:2] == ["to push against gently", "urge on; cause to act"]
     assert "to push against gently" not in definitions("prod")  # by default a modifier's: adjective, noun
-
-
-def test_noun_family_names_the_senses_then_what_they_are_kinds_of_breadth_first():
-    family = wordnet.noun_family("keg", senses=3, levels=2)
-    assert family[:2] == ["keg", "kegful"]  # both noun senses of "keg" first
-    assert family.index("barrel") < family.index("vessel")  # one level up, then two
-    assert wordnet.noun_family("keg", senses=3, levels=0) == ["keg", "kegful"]
-    assert "barrel" not in wordnet.noun_family("keg", senses=1, levels=4)  # its first sense is a quantity
-    assert wordnet.noun_family("tea chest", senses=1, levels=2)[:1] == ["tea chest"]
-    assert wordnet.noun_family("zorblat", senses=3, levels=4) == []
-
-
-def test_a_synset_line_gives_its_lemmas_and_its_noun_hypernyms(monkeypatch):
-    # word count in hexadecimal (0a: ten), pointers: a hypernym, an instance hypernym, a verb link, a hyponym
-    line = ("00000000 06 n 0a " + " ".join(f"w_{i} 0" for i in range(10))
-            + " 004 @ 00000100 n 0000 @i 00000200 n 0000 + 00000300 v 0101 ~ 00000400 n 0000 | gloss\n")
-    monkeypatch.setattr(wordnet, "_data", lambda pos: line.encode())
-    lemmas, hypernyms = wordnet._synset("noun", 0)
-    assert lemmas == [f"w {i}" for i in range(10)] and hypernyms == [100, 200]

@@ -9,8 +9,7 @@ the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or G
 colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
 word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it, its
 first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
-by those vectors, else as a shape word among the nouns WordNet says it is a kind of ("keg": a
-barrel), or "object" when none is ("square" for a destination); an unknown relation
+by those vectors, or "object" when none is near ("square" for a destination); an unknown relation
 is told by the noun after it; an unknown verb is read from its WordNet definitions where they name
 a lexicon verb, or from its particle ("dig out"), where that fits the instruction (a pick has no
 destination), else left as it is. An instruction of training words only
@@ -31,7 +30,7 @@ from tmsp.checkpoint import read_versioned_json
 from tmsp.colour_names import colour_concept
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
-from tmsp.wordnet import definitions, noun_family
+from tmsp.wordnet import definitions
 
 VOCABULARY_FILE = "vocabulary.json"
 VOCABULARY_VERSION = 1
@@ -72,10 +71,6 @@ COLOUR_MATCH = 0.6
 SHAPE_MATCH = 0.55
 MATCH = {"colour": COLOUR_MATCH, "shape": SHAPE_MATCH}
 MEMO_SIZE = 4096
-# How far an unknown noun's WordNet family is searched for a shape word: its first 3 senses and 4
-# levels of hypernyms. Chosen on the dev lists' shape nouns that no other step reads: of 122, 27
-# read right and 3 wrong (2 senses: 19 and 2; 4 senses: 29 and 4; 6 levels as 4).
-FAMILY_SENSES, FAMILY_LEVELS = 3, 4
 RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
 # Known words a relation may hold between its unknown words ("shoulder to shoulder with").
 RELATION_BRIDGES = ("to", "of")
@@ -111,7 +106,6 @@ class Canonicalizer:
             phrases = {phrase: (cls, concept) for phrase, cls, concept in entries()}
         self.phrases = {tuple(tokenize(p)): canonical_word(cls, concept) for p, (cls, concept) in phrases.items()}
         self.verb_phrases = {tuple(tokenize(p)) for p, (cls, _) in phrases.items() if cls == "verb"}
-        self.shape_phrases = {tuple(tokenize(p)): c for p, (cls, c) in phrases.items() if cls == "shape"}
         self.words = {p: c for p, c in phrases.items() if len(tokenize(p)) == 1}  # one-word phrase -> (class, concept)
         self._learn_slots()
         # The colour and shape words it knows, to which an unknown modifier or noun is compared (``nearest``).
@@ -269,23 +263,13 @@ class Canonicalizer:
         """The canonical shape word of the unknown noun ``phrase``, from the first of: a shape adjective
         in it ("cylindrical solid"); a shape word in the first WordNet definition of it, or of its
         last word ("bollard": "a strong post ..."); the last part of its last word, a closed compound
-        ("giftbox", ``_compound_shape``); ``nearest("shape", phrase)``; a shape word among the names of
-        it, or of its last word, and of what WordNet says they are kinds of (``_family_shape``)."""
+        ("giftbox", ``_compound_shape``); ``nearest("shape", phrase)``."""
         words = tokenize(phrase)
         heads = list(dict.fromkeys((phrase, words[-1])))
         concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
                    or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None)
                    or self._compound_shape(words[-1]))
-        if concept is not None:
-            return canonical_word("shape", concept)
-        family = next((c for c in map(self._family_shape, heads) if c), None)
-        return self.nearest("shape", phrase) or (canonical_word("shape", family) if family else None)
-
-    def _family_shape(self, noun: str) -> str | None:
-        """The shape concept of the first lexicon shape phrase among the names of ``noun``'s first
-        noun senses and their hypernyms (``noun_family``: "keg" is a "barrel", "carton" a "box")."""
-        names = noun_family(noun, FAMILY_SENSES, FAMILY_LEVELS)
-        return next((self.shape_phrases[t] for t in map(tuple, map(tokenize, names)) if t in self.shape_phrases), None)
+        return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
 
     def _compound_shape(self, word: str) -> str | None:
         """The shape concept of a closed compound whose last part is a one-word lexicon shape word

@@ -2,7 +2,7 @@
 (0.0.23, the NLTK project's) ships inside it: a general English lexicon of 147,000 words, on disk,
 with no download. ``tmsp.vocabulary`` reads colour words, shape nouns and verbs it does not know
 from them ("snowy": "of the white color of snow"; "bollard": "a strong post"; "plunk": "set down
-with a noise"), and a noun also from the nouns it is a kind of ("keg": "barrel", ``noun_family``).
+with a noise").
 
 The adjective, noun and verb files are each read when first needed. The database's text files
 are read whole and their line ends normalised: the shipped copy has Windows line ends,
@@ -17,7 +17,6 @@ from pathlib import Path
 
 MODIFIER_PARTS = ("adj", "noun")  # the senses a word before or as a noun is read by, a modifier's first
 OFFSET_DIGITS = 8  # a data line starts with its own byte offset, zero-padded
-HYPERNYM_POINTERS = ("@", "@i")  # a synset's pointers to what it is a kind, or an instance, of
 
 
 def data_folder() -> Path:
@@ -40,7 +39,7 @@ def definitions(word: str, parts: tuple[str, ...] = MODIFIER_PARTS) -> list[str]
     "verb"), in that order and in WordNet's order within each (most frequent first), without their
     quoted examples; [] if WordNet lacks the word. Spaces and hyphens both stand for WordNet's
     underscores ("egg-yolk", "egg yolk")."""
-    lemma = _lemma(word)
+    lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
     out = []
     for pos in parts:
         data = _data(pos)
@@ -49,47 +48,12 @@ def definitions(word: str, parts: tuple[str, ...] = MODIFIER_PARTS) -> list[str]
     return out
 
 
-def noun_family(word: str, senses: int, levels: int) -> list[str]:
-    """The names of the first ``senses`` noun senses of ``word`` and of their hypernyms up to
-    ``levels`` levels up, breadth first ("keg": "keg", then "barrel", "cask", then "vessel", ...),
-    lower case with spaces; [] if WordNet lacks the noun."""
-    frontier = list(_index("noun").get(_lemma(word), ()))[:senses]
-    names: list[str] = []
-    for _ in range(levels + 1):
-        above: list[int] = []
-        for offset in frontier:
-            lemmas, hypernyms = _synset("noun", offset)
-            names += lemmas
-            above += hypernyms
-        frontier = above
-    return list(dict.fromkeys(names))
-
-
-def _synset(pos: str, offset: int) -> tuple[list[str], list[int]]:
-    """(the lemmas, the offsets of the hypernyms) of the synset at ``offset`` of ``data.<pos>``."""
-    fields = _line(_data(pos), offset, pos).split(" | ", 1)[0].split()
-    count = int(fields[3], 16)  # the data line's word count is hexadecimal
-    lemmas = [fields[4 + 2 * i].lower().replace("_", " ") for i in range(count)]
-    at = 4 + 2 * count
-    pointers = [fields[at + 1 + 4 * i : at + 5 + 4 * i] for i in range(int(fields[at]))]
-    return lemmas, [int(p[1]) for p in pointers if p[0] in HYPERNYM_POINTERS and p[2] == pos[0]]
-
-
-def _lemma(word: str) -> str:
-    return word.strip().lower().replace(" ", "_").replace("-", "_")
-
-
-def _line(data: bytes, offset: int, pos: str) -> str:
+def _definition(data: bytes, offset: int, pos: str) -> str:
+    """The definition of the synset at ``offset``: its gloss up to the first quoted example."""
     end = data.find(b"\n", offset)
     line = data[offset:end].decode("latin-1")
     if not line[:OFFSET_DIGITS].isdigit() or int(line[:OFFSET_DIGITS]) != offset:
         raise ValueError(f"WordNet data.{pos}: the line at byte {offset} does not start with that offset: {line[:40]!r}")
-    return line
-
-
-def _definition(data: bytes, offset: int, pos: str) -> str:
-    """The definition of the synset at ``offset``: its gloss up to the first quoted example."""
-    line = _line(data, offset, pos)
     gloss = line.split(" | ", 1)[1] if " | " in line else ""
     return gloss.split('"', 1)[0].strip().rstrip(";").strip()
 
