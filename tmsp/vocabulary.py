@@ -5,9 +5,10 @@ instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction 
 and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
 outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
 value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
-the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root, else as the nearest known
-colour word by the text encoder's word vectors, or dropped when none is near; a modifier of a known colour
-word ("sky blue") is dropped; an unknown noun is read as the shape a shape adjective in it, its
+the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root,
+else as the nearest known colour word by the text encoder's word vectors, or dropped when none is
+near; a modifier of a known colour word ("sky blue") is dropped; a lexicon verb is read as a verb
+only before its object; an unknown noun is read as the shape a shape adjective in it, its
 first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
 by those vectors, or "object" when none is near ("square" for a destination); an unknown relation
 is told by the noun after it; an unknown verb is read from its WordNet definitions where they name
@@ -155,7 +156,8 @@ class Canonicalizer:
         A verb counts only before its object ("roll the ball"), not in a noun ("the toilet roll")."""
         for n in range(min(MAX_PHRASE_WORDS, len(tokens) - start), 0, -1):
             span = tuple(tokens[start : start + n])
-            if span in self.verb_phrases and tokens[start + n : start + n + 1] not in ([a] for a in VERB_OBJECTS):
+            after = tokens[start + n] if start + n < len(tokens) else ""
+            if span in self.verb_phrases and after not in VERB_OBJECTS:
                 continue
             if span in self.phrases and any(t not in self.known_words for t in span):
                 return n, self.phrases[span]
@@ -284,9 +286,8 @@ class Canonicalizer:
         """The canonical verb of the unknown verb ``phrase``, from the first of: its WordNet verb
         definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
         along"); its first word's, where that is a lexicon verb ("drop gently"); where WordNet lacks
-        the phrase, the verb definitions of its first word. Definitions
-        are read for the concept of the first lexicon verb, in any inflection, in the first two,
-        leaving out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if
+        the phrase, the verb definitions of its first word. Definitions are read for the concept of
+        the first lexicon verb, in any inflection, in the first two, leaving out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if
         its concept does not fit the instruction: a pick has no destination, a place or a push has one."""
         words = tokenize(phrase)
         concept = self._defined_verb(phrase)

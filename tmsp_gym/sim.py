@@ -156,8 +156,8 @@ class Snapshot:
     pd_ee_* controllers, the target and start joint positions of pd_joint_pos and the gripper,
     the interpolation step), the robot's joint drive targets, the base env's step counter and the
     step counters of Gymnasium ``TimeLimit`` wrappers around it. PhysX's contact caches are outside
-    any state it exposes, so a branch that makes contact where the previous branch did may differ
-    from it slightly (docs/BENCHMARKS.md, the success rule)."""
+    any state it exposes, so a branch that makes contact where the previous branch did may stray
+    from it (docs/BENCHMARKS.md, the success rule: 3 of 100 random joint-space branches did)."""
 
     def __init__(self, env):
         self.env = env.unwrapped
