@@ -13,8 +13,8 @@ first WordNet definition or its last part ("giftbox") names, else as the nearest
 by those vectors, or "object" when none is near ("square" for a destination); an unknown relation
 is told by the noun after it; an unknown verb is read from its WordNet definitions where they name
 a lexicon verb, or from its particle ("dig out"), where that fits the instruction (a pick has no
-destination), else left as it is. An instruction of training words only
-comes back unchanged, so the predictor scores it exactly as before.
+destination), else left as it is. An instruction of training words only comes back unchanged, so
+the predictor scores it exactly as before.
 """
 
 from __future__ import annotations
@@ -277,26 +277,31 @@ class Canonicalizer:
         """The shape concept of a closed compound whose last part is a one-word lexicon shape word
         ("giftbox", "lockbox"), each part at least 3 letters; words definitions misuse do not count."""
         for cut in range(3, len(word) - 2):
-            kind, concept = self.words.get(word[cut:], ("", ""))
-            if kind == "shape" and word[cut:] not in AMBIGUOUS_IN_DEFINITIONS:
+            part = word[cut:]
+            concept = None if part in AMBIGUOUS_IN_DEFINITIONS else self._lexicon_concept(part, "shape")
+            if concept:
                 return concept
         return None
+
+    def _lexicon_concept(self, word: str, cls: str) -> str | None:
+        """The concept of ``word`` where it is a one-word lexicon phrase of ``cls``; else None."""
+        kind, concept = self.words.get(word, ("", ""))
+        return concept if kind == cls else None
 
     def read_verb(self, phrase: str, has_destination: bool) -> str | None:
         """The canonical verb of the unknown verb ``phrase``, from the first of: its WordNet verb
         definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
         along"); its first word's, where that is a lexicon verb ("drop gently"); where WordNet lacks
         the phrase, the verb definitions of its first word. Definitions are read for the concept of
-        the first lexicon verb, in any inflection, in the first two, leaving out ``GENERIC_VERBS`` ("plunk": "set down with a noise"). None if there is none, or if
-        its concept does not fit the instruction: a pick has no destination, a place or a push has one."""
+        the first lexicon verb, in any inflection, in the first two, leaving out ``GENERIC_VERBS``
+        ("plunk": "set down with a noise"). None if there is none, or if its concept does not fit
+        the instruction: a pick has no destination, a place or a push has one."""
         words = tokenize(phrase)
         concept = self._defined_verb(phrase)
         if concept is None and len(words) > 1:
-            in_wordnet = bool(definitions(phrase, ("verb",)))
-            first = self.words.get(words[0], ("", ""))
             concept = (PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
-                       or (first[1] if first[0] == "verb" else None)
-                       or (None if in_wordnet else self._defined_verb(words[0])))
+                       or self._lexicon_concept(words[0], "verb")
+                       or (None if definitions(phrase, ("verb",)) else self._defined_verb(words[0])))
         if concept is None or (concept != "pull" and (concept == "pick") == has_destination):
             return None
         return canonical_word("verb", concept)
