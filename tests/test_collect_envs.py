@@ -100,7 +100,7 @@ def fake_env(env_id: str, seed: int = 3, family: str | None = None, instruction:
 
 
 def test_families_and_instructions_of_stock_tmsp_and_other_envs():
-    assert [get_family(fake_env(e)) for e in STOCK] == ["pick", "place", "push", "push", "pick"]
+    assert [get_family(fake_env(e)) for e in STOCK] == ["carry", "place", "push", "push", "pick"]
     assert get_family(fake_env("PegInsertionSide-v1")) == "other"
     assert get_family(fake_env("TMSPPlace-v1", family="place")) == "place"
     tmsp = fake_env("TMSPPick-v1", family="pick", instruction="pick up the red cube")

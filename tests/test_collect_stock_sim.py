@@ -29,7 +29,7 @@ def test_the_perturbed_motion_planner_collects_a_valid_stock_dataset(tmp_path, c
     scenes = [s for name in manifest["shards"] for s in read_shard(out / name)]
     assert len(scenes) + manifest["splits"]["train"].get("scenes_without_plan", 0) == 2
     for scene in scenes:
-        assert scene.family == "pick" and scene.instruction in BUILTIN_INSTRUCTIONS["PickCube-v1"]
+        assert scene.family == "carry" and scene.instruction in BUILTIN_INSTRUCTIONS["PickCube-v1"]
         base, *perturbed = scene.samples
         assert not base.mode.startswith("perturb_") and all(s.mode.startswith("perturb_") for s in perturbed)
         for s in scene.samples:

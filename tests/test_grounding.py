@@ -11,7 +11,7 @@ import torch
 from tests.script_output import main_output
 from tmsp.config import ModelConfig
 from tmsp.data import load_manifest
-from tmsp.grounding_maps import GroundingMaps, grounding_label_count, grounding_loss
+from tmsp.grounding_maps import GroundingMaps, grounding_label_count, grounding_loss, label_distribution
 from tmsp.model import TMSPModel
 from tmsp_gym.grounding import project_uv, task_positions
 
@@ -89,6 +89,23 @@ def test_grounding_loss_values_and_skipped_labels():
     assert logits.grad is not None
 
 
+def test_a_map_that_learns_the_label_distribution_reads_the_position_off_the_cell_centres():
+    from tmsp.locator import map_positions
+
+    uv = torch.tensor([[[0.5, 0.5], [0.31, 0.77]], [[0.044, 0.952], [0.03, 0.97]]])
+    target = label_distribution(uv, 16, 16)  # (B, K, 256)
+    assert target.shape == (2, 2, 256) and (target >= 0).all()
+    torch.testing.assert_close(target.sum(-1), torch.ones(2, 2))
+    assert int((target[0, 1] > 0).sum()) == 4  # off-centre: spread over the 4 surrounding cells
+    read, _ = map_positions(torch.log(target.view(2, 2, 16, 16) + 1e-12))
+    torch.testing.assert_close(read[:, :2][[0, 0, 1], [0, 1, 0]], uv[[0, 0, 1], [0, 1, 0]])  # inside the centres' span
+    torch.testing.assert_close(read[1, 1], torch.tensor([0.5 / 16, 15.5 / 16]))  # the outer half cell: its centre
+    cell_only = torch.zeros(2, 2, 256)
+    cell_only[0, 1, int(0.77 * 16) * 16 + int(0.31 * 16)] = 1.0  # what a one-cell label would ask for
+    assert grounding_loss(torch.log(target.view(2, 2, 16, 16) + 1e-12), uv) < grounding_loss(
+        torch.log(cell_only.view(2, 2, 16, 16) + 1e-12), uv)
+
+
 def test_the_grounding_loss_decreases_where_the_label_cell_is_learnable():
     torch.manual_seed(0)
     maps = GroundingMaps(32)
@@ -145,7 +162,7 @@ def test_stock_scenes_show_the_goal_their_words_name_in_the_planners_frame():
     from tmsp_gym.sim import render_frame
 
     scenes = collect_grounding_scenes(["PickCube-v1", "LiftPegUpright-v1"], [11, 12])
-    assert list(scenes["families"]) == ["pick", "pick"] and np.isfinite(scenes["target_uv"]).all()
+    assert list(scenes["families"]) == ["carry", "pick"] and np.isfinite(scenes["target_uv"]).all()
     assert np.isfinite(scenes["dest_uv"][0]).all() and np.isnan(scenes["dest_uv"][1]).all()  # the peg has no goal
     u, v = (scenes["dest_uv"][0] * 128).astype(int)
     r, g, b = scenes["frames"][0][v, u].astype(int)

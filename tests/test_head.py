@@ -68,7 +68,7 @@ def test_grasp_and_release_steps():
     assert grasp_release_steps(open_all) == (None, None)
 
 
-def test_trajectory_points_project_the_grasp_and_the_table_under_release_and_end():
+def test_trajectory_points_project_the_grasp_the_table_under_release_and_end_and_the_end_itself():
     traj = place_like()
     pts = trajectory_points(traj, (K, E, 128))
     xyz = traj[:, :3].astype(np.float64)
@@ -77,21 +77,24 @@ def test_trajectory_points_project_the_grasp_and_the_table_under_release_and_end
     table[:, 2] = 0.0
     np.testing.assert_allclose(pts["release"], project_to_camera(table[12:13], K, E, 128)[0, :2] * 128, rtol=1e-5)
     np.testing.assert_allclose(pts["final"], project_to_camera(table[-1:], K, E, 128)[0, :2] * 128, rtol=1e-5)
+    np.testing.assert_allclose(pts["end"], project_to_camera(xyz[-1:], K, E, 128)[0, :2] * 128, rtol=1e-5)
+    assert not np.allclose(pts["end"], pts["final"])  # the TCP ends above the table
     assert pts["path"].shape == (PATH_POINTS, 2)
     assert np.isnan(trajectory_points(place_like(release=20), (K, E, 128))["release"]).all()
 
 
 def test_geometry_features_values_and_missing_points():
     points = dict(grasp=np.array([10.0, 10.0]), release=np.array([np.nan, np.nan]), final=np.array([0.0, 4.0]),
-                  path=np.array([[0.0, 0.0], [3.0, 0.0]]))
+                  end=np.array([3.0, 4.0]), path=np.array([[0.0, 0.0], [3.0, 0.0]]))
     g = geometry_features(points, target=np.array([7.0, 6.0]), dest=np.array([0.0, 0.0]))
-    want = [np.log1p(5.0), 0.0, 0.0, 1.0, np.log1p(4.0), np.log1p(np.hypot(4.0, 6.0)), np.log1p(np.hypot(7.0, 2.0))]
+    want = [np.log1p(5.0), 0.0, 0.0, 1.0, np.log1p(4.0), np.log1p(np.hypot(4.0, 6.0)), np.log1p(np.hypot(7.0, 2.0)),
+            np.log1p(5.0)]
     np.testing.assert_allclose(g, want)
     assert len(g) == len(GEOMETRY)
 
 
 def test_head_features_weigh_the_geometry_by_family():
-    x = head_features(1.5, np.array([0.2, 0.8, 0.0]), 0.9, 0.4, np.arange(len(GEOMETRY), dtype=float))
+    x = head_features(1.5, np.array([0.2, 0.8, 0.0, 0.0]), 0.9, 0.4, np.arange(len(GEOMETRY), dtype=float))
     names = feature_names()
     assert len(x) == len(names)
     assert x[names.index("tmsp_logit")] == 1.5 and x[names.index("dest_mass")] == 0.4

@@ -116,7 +116,7 @@ def test_bad_configs_and_families_are_refused():
     with pytest.raises(ValueError, match="families must be among"):
         scene_features(np.zeros((1, 128, 128, 3), np.uint8), ["x"], ["stack"], np.zeros((1, 2)), np.zeros((1, 2)),
                        None, None)
-    assert FAMILIES == ("pick", "place", "push")
+    assert FAMILIES == ("pick", "place", "push", "carry")
 
 
 @pytest.mark.sim

@@ -52,22 +52,43 @@ class GroundingMaps(nn.Module):
 
 
 def grounding_loss(logits: torch.Tensor, uv: torch.Tensor, reduction: str = "mean") -> torch.Tensor:
-    """Cross-entropy of each map's spatial softmax against the cell holding its label.
+    """Cross-entropy of each map's spatial softmax against its label spread over the four cells
+    whose centres surround it (``label_distribution``).
 
     logits (B, K, H, W); uv (B, K, 2) label positions, u and v in [0, 1) of the frame; labels that are
     NaN (no destination) or outside the frame are skipped. ``reduction`` "mean" over the labels used
     (0 when there are none, still part of the graph) or "sum".
     """
     b, k, h, w = logits.shape
-    u, v = uv[..., 0], uv[..., 1]  # (B, K)
     valid = usable_labels(uv)
-    col = (u.nan_to_num(0.0) * w).long().clamp(0, w - 1)
-    row = (v.nan_to_num(0.0) * h).long().clamp(0, h - 1)
-    ce = nn.functional.cross_entropy(logits.flatten(2).transpose(1, 2), row * w + col, reduction="none")  # (B, K)
+    target = label_distribution(uv.nan_to_num(0.0), h, w)  # (B, K, H * W)
+    ce = -(target * torch.log_softmax(logits.flatten(2), dim=-1)).sum(-1)  # (B, K)
     total = (ce * valid).sum()
     if reduction == "sum":
         return total
     return total / valid.sum().clamp_min(1)
+
+
+def label_distribution(uv: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(B, K, H * W) bilinear weights of positions uv (B, K, 2) on the lattice of cell centres.
+
+    A one-cell label can place a position only at a cell's centre, up to 4 px off in a 128-px frame
+    (8-px cells); a map that learns these weights places it exactly by its mean over the cells
+    around its peak (``tmsp.locator.map_positions``), which PickCube-v1's 3-px goal tolerance needs.
+    """
+
+    def corners(t: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        g = (t * n - 0.5).clamp(0, n - 1)  # in cell-centre units; the outer half cells go to the edge
+        low = g.floor().clamp(max=max(n - 2, 0))
+        return low.long(), g - low
+
+    (x0, fx), (y0, fy) = corners(uv[..., 0], w), corners(uv[..., 1], h)
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    target = torch.zeros(*uv.shape[:-1], h * w, dtype=uv.dtype, device=uv.device)
+    for row, col, weight in ((y0, x0, (1 - fy) * (1 - fx)), (y0, x1, (1 - fy) * fx),
+                             (y1, x0, fy * (1 - fx)), (y1, x1, fy * fx)):
+        target.scatter_add_(-1, (row * w + col)[..., None], weight[..., None])
+    return target
 
 
 def grounding_label_count(uv: torch.Tensor) -> int:

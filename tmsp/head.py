@@ -30,13 +30,14 @@ from sklearn.preprocessing import StandardScaler
 from tmsp.features import project_to_camera, resample_trajectory
 from tmsp.locator import FAMILIES, GroundingLocator, map_positions
 
-GEOMETRY = ("grasp_target", "no_grasp", "release_dest", "no_release", "final_dest", "path_target", "final_target")
+GEOMETRY = ("grasp_target", "no_grasp", "release_dest", "no_release", "final_dest", "path_target", "final_target",
+            "end_dest")
 PATH_POINTS = 32  # the path is resampled to this many points for its closest approach to the target
 # A chunk starting farther than this from the rest pose is clipped to the displaced range. From a reset
 # the start lies within 6 cm of it (99th percentile 5.5-5.9 cm); after a failed execution 95 % beyond.
 DISPLACED_M = 0.06
 START_STATES = ("rest", "displaced")  # row 0 and row 1 of the head's clip ranges
-HEAD_VERSION = 3
+HEAD_VERSION = 4
 Vector = Sequence[float] | np.ndarray
 
 
@@ -76,8 +77,9 @@ def grasp_release_steps(planned: np.ndarray, closed_below: float = 0.5) -> tuple
 def trajectory_points(traj: np.ndarray, camera: tuple[np.ndarray, np.ndarray, int]) -> dict[str, np.ndarray]:
     """Where a (T, 8) trajectory acts, in pixels of the frame: ``grasp`` (the TCP where the gripper
     closes; NaN if it never does), ``release`` and ``final`` (the table point under the TCP where it
-    opens again and at the end: a placed or pushed object rests there; NaN for no release) and
-    ``path`` (PATH_POINTS table points under the whole path)."""
+    opens again and at the end: a placed or pushed object rests there; NaN for no release), ``end``
+    (the TCP itself at the end: where a held object is) and ``path`` (PATH_POINTS table points under
+    the whole path)."""
     k, e, size = camera
     xyz = np.asarray(traj[:, :3], dtype=np.float64)
     table = xyz.copy()
@@ -90,7 +92,7 @@ def trajectory_points(traj: np.ndarray, camera: tuple[np.ndarray, np.ndarray, in
     nan = np.full(2, np.nan)
     return dict(grasp=pixels(xyz[grasp : grasp + 1])[0] if grasp is not None else nan,
                 release=pixels(table[release : release + 1])[0] if release is not None else nan,
-                final=pixels(table[-1:])[0],
+                final=pixels(table[-1:])[0], end=pixels(xyz[-1:])[0],
                 path=pixels(resample_trajectory(table, PATH_POINTS)))
 
 
@@ -106,7 +108,7 @@ def geometry_features(points: dict[str, np.ndarray], target: np.ndarray, dest: n
     return np.array([
         dist(points["grasp"], target) if has_grasp else 0.0, 0.0 if has_grasp else 1.0,
         dist(points["release"], dest) if has_release else 0.0, 0.0 if has_release else 1.0,
-        dist(points["final"], dest), path_target, dist(points["final"], target),
+        dist(points["final"], dest), path_target, dist(points["final"], target), dist(points["end"], dest),
     ])
 
 

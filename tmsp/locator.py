@@ -1,5 +1,5 @@
 """The grounding locator: where, in the frame, the instruction's target object and destination are,
-and which kind of task the instruction asks for (pick, place, push).
+and which kind of task the instruction asks for (pick, place, push, carry).
 
 It learns from scenes the simulator labels for free (``scripts/collect_grounding.py``: one reset and
 one render per scene, no chunk executed), so it sees many more scenes than a success dataset holds.
@@ -37,7 +37,7 @@ from tmsp.grounding_maps import (
     usable_labels,
 )
 
-FAMILIES = ("pick", "place", "push")
+FAMILIES = ("pick", "place", "push", "carry")  # carry: pick it up and hold it at a point (PickCube-v1)
 LOCATOR_VERSION = 1
 WEIGHTS, META = "locator.safetensors", "locator.json"
 
@@ -55,7 +55,7 @@ class LocatorConfig:
 
 class GroundingLocator(nn.Module):
     """(frozen image and text features) -> target and destination map logits (B, 2, 16, 16) and
-    family logits (B, 3)."""
+    family logits (B, len(FAMILIES))."""
 
     def __init__(self, cfg: LocatorConfig):
         super().__init__()
@@ -65,7 +65,7 @@ class GroundingLocator(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``img_fine`` (B, 40, 16, 16), ``img_mid`` (B, 112, 8, 8), ``img_rgb`` (B, 3, 32, 32), ``text``
-        (B, L, 384), ``text_mask`` (B, L) -> (map logits (B, 2, 16, 16), family logits (B, 3))."""
+        (B, L, 384), ``text_mask`` (B, L) -> (map logits (B, 2, 16, 16), family logits (B, len(FAMILIES)))."""
         maps = self.maps(batch["img_fine"], batch["img_mid"], batch["img_rgb"], batch["text"], batch["text_mask"])
         return maps, self.family(sentence_mean(batch["text"], batch["text_mask"]))
 

@@ -14,8 +14,9 @@ from mani_skill.utils.wrappers import CPUGymWrapper
 from tmsp_gym.instructions import BUILTIN_INSTRUCTIONS, builtin_instruction, choose_instruction
 from tmsp_gym.vulkan import explain_vulkan_error
 
-# The task family a stock task's scenes record (the locator knows pick, place and push); other envs: "other".
-STOCK_FAMILIES = {"PickCube-v1": "pick", "StackCube-v1": "place", "PushCube-v1": "push", "PullCube-v1": "push",
+# The task family a stock task's scenes record (``tmsp.locator.FAMILIES``); other envs: "other". PickCube-v1
+# carries its cube to a goal in the air and holds it there: neither a pick nor a place.
+STOCK_FAMILIES = {"PickCube-v1": "carry", "StackCube-v1": "place", "PushCube-v1": "push", "PullCube-v1": "push",
                   "LiftPegUpright-v1": "pick"}
 OTHER_FAMILY = "other"
 CPU_DEFAULTS: dict[str, Any] = dict(
