@@ -18,6 +18,7 @@ from collections.abc import Sequence
 
 from agents.factories import LEAD_INS, lead_in_factory
 from tmsp.cli import make_parser, run_main, setup_logging
+from tmsp_gym.camera import CameraJitter
 from tmsp_gym.grounding import GROUNDING_SEED_BASE, collect_grounding_scenes, save_grounding_scenes
 
 DEFAULT_ENV_IDS = ["TMSPPick-v1", "TMSPPlace-v1", "TMSPPush-v1"]
@@ -33,16 +34,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--lead-in", default=None, metavar="NAME|SPEC",
                    help="run this policy's chunks until one fails before the frame, the state after a failure "
                         f"(one of {', '.join(LEAD_INS)} or package.module:factory)")
+    p.add_argument("--camera-jitter", default=None, metavar="YAW,PITCH,SHIFT",
+                   help="move the camera per scene by its seed, as collect_dataset.py's --camera-jitter (default: fixed)")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
+    try:
+        jitter = CameraJitter.parse(a.camera_jitter) if a.camera_jitter is not None else None
+    except ValueError as e:
+        p.error(f"--camera-jitter: {e}")
     if a.scenes < 1 or a.seed_offset < 0:
         raise ValueError(f"--scenes must be >= 1 and --seed-offset >= 0, got {a.scenes}, {a.seed_offset}")
     lead_in = lead_in_factory(a.lead_in) if a.lead_in is not None else None  # checked before any env is made
     t0 = time.perf_counter()
     seeds = [GROUNDING_SEED_BASE + a.seed_offset + i for i in range(a.scenes)]
-    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size, lead_in)
+    scenes = collect_grounding_scenes(a.env_ids, seeds, a.camera_size, lead_in, jitter)
     path = save_grounding_scenes(a.out, scenes)
-    print(json.dumps(dict(out=str(path), scenes=len(seeds), lead_in=a.lead_in, seconds=round(time.perf_counter() - t0, 1))))
+    print(json.dumps(dict(out=str(path), scenes=len(seeds), lead_in=a.lead_in, camera_jitter=a.camera_jitter, seconds=round(time.perf_counter() - t0, 1))))
     return 0
 
 

@@ -199,3 +199,26 @@ def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path, capsys
     assert not np.array_equal(row["frame"], at_reset["frame"])  # the arm left its rest pose
     np.testing.assert_array_equal(row["dest_uv"], at_reset["dest_uv"])  # a destination does not move
 
+
+
+@pytest.mark.sim
+def test_a_scene_seen_by_a_moved_camera_is_the_collected_frame_of_that_camera(tmp_path, capsys):
+    out = tmp_path / "cam"
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--seed", "9", "--scenes-per-shard", "1",
+                                    "--no-progress", "--env-ids", "TMSPPick-v1", "--candidates", "expert",
+                                    "--camera-jitter", "15:20,15:20,0.10:0.13"], capsys)
+    from tmsp.storage import read_shard
+    from tmsp_gym.camera import CameraJitter
+    from tmsp_gym.grounding import grounding_scene
+    from tmsp_gym.make import make_env
+
+    (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
+    env = make_env("TMSPPick-v1", camera_size=128)
+    try:
+        moved = grounding_scene(env, scene.seed, camera_jitter=CameraJitter.parse("15:20,15:20,0.10:0.13"))
+        fixed = grounding_scene(env, scene.seed)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(moved["frame"], scene.frame)
+    assert not np.array_equal(moved["frame"], fixed["frame"])
+    assert np.isfinite(moved["target_uv"]).all() and np.abs(moved["target_uv"] - fixed["target_uv"]).max() > 0.02

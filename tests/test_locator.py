@@ -119,6 +119,15 @@ def test_bad_configs_and_families_are_refused():
     assert FAMILIES == ("pick", "place", "push", "carry")
 
 
+def test_collect_grounding_refuses_a_camera_jitter_it_cannot_read(tmp_path, capsys):
+    from scripts.collect_grounding import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--out", str(tmp_path / "g.npz"), "--scenes", "1", "--camera-jitter", "15,15"])
+    assert exit_.value.code == 2 and "--camera-jitter: camera jitter must be YAW,PITCH,SHIFT" in capsys.readouterr().err
+    assert not (tmp_path / "g.npz").exists()
+
+
 @pytest.mark.sim
 def test_collect_and_train_scripts_end_to_end(tmp_path, capsys):
     scenes = tmp_path / "g.npz"

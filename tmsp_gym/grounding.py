@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from tmsp.features import project_to_camera
+from tmsp_gym.camera import CameraJitter, jitter_camera
 from tmsp_gym.collect import CollectConfig, run_lead_in
 from tmsp_gym.make import env_id_of, get_family, get_instruction, make_env
 from tmsp_gym.policy import PolicyFactory
@@ -63,14 +64,18 @@ def task_positions(env) -> tuple[np.ndarray, np.ndarray | None]:
 GROUNDING_SEED_BASE = 2_000_000  # disjoint from the datasets', the BC policy's and the benchmark's seeds
 
 
-def grounding_scene(env, seed: int, lead_in: PolicyFactory | None = None) -> dict[str, Any]:
+def grounding_scene(env, seed: int, lead_in: PolicyFactory | None = None,
+                    camera_jitter: CameraJitter | None = None) -> dict[str, Any]:
     """Reset ``env`` to ``seed`` and read, as the collector would, its frame and instruction, and the
     target's and destination's (u, v) in that frame (NaN for none).
 
     ``lead_in`` (a policy factory) first runs that policy's chunks until one fails, as a lead-in
     dataset's scene does (``tmsp_gym.collect.run_lead_in``, same seeding and settle steps): the frame
-    then shows the arm where the failure left it, often over the table, and the objects where it left them."""
+    then shows the arm where the failure left it, often over the table, and the objects where it left them.
+    ``camera_jitter`` moves the camera by the seed's draw first, as the collector does."""
     env.reset(seed=seed)
+    if camera_jitter is not None:
+        jitter_camera(env, camera_jitter, seed)
     if lead_in is not None:
         run_lead_in(env, lead_in(env, np.random.default_rng(seed)), CollectConfig.settle_steps)
     frame, intrinsics, extrinsics = render_frame(env)
@@ -83,13 +88,15 @@ def grounding_scene(env, seed: int, lead_in: PolicyFactory | None = None) -> dic
 
 
 def collect_grounding_scenes(env_ids: list[str], seeds: list[int], camera_size: int = 128,
-                             lead_in: PolicyFactory | None = None) -> dict[str, np.ndarray]:
+                             lead_in: PolicyFactory | None = None,
+                             camera_jitter: CameraJitter | None = None) -> dict[str, np.ndarray]:
     """One scene per (env id, seed) pair, cycling env ids over ``seeds``: arrays ``frames`` (N, H, W, 3)
     uint8, ``instructions``, ``env_ids``, ``families`` (N,) str, ``seeds`` (N,), ``target_uv`` and
-    ``dest_uv`` (N, 2) float32. ``lead_in``: see ``grounding_scene``."""
+    ``dest_uv`` (N, 2) float32. ``lead_in``, ``camera_jitter``: see ``grounding_scene``."""
     envs = {env_id: make_env(env_id, camera_size=camera_size) for env_id in env_ids}
     try:
-        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed, lead_in) for i, seed in enumerate(seeds)]
+        rows = [grounding_scene(envs[env_ids[i % len(env_ids)]], seed, lead_in, camera_jitter)
+                for i, seed in enumerate(seeds)]
     finally:
         for env in envs.values():
             env.close()
