@@ -213,12 +213,14 @@ def test_a_scene_seen_by_a_moved_camera_is_the_collected_frame_of_that_camera(tm
     from tmsp_gym.make import make_env
 
     (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
-    env = make_env("TMSPPick-v1", camera_size=128)
-    try:
-        moved = grounding_scene(env, scene.seed, camera_jitter=CameraJitter.parse("15:20,15:20,0.10:0.13"))
-        fixed = grounding_scene(env, scene.seed)
-    finally:
-        env.close()
+    rows = []
+    for jitter in (CameraJitter.parse("15:20,15:20,0.10:0.13"), None):  # a fresh env each: the sim keeps a camera pose
+        env = make_env("TMSPPick-v1", camera_size=128)
+        try:
+            rows.append(grounding_scene(env, scene.seed, camera_jitter=jitter))
+        finally:
+            env.close()
+    moved, fixed = rows
     np.testing.assert_array_equal(moved["frame"], scene.frame)
     assert not np.array_equal(moved["frame"], fixed["frame"])
     assert np.isfinite(moved["target_uv"]).all() and np.abs(moved["target_uv"] - fixed["target_uv"]).max() > 0.02
