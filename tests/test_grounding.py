@@ -175,18 +175,23 @@ def test_stock_scenes_show_the_goal_their_words_name_in_the_planners_frame():
         env.close()
 
 
+def collected_scene(out, capsys, env_id: str, seed: int, *options: str):
+    """The one scene of a 1-scene, 1-candidate (expert) collection made with collect_dataset.py's ``options``."""
+    from tmsp.storage import read_shard
+
+    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--seed", str(seed), "--scenes-per-shard", "1",
+                                    "--no-progress", "--env-ids", env_id, "--candidates", "expert", *options], capsys)
+    (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
+    return scene
+
+
 @pytest.mark.sim
 def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path, capsys):
-    out = tmp_path / "ds"
-    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--seed", "8", "--scenes-per-shard", "1",
-                                    "--no-progress", "--env-ids", "TMSPPlace-v1", "--candidates", "expert",
-                                    "--lead-in", "noisy_expert"], capsys)
+    scene = collected_scene(tmp_path / "ds", capsys, "TMSPPlace-v1", 8, "--lead-in", "noisy_expert")
     from agents.factories import LeadInFactory
-    from tmsp.storage import read_shard
     from tmsp_gym.grounding import grounding_scene
     from tmsp_gym.make import make_env
 
-    (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
     env = make_env("TMSPPlace-v1", camera_size=128)  # fresh, as a collector's shard is
     try:
         row = grounding_scene(env, scene.seed, lead_in=LeadInFactory("noisy_expert"))
@@ -200,19 +205,13 @@ def test_a_lead_in_scene_is_the_collected_frame_after_a_failure(tmp_path, capsys
     np.testing.assert_array_equal(row["dest_uv"], at_reset["dest_uv"])  # a destination does not move
 
 
-
 @pytest.mark.sim
 def test_a_scene_seen_by_a_moved_camera_is_the_collected_frame_of_that_camera(tmp_path, capsys):
-    out = tmp_path / "cam"
-    main_output("collect_dataset", ["--out", str(out), "--scenes", "1", "--seed", "9", "--scenes-per-shard", "1",
-                                    "--no-progress", "--env-ids", "TMSPPick-v1", "--candidates", "expert",
-                                    "--camera-jitter", "15:20,15:20,0.10:0.13"], capsys)
-    from tmsp.storage import read_shard
+    scene = collected_scene(tmp_path / "cam", capsys, "TMSPPick-v1", 9, "--camera-jitter", "15:20,15:20,0.10:0.13")
     from tmsp_gym.camera import CameraJitter
     from tmsp_gym.grounding import grounding_scene
     from tmsp_gym.make import make_env
 
-    (scene,) = [s for name in load_manifest(out)["shards"] for s in read_shard(out / name)]
     rows = []
     for jitter in (CameraJitter.parse("15:20,15:20,0.10:0.13"), None):  # a fresh env each: the sim keeps a camera pose
         env = make_env("TMSPPick-v1", camera_size=128)
