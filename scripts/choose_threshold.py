@@ -8,8 +8,10 @@ ensemble's ensemble.json) with the evidence.
 The calibration proposals are every cell's reject-mode proposals (what the filter saw in the closed
 loop, re-proposals after a rejection included), or a run's filter-off proposals when it has no reject
 mode. Learn-then-Test (tmsp_gym/risk_control.py) keeps the points of a threshold x raise grid whose
-false-rejection rate is shown to be at most --alpha at --confidence, and takes the one rejecting
-the most calibration failures. The guarantee holds for episodes exchangeable with the dev episodes
+false-rejection rate is shown to be at most --alpha at --confidence in each run's proposals (a
+run is a group: the TMSP tasks' run and the stock tasks' keep a bound each, rather than one over
+their pool, where the larger run would decide), and takes the one rejecting the most calibration
+failures over all runs. The guarantee holds for episodes exchangeable with the dev episodes
 (the same policies and task mix; the tasks are recorded, and the filter warns in any other task):
 report on other blocks (eval_filter.py refuses the dev blocks
 stored here, with ``--analysed-blocks``: blocks the checkpoint's design looked at, which are not
@@ -93,11 +95,12 @@ def run_calibration(dev: dict) -> tuple[dict[str, list], dict[str, Any]]:
 
 
 def calibration_from_runs(devs: list[tuple[str, dict]]) -> tuple[Calibration, list[dict[str, Any]]]:
-    """Every run's calibration proposals as one set, and one source record per run."""
+    """Every run's calibration proposals as one set, each run a group, and one source record per run."""
     check_dev_runs(devs)
     runs = [run_calibration(dev) for _, dev in devs]
     proposals = {key: np.concatenate([np.asarray(r[0][key]) for r in runs]) for key in ("p", "success", "failures_before")}
-    return Calibration(**proposals), [r[1] for r in runs]
+    group = np.concatenate([np.full(len(r[0]["p"]), i) for i, r in enumerate(runs)])
+    return Calibration(**proposals, group=group), [r[1] for r in runs]
 
 
 def threshold_source(result: RiskControlResult, config: RiskControlConfig, sources: list[dict[str, Any]],
@@ -130,12 +133,13 @@ def describe(result: RiskControlResult, sources: list[dict[str, Any]]) -> str:
     """On what it was chosen, what it did on the calibration proposals, and last what was chosen."""
     used = ", ".join(f"blocks {s['blocks']} ({s['mode']} mode, {s['proposals']} proposals)" for s in sources)
     cut = result.failure_rejection_rate
+    per_run = ", ".join(f"{f}/{n}" for f, n in zip(result.group_false_rejections, result.group_successes))
     return (f"calibration: {used}; {result.successes} would succeed, {result.failures} would fail\n"
             f"on the calibration proposals: {result.false_rejection_rate:.1%} false rejections "
-            f"({result.false_rejections}/{result.successes}, p = {result.p_value:.3g}), "
+            f"({result.false_rejections}/{result.successes}; per run {per_run}; worst run's p = {result.p_value:.3g}), "
             f"{'-' if cut is None else f'{cut:.0%}'} of failures rejected\n"
             f"guarantee: false-rejection rate <= {result.alpha:g} with probability >= {result.confidence:g}, "
-            "for episodes exchangeable with these\n"
+            "in episodes exchangeable with each run's\n"
             f"chosen: threshold {result.threshold:.2f}, raise per failure {result.raise_per_failure:g} "
             f"({result.valid_points} of {result.tested_points} points valid)")
 

@@ -44,8 +44,11 @@ def write(tmp_path, name: str, run: dict) -> str:
 
 
 def calibration_of(runs: list[dict], mode: str) -> Calibration:
+    """The runs' proposals, each run a group."""
     logs = [run["cells"][name]["proposals"][mode] for run in runs for name in CELLS]
-    return Calibration(**{k: np.concatenate([log[k] for log in logs]) for k in ("p", "success", "failures_before")})
+    group = [i for i, run in enumerate(runs) for name in CELLS for _ in run["cells"][name]["proposals"][mode]["p"]]
+    return Calibration(**{k: np.concatenate([log[k] for log in logs]) for k in ("p", "success", "failures_before")},
+                       group=np.array(group))
 
 
 @pytest.fixture
@@ -109,7 +112,7 @@ def test_a_run_without_reject_mode_gives_its_off_proposals(tmp_path, ckpt):
     assert [s["mode"] for s in source["calibration"]] == ["off", "reject"]
     joined = Calibration(**{k: np.concatenate([getattr(calibration_of([runs[0]], "off"), k),
                                                getattr(calibration_of([runs[1]], "reject"), k)])
-                            for k in ("p", "success", "failures_before")})
+                            for k in ("p", "success", "failures_before")}, group=np.repeat([0, 1], 800))
     assert source["evidence"]["false_rejections"] == choose_operating_point(joined).false_rejections
 
 

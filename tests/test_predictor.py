@@ -124,8 +124,9 @@ def test_the_shipped_checkpoint_loads_and_scores():
     # of the stock tasks (docs/RESULTS.md); the blocks earlier checkpoints were designed or reported on
     # are recorded as analysed.
     source = predictor.metadata["threshold_source"]
-    assert predictor.threshold == 0.23 and predictor.raise_per_failure == 0.5
-    assert source["dev_blocks"] == [0, 1, 2, 3, 40, 41, 42, 43, 50, 51, 52, 53, 60, 61, 62, 63, 90, 91, 92, 93, 100, 101]
+    assert predictor.threshold == 0.23 and predictor.raise_per_failure == 0.0
+    assert source["dev_blocks"] == [0, 1, 2, 3, 40, 41, 42, 43, 50, 51, 52, 53, 60, 61, 62, 63, 90, 91, 92, 93, 94, 95,
+                                    100, 101]
     assert "PickCube-v1" in source["tasks"] and "TMSPPlace-v1" in source["tasks"]
     assert predictor.head is not None  # the grounding head (tmsp.head), with its locator
     starts = []

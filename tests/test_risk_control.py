@@ -98,6 +98,31 @@ def test_ties_go_to_fewer_false_rejections():
     assert (result.threshold, result.false_rejections, result.failures_rejected) == (0.06, 0, 20)
 
 
+
+def test_each_group_keeps_its_own_bound_where_the_pool_would_hide_it():
+    # A large group the scores separate well and a small one whose successes score low: over the
+    # pool the small group's false rejections are diluted, per group they are not.
+    large, small = synthetic(2000, 5), synthetic(300, 6)
+    small = Calibration(p=small.p * np.where(small.success, 0.6, 1.0), success=small.success,
+                        failures_before=small.failures_before)
+    joined = {k: np.concatenate([getattr(large, k), getattr(small, k)]) for k in ("p", "success", "failures_before")}
+    group = np.r_[np.zeros(2000, int), np.ones(300, int)]
+    config = RiskControlConfig(raises=(0.0,))
+    pooled = choose_operating_point(Calibration(**joined), config)
+    grouped = choose_operating_point(Calibration(**joined, group=group), config)
+    rate_in_small = lambda r: r.group_false_rejections[-1] / r.group_successes[-1]  # noqa: E731
+    pooled_in_small = rejection_matrix(Calibration(**joined), (pooled.threshold,), 0.0)[0][group == 1]
+    assert pooled_in_small[small.success].mean() > 0.1  # the pool's point breaks the small group's target
+    assert grouped.threshold < pooled.threshold and rate_in_small(grouped) <= 0.1
+    assert grouped.group_successes == (int(large.success.sum()), int(small.success.sum()))
+    assert sum(grouped.group_false_rejections) == grouped.false_rejections
+    # the level is Bonferroni across the groups too: each group alone passes at least what both do
+    for g in (0, 1):
+        alone = Calibration(**{k: v[group == g] for k, v in joined.items()})
+        assert len(valid_points(alone, config)) >= grouped.valid_points
+    with pytest.raises(ValueError, match="group has 2 labels for 3 proposals"):
+        Calibration(p=np.full(3, 0.5), success=np.ones(3, bool), group=np.zeros(2))
+
 def test_too_few_successes_is_an_error_that_says_how_many():
     # With 5 raises the level is 0.02: (0.9)^n <= 0.02 needs n >= 38 successes even with none rejected.
     for n, ok in ((37, False), (38, True)):

@@ -13,12 +13,15 @@ the filter applies (``decision.best_passing`` accepts at or above it).
   p-value for a binary loss (Hoeffding's term is never the smaller).
 - Family-wise control at 1 - confidence: fixed-sequence testing along increasing thresholds within
   each raise (the rate only grows with t), Bonferroni across the raises.
+- Groups (e.g. one per dev run: the project's tasks, the stock tasks): a point passes only where
+  it passes in every group, Bonferroni across the groups too. A small group's rate is then bounded
+  on its own and cannot hide in a pool dominated by a larger one.
 - Among the points that pass, the one rejecting the most calibration failures (the most wasted
   executions saved), ties to fewer false rejections, then the lower threshold and raise.
 
 With probability at least ``confidence`` over the calibration draw, every point that passes, the
 chosen one included, has a false-rejection rate at most alpha on proposals exchangeable with the
-calibration proposals.
+calibration proposals (of each group).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from scipy import stats
 from tmsp_gym.decision import check_raise_per_failure, check_threshold, raised_threshold
 
 METHOD = ("learn-then-test: exact binomial p-values, fixed-sequence testing along increasing thresholds "
-          "within each raise per failure, Bonferroni across raises")
+          "within each raise per failure and each group, valid in every group, Bonferroni across raises and groups")
 DEFAULT_THRESHOLDS = tuple(float(t) for t in np.round(np.arange(0.01, 1.0, 0.01), 2))
 DEFAULT_RAISES = (0.0, 0.5, 1.0, 1.5, 2.0)
 
@@ -65,11 +68,12 @@ class RiskControlConfig:
 
 @dataclass(frozen=True)
 class Calibration:
-    """Proposals with known outcomes: score, success, failed executions earlier in the episode."""
+    """Proposals with known outcomes: score, success, failed executions earlier in the episode, group."""
 
     p: np.ndarray
     success: np.ndarray
     failures_before: np.ndarray | None = None  # None: every proposal an episode's first attempt (0)
+    group: np.ndarray | None = None  # None: one group; else each proposal's group label, the bound held in each
 
     def __post_init__(self) -> None:
         p = np.asarray(self.p, dtype=np.float64).reshape(-1)
@@ -81,9 +85,18 @@ class Calibration:
             raise ValueError(f"scores must be probabilities in [0, 1], got {p[~((p >= 0.0) & (p <= 1.0))][:5]}")
         if not np.isin(success, (0, 1)).all() or not (failures == np.round(failures)).all() or (failures < 0).any():
             raise ValueError("success must be booleans and failures_before counts >= 0")
+        group = np.zeros(len(p), np.int64) if self.group is None else np.asarray(self.group).reshape(-1)
+        if len(group) != len(p):
+            raise ValueError(f"group has {len(group)} labels for {len(p)} proposals")
         object.__setattr__(self, "p", p)
         object.__setattr__(self, "success", success.astype(bool))
         object.__setattr__(self, "failures_before", failures.astype(np.int64))
+        object.__setattr__(self, "group", group)
+
+    def groups(self) -> list[np.ndarray]:
+        """One boolean mask per group, in the order of the sorted labels."""
+        assert self.group is not None  # filled in by __post_init__
+        return [self.group == g for g in np.unique(self.group)] or [np.ones(0, bool)]
 
 
 @dataclass(frozen=True)
@@ -98,10 +111,12 @@ class RiskControlResult:
     failures: int  # calibration proposals that failed
     false_rejections: int  # successes rejected at the choice
     failures_rejected: int  # failures rejected at the choice (wasted executions saved)
-    p_value: float  # of H0 "false-rejection rate > alpha" at the choice
+    p_value: float  # of H0 "false-rejection rate > alpha" at the choice, in its worst group
     valid_points: int  # grid points that passed the family-wise test
     tested_points: int  # grid points in all
     method: str = METHOD
+    group_false_rejections: tuple[int, ...] = ()  # per group (Calibration.groups order), at the choice
+    group_successes: tuple[int, ...] = ()
 
     @property
     def false_rejection_rate(self) -> float:
@@ -150,21 +165,29 @@ class GridPoint:
     raise_per_failure: float
     false_rejections: int
     failures_rejected: int
-    p_value: float
+    p_value: float  # the largest of its groups'
+    group_false_rejections: tuple[int, ...]
+
+
+def hypothesis_level(calibration: Calibration, config: RiskControlConfig) -> float:
+    """Each hypothesis' level: 1 - confidence, Bonferroni across the raises and the groups."""
+    return (1.0 - config.confidence) / (len(config.raises) * len(calibration.groups()))
 
 
 def valid_points(calibration: Calibration, config: RiskControlConfig) -> list[GridPoint]:
-    """Every grid point whose H0 the family-wise procedure rejects (its rate is at most alpha)."""
-    n_successes = int(calibration.success.sum())
-    level = (1.0 - config.confidence) / len(config.raises)  # Bonferroni across raises
+    """Every grid point whose H0 the family-wise procedure rejects in every group (its rate is at most alpha)."""
+    level = hypothesis_level(calibration, config)
+    successes = [calibration.success & g for g in calibration.groups()]
     valid = []
     for rise in config.raises:
         rejected = rejection_matrix(calibration, config.thresholds, rise)
-        false = rejected[:, calibration.success].sum(axis=1)
+        false = np.stack([rejected[:, s].sum(axis=1) for s in successes])  # (groups, T)
+        p_values = np.stack([binomial_p_values(f, int(s.sum()), config.alpha) for f, s in zip(false, successes)])
+        passes = min(fixed_sequence_passes(row, level) for row in p_values)
         saved = rejected[:, ~calibration.success].sum(axis=1)
-        p_values = binomial_p_values(false, n_successes, config.alpha)
-        for i in range(fixed_sequence_passes(p_values, level)):
-            valid.append(GridPoint(config.thresholds[i], rise, int(false[i]), int(saved[i]), float(p_values[i])))
+        for i in range(passes):
+            valid.append(GridPoint(config.thresholds[i], rise, int(false[:, i].sum()), int(saved[i]),
+                                   float(p_values[:, i].max()), tuple(int(f) for f in false[:, i])))
     return valid
 
 
@@ -174,17 +197,21 @@ def choose_operating_point(calibration: Calibration, config: RiskControlConfig |
     keep false rejections within alpha, and the filter should not be given one."""
     config = config or RiskControlConfig()
     n_successes = int(calibration.success.sum())
+    group_successes = tuple(int((calibration.success & g).sum()) for g in calibration.groups())
     valid = valid_points(calibration, config)
     if not valid:
-        level = (1.0 - config.confidence) / len(config.raises)
-        needed = math.ceil(math.log(level) / math.log(1.0 - config.alpha))
+        needed = math.ceil(math.log(hypothesis_level(calibration, config)) / math.log(1.0 - config.alpha))
+        groups = len(group_successes)
+        where = f" in the smallest of {groups} groups" if groups > 1 else ""
         raise ValueError(
             f"no operating point keeps false rejections within {config.alpha:g} at confidence {config.confidence:g}: "
-            f"{n_successes} calibration proposals succeeded (even with none rejected at the lowest threshold it takes "
-            f"{needed} with {len(config.raises)} raise(s) in the grid); calibrate on more dev episodes or raise alpha")
+            f"{min(group_successes)} calibration proposals succeeded{where} (even with none rejected at the lowest "
+            f"threshold it takes {needed} with {len(config.raises)} raise(s) in the grid"
+            f"{f' and {groups} groups' if groups > 1 else ''}); calibrate on more dev episodes or raise alpha")
     best = max(valid, key=lambda q: (q.failures_rejected, -q.false_rejections, -q.threshold, -q.raise_per_failure))
     return RiskControlResult(
         threshold=best.threshold, raise_per_failure=best.raise_per_failure, alpha=config.alpha,
         confidence=config.confidence, successes=n_successes, failures=int((~calibration.success).sum()),
         false_rejections=best.false_rejections, failures_rejected=best.failures_rejected, p_value=best.p_value,
-        valid_points=len(valid), tested_points=len(config.thresholds) * len(config.raises))
+        valid_points=len(valid), tested_points=len(config.thresholds) * len(config.raises),
+        group_false_rejections=best.group_false_rejections, group_successes=group_successes)
