@@ -124,10 +124,10 @@ def test_accepted_expert_chunk_executes_and_succeeds(env, predictor):
     np.testing.assert_allclose(a.trajectory(proposal.actions), proposal.ee_trajectory, atol=1e-5)
 
 
-def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, predictor):
+def test_a_failed_execution_in_the_simulator_raises_the_threshold(env, predictor):
     from agents.failures import FailureInjector
     from tmsp_gym.decision import raised_threshold
-    from tmsp_gym.filter import TMSPSafetyFilter
+    from tmsp_gym.filter import FilterConfig, TMSPSafetyFilter
 
     probe = TMSPSafetyFilter(env, predictor)
     probe.reset(seed=5)
@@ -135,14 +135,15 @@ def test_a_failed_execution_in_the_simulator_raises_the_shipped_threshold(env, p
     a = probe.adapter
     p = predictor.predict_proba(a.frame()[None], [a.instruction()], [a.trajectory(wrong.actions)],
                                 cameras=[a.camera()])[0]
-    threshold = p / 2  # passes this chunk, so the simulator runs it; the shipped raise (test_predictor pins it)
-    f = TMSPSafetyFilter(env, predictor, threshold=threshold)
-    assert f.raise_per_failure == predictor.raise_per_failure > 0
+    threshold = p / 2  # passes this chunk, so the simulator runs it
+    f = TMSPSafetyFilter(env, predictor, threshold=threshold, config=FilterConfig(raise_per_failure=1.0))
+    assert f.raise_per_failure == 1.0 != predictor.raise_per_failure  # the config's, over the checkpoint's
     f.reset(seed=5)
     _, _, _, _, info = f.step(wrong)
     assert info["tmsp"]["executed"] and not info["tmsp"]["chunk_success"]  # the simulator says: failed
     _, _, _, _, info = f.step(wrong)
-    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(threshold, 1, predictor.raise_per_failure))
+    assert info["tmsp"]["threshold"] == pytest.approx(raised_threshold(threshold, 1, 1.0))
+    assert info["tmsp"]["threshold"] > threshold
     assert f.stats.wasted_executions >= 1
 
 

@@ -132,7 +132,7 @@ def test_collect_grounding_refuses_a_camera_jitter_it_cannot_read(tmp_path, caps
 def test_collect_and_train_scripts_end_to_end(tmp_path, capsys):
     scenes = tmp_path / "g.npz"
     summary = last_json(main_output("collect_grounding", ["--out", str(scenes), "--scenes", "6"], capsys))
-    assert summary.keys() == {"out", "scenes", "lead_in", "seconds"} and (summary["out"], summary["scenes"]) == (str(scenes), 6)
+    assert summary.keys() == {"out", "scenes", "lead_in", "camera_jitter", "seconds"} and (summary["out"], summary["scenes"]) == (str(scenes), 6)
     z = np.load(scenes)
     assert z["frames"].shape == (6, 128, 128, 3) and list(z["families"][:3]) == ["pick", "place", "push"]
     assert np.isnan(z["dest_uv"][0]).all() and np.isfinite(z["dest_uv"][1:3]).all()  # a pick names no destination
