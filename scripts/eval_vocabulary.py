@@ -35,19 +35,15 @@ def _metrics(p: np.ndarray, y: np.ndarray) -> dict[str, float]:
 
 def _drop(base: np.ndarray, new: np.ndarray, y: np.ndarray, scene: np.ndarray, key: str) -> dict[str, Any]:
     """base - new of metric ``key``, with a bootstrap interval resampling scenes."""
-    from tmsp_gym.intervals import bootstrap_interval
+    from tmsp_gym.intervals import group_bootstrap_interval
 
-    scenes = np.unique(scene)
-    members = [np.flatnonzero(scene == s) for s in scenes]
-
-    def stat(idx: np.ndarray) -> float | None:
-        rows = np.concatenate([members[i] for i in idx])
+    def stat(rows: np.ndarray) -> float | None:
         if len(set(y[rows].tolist())) < 2:
             return None
         return _metrics(base[rows], y[rows])[key] - _metrics(new[rows], y[rows])[key]
 
-    point = stat(np.arange(len(scenes)))
-    return {"drop": point, "ci95": bootstrap_interval(stat, len(scenes), n_boot=BOOTSTRAP_SAMPLES)}
+    point = stat(np.arange(len(y)))
+    return {"drop": point, "ci95": group_bootstrap_interval(stat, scene, n_boot=BOOTSTRAP_SAMPLES)}
 
 
 def class_report(result: dict[str, Any], cls: str) -> dict[str, Any]:

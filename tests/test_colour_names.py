@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp.colour_names import ACHROMATIC_CHROMA, basic_colour, cielab, colour_concept
+from tmsp.colour_names import ACHROMATIC_CHROMA, basic_colour, cielab, colour_concept, named_colour
 
 
 @pytest.mark.parametrize(("name", "concept"), [
@@ -46,3 +46,19 @@ def test_a_colour_of_little_chroma_is_read_by_its_lightness():
 def test_cielab_of_the_white_point_and_of_black():
     np.testing.assert_allclose(cielab((1.0, 1.0, 1.0)), [100.0, 0.0, 0.0], atol=0.05)
     np.testing.assert_allclose(cielab((0.0, 0.0, 0.0)), [0.0, 0.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize(("name", "concept"), [
+    ("acai", "purple"), ("darth vader", "black"), ("darth-vader", "black"), ("tardis", "blue"), ("icterine", "yellow"),
+])
+def test_a_name_of_the_named_colour_list_is_read_by_its_rgb_value(name, concept):
+    assert colour_concept(name) is None  # not in the survey's or CSS's tables
+    assert named_colour(name) == concept
+
+
+def test_a_word_that_only_starts_names_of_the_list_is_read_as_they_are():
+    assert named_colour("kermit") == "green"  # "kermit green"
+
+
+def test_a_word_the_named_colour_list_lacks_is_not_read():
+    assert named_colour("zorblat") is None

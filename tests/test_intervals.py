@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from tmsp_gym.intervals import bootstrap_interval, clopper_pearson_interval, wilson_interval
+from tmsp_gym.intervals import (
+    bootstrap_interval,
+    clopper_pearson_interval,
+    group_bootstrap_interval,
+    wilson_interval,
+)
 
 
 def test_wilson_known_values():
@@ -124,3 +129,18 @@ def test_bootstrap_rejects_bad_arguments():
         bootstrap_interval(lambda idx: 0.0, 5, confidence=0.0)
     with pytest.raises(ValueError, match="n_boot >= 1"):
         bootstrap_interval(lambda idx: 0.0, 5, n_boot=0)
+
+
+def test_a_group_bootstrap_draws_whole_groups():
+    groups = np.array([7, 7, 9, 9, 9, 4])
+    drawn = []
+
+    def statistic(rows):
+        drawn.append(rows)
+        return float(len(rows))
+
+    low, high = group_bootstrap_interval(statistic, groups, n_boot=200)
+    assert 3 <= low <= high <= 9  # three groups drawn: between three of size 1 and three of size 3
+    for rows in drawn:
+        counts = np.bincount(groups[rows], minlength=10)
+        assert counts[9] % 3 == 0 and counts[7] % 2 == 0 and len(rows) == counts.sum()

@@ -29,7 +29,7 @@ TIMEOUT_S = 120  # per process; far above what any takes, so only a hang fails o
 # Scripts whose --help must stay fast: their work imports torch or ManiSkill, their parser does not.
 FAST_HELP = {
     "bench_collect.py", "bench_predictor.py", "calibrate_checkpoint.py", "dataset_report.py", "evaluate_tmsp.py",
-    "results_figures.py", "results_table.py",
+    "results_figures.py", "results_table.py", "compare_evals.py",
 }
 HEAVY_MODULES = ("torch", "mani_skill", "sapien")
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tests.script_output import last_line
-from tmsp.colour_names import colour_concept
+from tmsp.colour_names import colour_concept, named_colour
 from tmsp.lexicon import LEXICON, entries, lexicon_part, root_colour
 from tmsp.predictor import DEFAULT_CHECKPOINT
 from tmsp.vocabulary import (
@@ -20,6 +20,7 @@ from tmsp.vocabulary import (
     defined_colour,
     read_vocabulary,
     tokenize,
+    unlisted_colour,
     write_vocabulary,
 )
 from tmsp.vocabulary_eval import concept_spans, pools_of, reword, unseen_phrases
@@ -73,7 +74,7 @@ def test_a_phrase_is_read_whole(reader):
 
 @pytest.mark.parametrize(("text", "read"), [
     ("lift the wooden block", "lift the block"),  # a modifier before a noun: dropped
-    ("could you pick up the cork bark one?", "could you pick up the one?"),  # a run of them
+    ("could you pick up the gnarled oak-bark one?", "could you pick up the one?"),  # a run of them
     ("could you pick up the sea foam one?", "could you pick up the green one?"),  # a colour table's name
     ("grab the periwinkle cube", "grab the blue cube"),
     ("pick up the sky blue ball", "pick up the blue ball"),  # a shade of a known colour
@@ -104,11 +105,22 @@ def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reade
     ("take the xanthic ball", "take the yellow ball"),
     ("grab the prune orb", "grab the purple orb"),  # "dried plum": a lexicon colour word
     ("put the argent cube on the gules pad", "put the white cube on the red pad"),  # heraldic tinctures
+    ("grab the acai cube", "grab the purple cube"),  # in none of those: the named-colour list
+    ("lift the kermit ball", "lift the green ball"),  # which names "kermit green"
+    ("could you pick up the cork bark one?", "could you pick up the yellow one?"),  # and "cork bark"
     ("lift the taxi block", "lift the block"),  # no colour in its definitions: dropped
     ("lift the rubber block", "lift the block"),  # nor in a non-colour modifier's
 ])
 def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(reader, text, read):
     assert reader(text) == read
+
+
+def test_a_word_wordnet_holds_is_not_read_from_the_named_colour_list():
+    # The list has names that are or start with common modifiers ("big bus yellow", "rubber").
+    for word in ("big", "rubber", "wooden", "shiny"):
+        assert named_colour(word) is not None
+        assert unlisted_colour(word) is None
+    assert unlisted_colour("acai") == "purple"
 
 
 @pytest.mark.parametrize(("found", "concept"), [
@@ -180,6 +192,11 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("zorp along the red cube", "zorp along the red cube"),  # a push needs a destination
     ("drop gently the cube on the pad", "put the cube on the pad"),  # its first word, a lexicon verb
     ("pluck free the can", "pick up the can"),  # not "pull", the first sense of "pluck" in WordNet
+    ("zorp closer the red cube", "pull the red cube"),  # a particle of direction: towards the robot
+    ("zorp skyward the ball", "pick up the ball"),
+    ("zorp ahead the cube to the pad", "push the cube to the pad"),
+    ("gingerly perch the cube onto the pad", "gingerly put the cube onto the pad"),  # an adverb, then the verb
+    ("gingerly zorp the cube onto the pad", "gingerly zorp the cube onto the pad"),  # the rest read as nothing
 ])
 def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(reader, text, read):
     assert reader(text) == read
@@ -222,7 +239,7 @@ def test_root_colour_reads_a_latin_or_greek_colour_root(word, concept):
 
 @pytest.mark.parametrize(("text", "unread"), [
     ("lift the wooden block", ["wooden"]),  # a modifier dropped
-    ("could you pick up the cork bark one?", ["cork", "bark"]),
+    ("could you pick up the gnarled oak-bark one?", ["gnarled", "oak-bark"]),
     ("grab the red zorblat and the wooden gizmo", ["zorblat", "wooden", "gizmo"]),  # nouns read as "object"
     ("push the ball to the red dais", []),  # a destination's noun is read as "square"
     ("please carefully pick up the cube", []),  # in no slot: passed as given
@@ -376,9 +393,11 @@ def test_heldout_scores_reword_with_one_half_and_read_with_the_other(tmp_path, m
     from tmsp.data import TMSPDataset
     from tmsp.vocabulary_eval import heldout_scores
 
-    # WordNet and the roots read colour words no lexicon holds; off, a word the reader's half lacks is dropped.
+    # WordNet, the roots and the named-colour list read colour words no lexicon holds; off, a word the
+    # reader's half lacks is dropped.
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): [])
     monkeypatch.setattr("tmsp.vocabulary.root_colour", lambda word: None)
+    monkeypatch.setattr("tmsp.vocabulary.named_colour", lambda word: None)
     make_dataset(tmp_path)
     ds = TMSPDataset(tmp_path, "train")
     for scene, text in zip(ds.scenes, ["pick up the crimson cube", "put the red ball on the navy pad",

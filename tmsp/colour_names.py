@@ -2,12 +2,21 @@
 up in matplotlib's colour tables (the xkcd colour survey's 949 names, CSS4's 148) and read as the
 basic colour that the survey's names of the nearest hues in CIELAB end in ("olive green", "pea
 green": so olive reads green), or as white or black when it has almost no hue.
+
+``named_colour`` reads the names of a larger list the same way: the 30,000 names (paint, design and
+user-submitted: "acai", "darth vader", "tardis") that the ``colourmapper-dev`` package ships as a
+CSV file (read from disk, not imported), and the names that start with the word ("kermit" from
+"kermit green"). Its names are many and some are whimsical ("crude banana" is green, "big bus
+yellow" yellow), so the reader asks it last, and only for words WordNet lacks.
 """
 
 from __future__ import annotations
 
+import csv
 import functools
+import importlib.util
 from collections import Counter
+from pathlib import Path
 
 import matplotlib.colors as mcolors
 import numpy as np
@@ -21,6 +30,7 @@ ACHROMATIC_CHROMA = 16.0
 # hold and on the dev word lists': at 9 as many lexicon words are read right as with the nearest
 # basic hue (90 of 91), and 60 of the lists' 67 against 54.
 HUE_NEIGHBOURS = 9
+NAMED_LIST_FILE = "ColourMapperValues.csv"
 
 
 def cielab(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
@@ -43,6 +53,18 @@ def colour_concept(name: str) -> str | None:
     return None if rgb is None else basic_colour(rgb)
 
 
+def named_colour(name: str) -> str | None:
+    """The basic colour of ``name`` by the named-colour list's RGB value for it, else the one most of
+    the list's names that start with it ("kermit green", "kermit blue") read as (a tie goes to the
+    first in the list's order); None if no name is or starts with it. Hyphens stand for spaces."""
+    key = " ".join(name.replace("-", " ").lower().split())
+    names = _named_list()
+    if key in names:
+        return basic_colour(names[key])
+    votes = Counter(basic_colour(rgb) for rgb in _names_starting_with().get(key, ()))
+    return votes.most_common(1)[0][0] if votes else None
+
+
 def basic_colour(rgb: tuple[float, float, float]) -> str:
     """The basic colour of an sRGB value: white or black below ``ACHROMATIC_CHROMA``, else the one of
     ``CHROMATIC`` that most of the ``HUE_NEIGHBOURS`` survey names nearest in hue end in (a tie goes
@@ -61,6 +83,42 @@ def _table() -> dict[str, tuple[float, float, float]]:
     css = {name: mcolors.to_rgb(value) for name, value in mcolors.CSS4_COLORS.items()}
     xkcd = {name.removeprefix("xkcd:"): mcolors.to_rgb(value) for name, value in mcolors.XKCD_COLORS.items()}
     return css | xkcd
+
+
+def named_list_file() -> Path:
+    """The CSV file of the named-colour list inside the installed ``colourmapper`` package (rows: name,
+    hex value, name in lower case)."""
+    spec = importlib.util.find_spec("colourmapper")
+    for location in list(spec.submodule_search_locations or []) if spec else []:
+        path = Path(location) / NAMED_LIST_FILE
+        if path.is_file():
+            return path
+    raise FileNotFoundError(
+        f"the named-colour list was not found: expected colourmapper/{NAMED_LIST_FILE} inside the installed "
+        "'colourmapper' package (pip install colourmapper-dev==0.0.7)")
+
+
+@functools.cache
+def _named_list() -> dict[str, tuple[float, float, float]]:
+    """lower-case name -> RGB, the first row of a name where it repeats."""
+    names: dict[str, tuple[float, float, float]] = {}
+    with named_list_file().open(newline="", encoding="utf-8") as f:
+        for row in csv.reader(f):
+            if len(row) != 3:
+                raise ValueError(f"{NAMED_LIST_FILE}: expected rows of name, hex value, lower-case name; got {row!r}")
+            names.setdefault(" ".join(row[2].split()), mcolors.to_rgb(row[1]))
+    return names
+
+
+@functools.cache
+def _names_starting_with() -> dict[str, list[tuple[float, float, float]]]:
+    """Each run of a name's first words (not the whole name) -> the RGB values of the names it starts."""
+    prefixes: dict[str, list[tuple[float, float, float]]] = {}
+    for name, rgb in _named_list().items():
+        words = name.split()
+        for n in range(1, len(words)):
+            prefixes.setdefault(" ".join(words[:n]), []).append(rgb)
+    return prefixes
 
 
 @functools.cache

@@ -43,7 +43,7 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
     """Score a checkpoint on a dataset split at its calibrated threshold.
 
     Returns overall metrics (also at 0.5), per-family, per-task (env id) and per-mode metrics, the
-    reliability curve and the raw predictions.
+    reliability curve and the raw predictions (with each sample's scene and task, in the split's order).
     """
     ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)
@@ -63,7 +63,8 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
         per_env=grouped_metrics(p, y, env_ids, t),
         per_mode=grouped_metrics(p, y, modes, t),
         reliability=reliability_curve(p, y),
-        predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist()),
+        predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist(), scene=[s for s, _ in ds.index],
+                         env=env_ids),
     )
 
 

@@ -6,6 +6,7 @@ and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's ca
 outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
 value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
 the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root,
+else, for a word WordNet lacks, by a larger named-colour list (``tmsp.colour_names.named_colour``),
 else as the nearest known colour word by the text encoder's word vectors, or dropped when none is
 near; a modifier of a known colour word ("sky blue") is dropped; a lexicon verb is read as a verb
 only before its object; an unknown noun is read as the shape a shape adjective in it, its
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
-from tmsp.colour_names import colour_concept
+from tmsp.colour_names import colour_concept, named_colour
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
 from tmsp.wordnet import definitions
@@ -57,7 +58,10 @@ VERB_ENDINGS = ("ing", "ed", "es", "s", "d")
 # phrase: up and out of its place is a pick, towards the robot a pull, onwards a push.
 PARTICLE_CONCEPTS: dict[str | tuple[str, ...], str] = {
     "up": "pick", "aloft": "pick", "high": "pick", "out": "pick", ("hold", "of"): "pick",
-    "in": "pull", "back": "pull", "along": "push", "forward": "push", "onward": "push", "onwards": "push"}
+    "upward": "pick", "upwards": "pick", "skyward": "pick", "skywards": "pick", "airborne": "pick",
+    "in": "pull", "back": "pull", "closer": "pull", "nearer": "pull", "inward": "pull", "inwards": "pull",
+    "backward": "pull", "backwards": "pull", "rearward": "pull", "rearwards": "pull",
+    "along": "push", "forward": "push", "onward": "push", "onwards": "push", "ahead": "push", "forwards": "push"}
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -192,8 +196,7 @@ class Canonicalizer:
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
             # The verb comes before its object: a run after the object's noun is no verb.
             is_verb = bool(after) and after[0] in ARTICLES and not any(t in self.nouns for t in before)
-            verb = self.read_verb(" ".join(run), self._has_destination(after)) if is_verb else None
-            return tokenize(verb) if verb else run
+            return self._verb_run(run, self._has_destination(after)) if is_verb else run
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
             return []
         if after and after[0] in self.nouns:
@@ -202,6 +205,15 @@ class Canonicalizer:
         if self._is_destination(before):
             return [self.area_word]
         return [self.read_shape(" ".join(run)) or OBJECT_WORD]
+
+    def _verb_run(self, run: list[str], has_destination: bool) -> list[str]:
+        """The verb ``run`` read (``read_verb``); one that starts with an adverb ("gingerly perch")
+        keeps it and is read by the rest; as given where neither reads."""
+        verb = self.read_verb(" ".join(run), has_destination)
+        if verb is None and len(run) > 1 and definitions(run[0], ("adv",)):
+            rest = self.read_verb(" ".join(run[1:]), has_destination)
+            return [run[0], *tokenize(rest)] if rest else run
+        return tokenize(verb) if verb else run
 
     def _is_destination(self, before: list[str]) -> bool:
         """Whether the noun after ``before`` ends a destination: past its article and colour words
@@ -252,10 +264,11 @@ class Canonicalizer:
         """The canonical colour word of ``phrase`` (or of it less a colour ending, "cinnamon-toned"),
         from the first of: its RGB value, where a colour table names it; a heraldic tincture
         ("gules"); WordNet's definitions of it; its Latin or Greek root; a lexicon colour word in its
-        first WordNet definition ("prune": "dried plum"); ``nearest("colour", phrase)``."""
+        first WordNet definition ("prune": "dried plum"); the named-colour list, for a word WordNet
+        lacks ("acai"; "kermit", of "kermit green"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
-        for read in (colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition):
+        for read in (colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour):
             concept = next(filter(None, map(read, names)), None)
             if concept is not None:
                 return canonical_word("colour", concept)
@@ -372,6 +385,14 @@ class Canonicalizer:
                 if self.words.get(stem, ("",))[0] in ("shape", "place"):
                     return canonical_word(*self.words[stem])
         return None
+
+
+def unlisted_colour(word: str) -> str | None:
+    """``named_colour`` of a word WordNet lacks. A word WordNet holds whose definitions name no colour
+    is no colour word ("big", "rubber", "wooden"), though the named-colour list has names that start
+    with it or are it: on the dev check, 64 of 80 such modifiers were read as colours without this."""
+    word = word.strip("- ")  # a stem cut before an ending keeps its hyphen ("wood-" of "wood-ish")
+    return None if definitions(word, ("adj", "noun", "verb")) else named_colour(word)
 
 
 def defined_colour(word: str) -> str | None:

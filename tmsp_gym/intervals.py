@@ -3,7 +3,9 @@
 Binomial rates (false rejections over the proposals that would have succeeded) take the Wilson
 score interval or the exact Clopper-Pearson interval; figures computed over whole episodes (the
 wasted executions cut, the success change) take a percentile bootstrap that resamples episodes,
-so paired figures (off and on over the same episodes) see the same resampled episodes.
+so paired figures (off and on over the same episodes) see the same resampled episodes. A
+predictor's figures on a data set resample its scenes (``group_bootstrap_interval``): a scene's
+candidate chunks share one frame and one instruction, so they are not independent draws.
 """
 
 from __future__ import annotations
@@ -80,3 +82,18 @@ def bootstrap_interval(
     tail = (1.0 - confidence) / 2.0
     low, high = np.quantile(np.asarray(values), [tail, 1.0 - tail])
     return float(low), float(high)
+
+
+def group_bootstrap_interval(
+    statistic: Callable[[np.ndarray], float | None],
+    groups: np.ndarray,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> tuple[float, float] | None:
+    """``bootstrap_interval`` resampling whole groups of rows (a scene's samples): ``statistic(rows)``
+    gets the row indices of the drawn groups, a group drawn twice giving its rows twice."""
+    members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
+    return bootstrap_interval(lambda idx: statistic(np.concatenate([members[i] for i in idx])), len(members),
+                              confidence=confidence, n_boot=n_boot, seed=seed)
