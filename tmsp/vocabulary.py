@@ -13,8 +13,8 @@ only before its object; an unknown noun is read as the shape a shape adjective i
 first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
 by those vectors, or "object" when none is near ("square" for a destination); an unknown relation
 is told by the noun after it; an unknown verb is read from its WordNet definitions where they name
-a lexicon verb, or from its particle ("dig out"), where that fits the instruction (a pick has no
-destination), else left as it is. An instruction of training words only comes back unchanged, so
+a lexicon verb, or from its particle ("dig out", "reel closer"), or past an adverb before it
+("gingerly perch"), where that fits the instruction (a pick has no destination), else left as it is. An instruction of training words only comes back unchanged, so
 the predictor scores it exactly as before.
 """
 
