@@ -3,10 +3,12 @@
 
     python scripts/compare_evals.py BASE.json NEW.json
     python scripts/compare_evals.py BASE.json NEW.json --per-env --json OUT.json
+    python scripts/compare_evals.py BASE.json NEW.json --resample episode   # a decision log
 
 BASE and NEW are files of ``scripts/evaluate_tmsp.py`` on the same data set and split. Each sample's
-scene (and task) is read from whichever file records it (older files do not); the labels must be
-the same. --per-env repeats the figures per task.
+scene, task and episode are read from whichever file records them (older files do not); the labels
+must be the same. --per-env repeats the figures per task. A decision log's scenes are decisions,
+several to an episode: --resample episode draws whole episodes.
 """
 
 from __future__ import annotations
@@ -41,35 +43,37 @@ class PairedSamples:
     y: np.ndarray
     base: np.ndarray
     new: np.ndarray
-    scene: np.ndarray
+    unit: np.ndarray  # what the bootstrap resamples: each sample's scene, or its episode
     env: np.ndarray | None  # None where neither file records each sample's task
 
 
-def paired_samples(base: dict[str, Any], new: dict[str, Any]) -> PairedSamples:
-    """Labels, base and new p, scenes and tasks of two predictions of the same samples."""
+def paired_samples(base: dict[str, Any], new: dict[str, Any], unit: str = "scene") -> PairedSamples:
+    """Labels, base and new p, resampling units (``unit``: "scene" or "episode") and tasks of two
+    predictions of the same samples."""
     if base["label"] != new["label"]:
         raise ValueError(f"the two files score different samples ({len(base['label'])} and {len(new['label'])} "
                          "labels, not the same): evaluate both on the same data set and split")
-    scenes = new.get("scene") or base.get("scene")
-    if scenes is None:
-        raise ValueError("neither file records each sample's scene: evaluate NEW with this version of "
-                         "scripts/evaluate_tmsp.py")
+    units = new.get(unit) or base.get(unit)
+    if units is None:
+        raise ValueError(f"neither file records each sample's {unit}: evaluate NEW with this version of "
+                         "scripts/evaluate_tmsp.py" + (" on a decision log" if unit == "episode" else ""))
     envs = new.get("env") or base.get("env")
     return PairedSamples(y=np.asarray(base["label"], dtype=bool), base=np.asarray(base["p"], dtype=float),
-                         new=np.asarray(new["p"], dtype=float), scene=np.asarray(scenes),
+                         new=np.asarray(new["p"], dtype=float), unit=np.asarray(units),
                          env=None if envs is None else np.asarray(envs))
 
 
-def comparison(y: np.ndarray, p_base: np.ndarray, p_new: np.ndarray, scenes: np.ndarray,
+def comparison(y: np.ndarray, p_base: np.ndarray, p_new: np.ndarray, units: np.ndarray,
                n_boot: int = 2000) -> dict[str, Any]:
-    """Per metric: each predictor's value and interval, and the gain (new - base) with its interval."""
+    """Per metric: each predictor's value and interval, and the gain (new - base) with its interval;
+    the intervals resample ``units`` (each sample's scene or episode)."""
     from tmsp_gym.intervals import group_bootstrap_interval
 
     def figure(statistic: Callable[[np.ndarray], float | None]) -> dict[str, Any]:
         return {"value": statistic(np.arange(len(y))),
-                "ci95": group_bootstrap_interval(statistic, scenes, n_boot=n_boot)}
+                "ci95": group_bootstrap_interval(statistic, units, n_boot=n_boot)}
 
-    out: dict[str, Any] = {"n": int(len(y)), "scenes": int(len(np.unique(scenes)))}
+    out: dict[str, Any] = {"n": int(len(y)), "units": int(len(np.unique(units)))}
     for key in ("auroc", "accuracy"):
         base, new = partial(_metric, key, y, p_base), partial(_metric, key, y, p_new)
         out[key] = {"base": figure(base), "new": figure(new), "gain": figure(partial(_gain, base, new))}
@@ -112,13 +116,15 @@ def main(argv=None) -> int:
     p.add_argument("base", help="evaluate_tmsp file of the predictor compared against")
     p.add_argument("new", help="evaluate_tmsp file of the predictor whose gain is reported")
     p.add_argument("--per-env", action="store_true", help="also per task")
+    p.add_argument("--resample", choices=("scene", "episode"), default="scene", help="what the intervals draw")
     p.add_argument("--json", default=None, help="where to write the figures")
     a = p.parse_args(argv)
     setup_logging(a.verbose)
     require_files([a.base, a.new], "an evaluation file", "run scripts/evaluate_tmsp.py --json FILE")
     prepare_outputs(a.json)
-    s = paired_samples(load_predictions(a.base), load_predictions(a.new))
-    result: dict[str, Any] = {"base": str(a.base), "new": str(a.new), "all": comparison(s.y, s.base, s.new, s.scene)}
+    s = paired_samples(load_predictions(a.base), load_predictions(a.new), a.resample)
+    result: dict[str, Any] = {"base": str(a.base), "new": str(a.new), "resampled": a.resample,
+                              "all": comparison(s.y, s.base, s.new, s.unit)}
     print(_line("all", result["all"]))
     if a.per_env:
         if s.env is None:
@@ -127,7 +133,7 @@ def main(argv=None) -> int:
         result["per_env"] = {}
         for env in sorted(set(s.env.tolist())):
             rows = np.flatnonzero(s.env == env)
-            result["per_env"][env] = comparison(s.y[rows], s.base[rows], s.new[rows], s.scene[rows])
+            result["per_env"][env] = comparison(s.y[rows], s.base[rows], s.new[rows], s.unit[rows])
             print(_line(env, result["per_env"][env]))
     if a.json:
         from tmsp.storage import write_json_atomic

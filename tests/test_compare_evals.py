@@ -10,10 +10,12 @@ import pytest
 from scripts import compare_evals
 
 
-def write_eval(path, p, labels, scenes=None, envs=None):
+def write_eval(path, p, labels, scenes=None, envs=None, episodes=None):
     predictions = {"p": list(map(float, p)), "label": list(map(int, labels))}
     if scenes is not None:
         predictions["scene"] = list(map(int, scenes))
+    if episodes is not None:
+        predictions["episode"] = list(map(int, episodes))
     if envs is not None:
         predictions["env"] = list(envs)
     path.write_text(json.dumps({"split": "test", "predictions": predictions}))
@@ -40,7 +42,7 @@ def test_a_better_predictor_gains_with_an_interval_around_its_gain(tmp_path, cap
     assert auroc["new"]["value"] == 1.0
     low, high = auroc["gain"]["ci95"]
     assert 0 < low <= auroc["gain"]["value"] <= high
-    assert result["all"]["scenes"] == 12 and result["all"]["n"] == 48
+    assert result["all"]["units"] == 12 and result["all"]["n"] == 48
     assert set(result["per_env"]) == {"A-v1", "B-v1"} and result["per_env"]["A-v1"]["n"] == 24
     assert "gain +" in capsys.readouterr().out
 
@@ -49,6 +51,19 @@ def test_the_same_predictor_gains_nothing():
     labels, scenes, _, noisy = samples()
     result = compare_evals.comparison(labels.astype(bool), noisy, noisy, scenes, n_boot=200)
     assert result["auroc"]["gain"]["value"] == 0 and result["auroc"]["gain"]["ci95"] == (0.0, 0.0)
+
+
+def test_a_decision_log_resamples_whole_episodes(tmp_path):
+    labels, scenes, _, noisy = samples()
+    episodes = scenes // 3  # three decisions to an episode
+    base = write_eval(tmp_path / "base.json", noisy, labels)
+    new = write_eval(tmp_path / "new.json", 0.1 + 0.8 * labels, labels, scenes, episodes=episodes)
+    out = tmp_path / "cmp.json"
+    assert compare_evals.main([base, new, "--resample", "episode", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["resampled"] == "episode" and result["all"]["units"] == 4
+    with pytest.raises(ValueError, match="records each sample's episode"):
+        compare_evals.main([base, write_eval(tmp_path / "scenes.json", noisy, labels, scenes), "--resample", "episode"])
 
 
 @pytest.mark.parametrize(("second", "message"), [

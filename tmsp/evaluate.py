@@ -43,7 +43,7 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
     """Score a checkpoint on a dataset split at its calibrated threshold.
 
     Returns overall metrics (also at 0.5), per-family, per-task (env id) and per-mode metrics, the
-    reliability curve and the raw predictions (with each sample's scene and task, in the split's order).
+    reliability curve and the raw predictions (with each sample's scene, task and, for a decision log, episode, in the split's order).
     """
     ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)
@@ -64,8 +64,16 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
         per_mode=grouped_metrics(p, y, modes, t),
         reliability=reliability_curve(p, y),
         predictions=dict(p=p.round(5).tolist(), label=y.astype(int).tolist(), scene=[s for s, _ in ds.index],
-                         env=env_ids),
+                         env=env_ids, **_episodes(ds)),
     )
+
+
+def _episodes(ds: TMSPDataset) -> dict[str, list[int]]:
+    """``episode``: each sample's episode seed, where every scene records one (a decision log's
+    scenes are decisions, several to an episode); else nothing."""
+    seeds = [ds.scenes[s].episode_seed for s, _ in ds.index]
+    known = [int(seed) for seed in seeds if seed is not None]
+    return {"episode": known} if len(known) == len(seeds) else {}
 
 
 def evaluate_counterfactuals(data: str | Path, split: str, checkpoint: str | Path | None,
