@@ -115,12 +115,15 @@ def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(r
     assert reader(text) == read
 
 
-def test_a_word_wordnet_holds_is_not_read_from_the_named_colour_list():
-    # The list has names that are or start with common modifiers ("big bus yellow", "rubber").
-    for word in ("big", "rubber", "wooden", "shiny"):
+def test_a_modifier_or_material_wordnet_holds_is_not_read_from_the_named_colour_list():
+    # The list has names that are or start with common modifiers ("big bus yellow", "rubber"). WordNet
+    # knows them as adjectives, verbs or nouns of substances and artifacts.
+    for word in ("big", "rubber", "wooden", "shiny", "fabric", "toy"):
         assert named_colour(word) is not None
         assert unlisted_colour(word) is None
-    assert unlisted_colour("acai") == "purple"
+    assert unlisted_colour("acai") == "purple"  # not in WordNet
+    assert unlisted_colour("batman") == "black"  # only nouns there: a person
+    assert unlisted_colour("guacamole") == "green"  # a food
 
 
 @pytest.mark.parametrize(("found", "concept"), [

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 import tmsp.wordnet as wordnet
-from tmsp.wordnet import data_folder, definitions
+from tmsp.wordnet import data_folder, definitions, sense_kinds
 
 
 def test_definitions_list_adjective_senses_then_noun_senses_without_examples():
@@ -48,3 +48,10 @@ def test_windows_line_ends_are_read_as_unix_ones(tmp_path):
 def test_verb_senses_are_read_when_asked_for():
     assert definitions("prod", ("verb",))[:2] == ["to push against gently", "urge on; cause to act"]
     assert "to push against gently" not in definitions("prod")  # by default a modifier's: adjective, noun
+
+
+def test_sense_kinds_name_the_lexicographer_file_of_each_sense():
+    assert "noun.substance" in sense_kinds("rubber")
+    assert sense_kinds("batman") == ["noun.person"]
+    assert sense_kinds("shiny", ("adj",)) and all(k.startswith("adj.") for k in sense_kinds("shiny", ("adj",)))
+    assert sense_kinds("zorblat") == []

@@ -6,8 +6,8 @@ and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's ca
 outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
 value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
 the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root,
-else, for a word WordNet lacks, by a larger named-colour list (``tmsp.colour_names.named_colour``),
-else as the nearest known colour word by the text encoder's word vectors, or dropped when none is
+else, for a word WordNet lacks or knows only as a noun (no material), by a larger named-colour
+list (``tmsp.colour_names.named_colour``), else as the nearest known colour word by the text encoder's word vectors, or dropped when none is
 near; a modifier of a known colour word ("sky blue") is dropped; a lexicon verb is read as a verb
 only before its object; an unknown noun is read as the shape a shape adjective in it, its
 first WordNet definition or its last part ("giftbox") names, else as the nearest known shape word
@@ -32,7 +32,7 @@ from tmsp.checkpoint import read_versioned_json
 from tmsp.colour_names import colour_concept, named_colour
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
-from tmsp.wordnet import definitions
+from tmsp.wordnet import definitions, sense_kinds
 
 VOCABULARY_FILE = "vocabulary.json"
 VOCABULARY_VERSION = 1
@@ -52,6 +52,8 @@ ALTERNATIVES = ("or", "to", "and")  # between two colour words: no one colour ("
 # Lexicon verbs that WordNet's definitions use for any motion ("jolt": "move or cause to move with a
 # sudden jerky motion"); on the dev lists they read pushes as places.
 GENERIC_VERBS = ("move", "take", "carry", "bring", "drive", "draw")
+# WordNet kinds of noun that name what an object is made of or is, not its colour ("rubber", "fabric").
+NOT_COLOUR_KINDS = ("noun.substance", "noun.artifact")
 VERB_DEFINITIONS_READ = 2  # on the dev lists' verbs: 39 of 91 read right and 5 wrong (first only: 27, 4)
 VERB_ENDINGS = ("ing", "ed", "es", "s", "d")
 # What the particle of a phrasal verb says it does to the object, where WordNet does not define the
@@ -265,7 +267,8 @@ class Canonicalizer:
         from the first of: its RGB value, where a colour table names it; a heraldic tincture
         ("gules"); WordNet's definitions of it; its Latin or Greek root; a lexicon colour word in its
         first WordNet definition ("prune": "dried plum"); the named-colour list, for a word WordNet
-        lacks ("acai"; "kermit", of "kermit green"); ``nearest("colour", phrase)``."""
+        lacks or knows only as a noun of no material (``unlisted_colour``: "acai", "batman"; "kermit",
+        of "kermit green"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
         for read in (colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour):
@@ -388,11 +391,16 @@ class Canonicalizer:
 
 
 def unlisted_colour(word: str) -> str | None:
-    """``named_colour`` of a word WordNet lacks. A word WordNet holds whose definitions name no colour
-    is no colour word ("big", "rubber", "wooden"), though the named-colour list has names that start
-    with it or are it: on the dev check, 64 of 80 such modifiers were read as colours without this."""
+    """``named_colour`` of a word WordNet lacks, or knows only as a noun of a kind other than
+    ``NOT_COLOUR_KINDS`` (a character, a food, a place: "batman", "guacamole"). Everyday modifiers
+    ("big", "shiny", "wooden") and materials ("rubber", "glass") name no colour, though the list has
+    names that are or start with them: of 77 such modifiers on the dev check, the list read 56 as
+    colours when it was asked for every word, none with this rule."""
     word = word.strip("- ")  # a stem cut before an ending keeps its hyphen ("wood-" of "wood-ish")
-    return None if definitions(word, ("adj", "noun", "verb")) else named_colour(word)
+    kinds = sense_kinds(word)
+    if any(not kind.startswith("noun.") or kind in NOT_COLOUR_KINDS for kind in kinds):
+        return None
+    return named_colour(word)
 
 
 def defined_colour(word: str) -> str | None:

@@ -16,6 +16,7 @@ import importlib.util
 from pathlib import Path
 
 MODIFIER_PARTS = ("adj", "noun")  # the senses a word before or as a noun is read by, a modifier's first
+ALL_PARTS = ("adj", "noun", "verb", "adv")
 OFFSET_DIGITS = 8  # a data line starts with its own byte offset, zero-padded
 
 
@@ -48,6 +49,21 @@ def definitions(word: str, parts: tuple[str, ...] = MODIFIER_PARTS) -> list[str]
     return out
 
 
+def sense_kinds(word: str, parts: tuple[str, ...] = ALL_PARTS) -> list[str]:
+    """The lexicographer file of each of ``word``'s senses in ``parts``, in the order of
+    ``definitions``: what kind of sense it is ("noun.substance" for "rubber", "noun.person" for
+    "batman", "adj.all"); [] if WordNet lacks the word."""
+    lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
+    files = _lexicographer_files()
+    out = []
+    for pos in parts:
+        data = _data(pos)
+        for offset in _index(pos).get(lemma, ()):
+            fields = data[offset : data.find(b"\n", offset)].split(maxsplit=2)
+            out.append(files[int(fields[1])])
+    return out
+
+
 def _definition(data: bytes, offset: int, pos: str) -> str:
     """The definition of the synset at ``offset``: its gloss up to the first quoted example."""
     end = data.find(b"\n", offset)
@@ -56,6 +72,13 @@ def _definition(data: bytes, offset: int, pos: str) -> str:
         raise ValueError(f"WordNet data.{pos}: the line at byte {offset} does not start with that offset: {line[:40]!r}")
     gloss = line.split(" | ", 1)[1] if " | " in line else ""
     return gloss.split('"', 1)[0].strip().rstrip(";").strip()
+
+
+@functools.cache
+def _lexicographer_files() -> dict[int, str]:
+    """number -> name of WordNet's lexicographer files (``lexnames``: "00 adj.all 3")."""
+    rows = (line.split() for line in _read(data_folder() / "lexnames").decode("latin-1").splitlines())
+    return {int(row[0]): row[1] for row in rows if len(row) >= 2}
 
 
 @functools.cache
