@@ -43,7 +43,8 @@ def evaluate_checkpoint(data: str | Path, split: str, checkpoint: str | Path | N
     """Score a checkpoint on a dataset split at its calibrated threshold.
 
     Returns overall metrics (also at 0.5), per-family, per-task (env id) and per-mode metrics, the
-    reliability curve and the raw predictions (with each sample's scene, task and, for a decision log, episode, in the split's order).
+    reliability curve and the raw predictions, in the split's order, with each sample's scene, task
+    and, for a decision log, episode.
     """
     ds = TMSPDataset(data, split)  # first: a wrong dataset path fails before the encoders load
     predictor = TMSPPredictor.from_pretrained(checkpoint)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+from collections.abc import Iterator
 from pathlib import Path
 
 MODIFIER_PARTS = ("adj", "noun")  # the senses a word before or as a noun is read by, a modifier's first
@@ -40,28 +41,26 @@ def definitions(word: str, parts: tuple[str, ...] = MODIFIER_PARTS) -> list[str]
     "verb"), in that order and in WordNet's order within each (most frequent first), without their
     quoted examples; [] if WordNet lacks the word. Spaces and hyphens both stand for WordNet's
     underscores ("egg-yolk", "egg yolk")."""
-    lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
-    out = []
-    for pos in parts:
-        data = _data(pos)
-        for offset in _index(pos).get(lemma, ()):
-            out.append(_definition(data, offset, pos))
-    return out
+    return [_definition(data, offset, pos) for pos, data, offset in _senses(word, parts)]
 
 
 def sense_kinds(word: str, parts: tuple[str, ...] = ALL_PARTS) -> list[str]:
     """The lexicographer file of each of ``word``'s senses in ``parts``, in the order of
     ``definitions``: what kind of sense it is ("noun.substance" for "rubber", "noun.person" for
     "batman", "adj.all"); [] if WordNet lacks the word."""
-    lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
     files = _lexicographer_files()
-    out = []
+    # A data line: offset, lexicographer file number, ...
+    return [files[int(data[offset : data.find(b"\n", offset)].split(maxsplit=2)[1])]
+            for _, data, offset in _senses(word, parts)]
+
+
+def _senses(word: str, parts: tuple[str, ...]) -> Iterator[tuple[str, bytes, int]]:
+    """(part of speech, its data file, the synset's byte offset) of each sense of ``word``."""
+    lemma = word.strip().lower().replace(" ", "_").replace("-", "_")
     for pos in parts:
         data = _data(pos)
         for offset in _index(pos).get(lemma, ()):
-            fields = data[offset : data.find(b"\n", offset)].split(maxsplit=2)
-            out.append(files[int(fields[1])])
-    return out
+            yield pos, data, offset
 
 
 def _definition(data: bytes, offset: int, pos: str) -> str:
