@@ -198,6 +198,10 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("zorp closer the red cube", "pull the red cube"),  # a particle of direction: towards the robot
     ("zorp skyward the ball", "pick up the ball"),
     ("zorp ahead the cube to the pad", "push the cube to the pad"),
+    ("zorp overhead the ball", "pick up the ball"),
+    ("send zorping the cube to the pad", "push the cube to the pad"),  # what is sent is set going: a push
+    ("send the cube to the pad", "push the cube to the pad"),
+    ("send zorping the cube", "send zorping the cube"),  # a push needs a destination
     ("gingerly perch the cube onto the pad", "gingerly put the cube onto the pad"),  # an adverb, then the verb
     ("gingerly zorp the cube onto the pad", "gingerly zorp the cube onto the pad"),  # the rest read as nothing
 ])

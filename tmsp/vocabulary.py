@@ -13,8 +13,8 @@ blue") is dropped; a lexicon verb is read as a verb only before its object; an u
 as the shape a shape adjective in it, its first WordNet definition or its last part ("giftbox")
 names, else as the nearest known shape word by those vectors, or "object" when none is near
 ("square" for a destination); an unknown relation is told by the noun after it; an unknown verb is
-read from its WordNet definitions where they name a lexicon verb, or from its particle ("dig out",
-"reel closer"), or past an adverb before it ("gingerly perch"), where that fits the instruction (a
+read as a push where it starts with "send" ("send tumbling"), else from its WordNet definitions where
+they name a lexicon verb, or from its particle ("dig out", "reel closer"), or past an adverb before it ("gingerly perch"), where that fits the instruction (a
 pick has no destination), else left as it is. An instruction of training words only comes back
 unchanged, so the predictor scores it exactly as before.
 """
@@ -64,7 +64,12 @@ PARTICLE_CONCEPTS: dict[str | tuple[str, ...], str] = {
     "upward": "pick", "upwards": "pick", "skyward": "pick", "skywards": "pick", "airborne": "pick",
     "in": "pull", "back": "pull", "closer": "pull", "nearer": "pull", "inward": "pull", "inwards": "pull",
     "backward": "pull", "backwards": "pull", "rearward": "pull", "rearwards": "pull",
-    "along": "push", "forward": "push", "onward": "push", "onwards": "push", "ahead": "push", "forwards": "push"}
+    "along": "push", "forward": "push", "onward": "push", "onwards": "push", "ahead": "push", "forwards": "push",
+    "overhead": "pick"}
+# Verbs whose phrase says what is done to the object whatever follows: what is sent is set going away
+# ("send tumbling", "send across"); WordNet's "cause to go somewhere" reads as a place. On the dev
+# lists all 11 phrases of "send" are pushes.
+LEAD_VERB_CONCEPTS = {"send": "push", "sends": "push", "sent": "push"}
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
@@ -306,15 +311,15 @@ class Canonicalizer:
         return concept if kind == cls else None
 
     def read_verb(self, phrase: str, has_destination: bool) -> str | None:
-        """The canonical verb of the unknown verb ``phrase``, from the first of: its WordNet verb
-        definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
+        """The canonical verb of the unknown verb ``phrase``, from the first of: its first word's
+        ``LEAD_VERB_CONCEPTS`` ("send sliding"); its WordNet verb definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
         along"); its first word's, where that is a lexicon verb ("drop gently"); where WordNet lacks
         the phrase, the verb definitions of its first word. Definitions are read for the concept of
         the first lexicon verb, in any inflection, in the first two, leaving out ``GENERIC_VERBS``
         ("plunk": "set down with a noise"). None if there is none, or if its concept does not fit
         the instruction: a pick has no destination, a place or a push has one."""
         words = tokenize(phrase)
-        concept = self._defined_verb(phrase)
+        concept = LEAD_VERB_CONCEPTS.get(words[0]) or self._defined_verb(phrase)
         if concept is None and len(words) > 1:
             concept = (PARTICLE_CONCEPTS.get(tuple(words[-2:])) or PARTICLE_CONCEPTS.get(words[-1])
                        or self._lexicon_concept(words[0], "verb")
