@@ -14,8 +14,9 @@ as the shape a shape adjective in it, its first WordNet definition or its last p
 names, else as the nearest known shape word by those vectors, or "object" when none is near
 ("square" for a destination); an unknown relation is told by the noun after it; an unknown verb is
 read as a push where it starts with "send" ("send tumbling"), else from its WordNet definitions where
-they name a lexicon verb, or from its particle ("dig out", "reel closer"), or past an adverb before it ("gingerly perch"), where that fits the instruction (a
-pick has no destination), else left as it is. An instruction of training words only comes back
+they name a lexicon verb, or from its particle ("dig out", "reel closer"), or past an adverb before
+it ("gingerly perch"), where that fits the instruction (a pick has no destination), else left as it
+is. An instruction of training words only comes back
 unchanged, so the predictor scores it exactly as before.
 """
 
