@@ -108,6 +108,8 @@ def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reade
     ("grab the acai cube", "grab the purple cube"),  # in none of those: the named-colour list
     ("lift the kermit ball", "lift the green ball"),  # which names "kermit green"
     ("could you pick up the cork bark one?", "could you pick up the yellow one?"),  # and "cork bark"
+    ("lift the shrek block", "lift the green block"),  # a thing known for its colour
+    ("lift the cream block", "lift the white block"),  # the things' list before the tables (whose hue is green)
     ("lift the taxi block", "lift the block"),  # no colour in its definitions: dropped
     ("lift the rubber block", "lift the block"),  # nor in a non-colour modifier's
 ])
@@ -185,14 +187,14 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("could you prod the ball to the zone", "could you push the ball to the zone"),  # "to push against gently"
     ("uplift the cube", "pick up the cube"),  # "lift up"
     ("jerk the red can", "pull the red can"),  # "pull, or move with a sudden movement"
-    ("prod the red cube", "prod the red cube"),  # a push needs a destination: left as it is
-    ("hold the red cube", "hold the red cube"),  # its definitions name a place verb, and no destination follows
-    ("zorp the red cube", "zorp the red cube"),  # not in WordNet
-    ("bulldoze the red cube", "bulldoze the red cube"),  # its definitions name no lexicon verb
+    ("prod the red cube", "pick up the red cube"),  # a push needs a destination: read by the frame
+    ("hold the red cube", "pick up the red cube"),  # its definitions name a place verb, and no destination follows
+    ("zorp the red cube onto the pad", "put the red cube onto the pad"),  # not in WordNet: read by the frame
+    ("bulldoze the red cube to the zone", "push the red cube to the zone"),  # its definitions name no lexicon verb
     ("prise out the red cube", "pick up the red cube"),  # not in WordNet: its particle, before its first word
     ("nose along the cube onto the pad", "push the cube onto the pad"),
     ("zorp in the cube", "pull the cube"),
-    ("zorp along the red cube", "zorp along the red cube"),  # a push needs a destination
+    ("zorp along the red cube", "pick up the red cube"),  # a push needs a destination: read by the frame
     ("drop gently the cube on the pad", "put the cube on the pad"),  # its first word, a lexicon verb
     ("pluck free the can", "pick up the can"),  # not "pull", the first sense of "pluck" in WordNet
     ("zorp closer the red cube", "pull the red cube"),  # a particle of direction: towards the robot
@@ -201,12 +203,28 @@ def test_defined_shape_is_read_from_the_first_definition(reader, monkeypatch, fo
     ("zorp overhead the ball", "pick up the ball"),
     ("send zorping the cube to the pad", "push the cube to the pad"),  # what is sent is set going: a push
     ("send the cube to the pad", "push the cube to the pad"),
-    ("send zorping the cube", "send zorping the cube"),  # a push needs a destination
+    ("send zorping the cube", "pick up the cube"),  # a push needs a destination: read by the frame
     ("gingerly perch the cube onto the pad", "gingerly put the cube onto the pad"),  # an adverb, then the verb
-    ("gingerly zorp the cube onto the pad", "gingerly zorp the cube onto the pad"),  # the rest read as nothing
+    ("gingerly zorp the cube onto the pad", "put the cube onto the pad"),  # the rest read as nothing: the frame
 ])
 def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(reader, text, read):
     assert reader(text) == read
+
+
+@pytest.mark.parametrize(("text", "read"), [
+    ("zorp the red cube", "pick up the red cube"),  # no destination: a pick
+    ("could you zorp the ball?", "could you pick up the ball?"),
+    ("zorp the cube onto the blue pad", "put the cube onto the blue pad"),
+    ("zorp the cube on top of the ball", "put the cube on top of the ball"),
+    ("zorp the cube next to the ball", "put the cube next to the ball"),  # "to" of a next-to relation: a place
+    ("zorp the cube close to the ball", "put the cube close to the ball"),
+    ("zorp the cube to the red zone", "push the cube to the red zone"),  # to a region: a push
+    ("zorp the cube over to the red zone", "push the cube over to the red zone"),
+    ("zorp the cube into the red square", "push the cube into the red square"),
+    ("zorp the cube toward me", "pull the cube toward me"),  # towards the speaker: a pull
+])
+def test_an_unread_verb_is_read_as_the_verb_its_frame_implies(reader, text, read):
+    assert reader.read(text) == (read, ["zorp"])  # a default, so among the words it could not read
 
 
 @pytest.mark.parametrize(("found", "destination", "verb"), [

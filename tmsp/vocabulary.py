@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
-from tmsp.colour_names import colour_concept, named_colour
+from tmsp.colour_names import colour_concept, named_colour, thing_colour
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
 from tmsp.wordnet import definitions, sense_kinds
@@ -74,6 +74,7 @@ LEAD_VERB_CONCEPTS = {"send": "push", "sends": "push", "sent": "push"}
 OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
+SPEAKER_WORDS = ("me", "myself", "us", "you", "yourself")  # a destination that is the speaker: a pull
 # Cosine similarity of the text encoder's word vectors at which an unknown modifier is read as the
 # nearest known colour word (below it, it is dropped). Chosen on the lexicon's half "a" read with half
 # "b": of its 49 root colour words (none made from another by a rule) 8 came over it, 7 of them right,
@@ -190,8 +191,8 @@ class Canonicalizer:
         out = list(tokens)
         for start, end in reversed(self._unknown_runs(out)):
             if not self._is_relation(out, start, end):
-                run, read = out[start:end], self._modifier_or_noun(out[:start], out[start:end], out[end:])
-                if read in ([], [OBJECT_WORD]):
+                run, (read, guessed) = out[start:end], self._modifier_or_noun(out[:start], out[start:end], out[end:])
+                if guessed:
                     unread[:0] = run
                 out[start:end] = read
         for start, end in reversed(self._unknown_runs(out)):
@@ -200,29 +201,48 @@ class Canonicalizer:
                 out[start:end] = tokenize(self.onto_words if noun in self.areas else self.next_to_words)
         return out
 
-    def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> list[str]:
+    def _modifier_or_noun(self, before: list[str], run: list[str], after: list[str]) -> tuple[list[str], bool]:
+        """(what the unknown ``run`` is read as, whether that is a default rather than a reading: a
+        modifier dropped, a noun read as "object", a verb read by its instruction's frame)."""
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
             # The verb comes before its object: a run after the object's noun is no verb.
-            is_verb = bool(after) and after[0] in ARTICLES and not any(t in self.nouns for t in before)
-            return self._verb_run(run, self._has_destination(after)) if is_verb else run
+            if not (after and after[0] in ARTICLES and not any(t in self.nouns for t in before)):
+                return run, False
+            verb = self._verb_run(run, self._has_destination(after))
+            return (verb, False) if verb is not None else (tokenize(self._frame_verb(after)), True)
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
-            return []
+            return [], True
         if after and after[0] in self.nouns:
             colour = self.read_colour(" ".join(run))
-            return [colour] if colour else []
+            return ([colour], False) if colour else ([], True)
         if self._is_destination(before):
-            return [self.area_word]
-        return [self.read_shape(" ".join(run)) or OBJECT_WORD]
+            return [self.area_word], False
+        shape = self.read_shape(" ".join(run))
+        return ([shape], False) if shape else ([OBJECT_WORD], True)
 
-    def _verb_run(self, run: list[str], has_destination: bool) -> list[str]:
+    def _verb_run(self, run: list[str], has_destination: bool) -> list[str] | None:
         """The verb ``run`` read (``read_verb``); one that starts with an adverb ("gingerly perch")
-        keeps it and is read by the rest; as given where neither reads."""
+        keeps it and is read by the rest; None where neither reads."""
         verb = self.read_verb(" ".join(run), has_destination)
         if verb is None and len(run) > 1 and definitions(run[0], ("adv",)):
             rest = self.read_verb(" ".join(run[1:]), has_destination)
-            return [run[0], *tokenize(rest)] if rest else run
-        return tokenize(verb) if verb else run
+            return [run[0], *tokenize(rest)] if rest else None
+        return tokenize(verb) if verb else None
+
+    def _frame_verb(self, after: list[str]) -> str:
+        """The canonical verb that what follows an unread verb implies: towards the speaker ("me",
+        "you") a pull; no destination a pick; a destination after "to", "into" or "towards" (and no
+        "next to" relation) a push, as a push's target is a region it is moved along the table to;
+        any other destination ("onto", "beside") a place."""
+        if any(t in SPEAKER_WORDS for t in after):
+            return canonical_word("verb", "pull")
+        if not self._has_destination(after):
+            return canonical_word("verb", "pick")
+        next_to = any(self.relations.get(tuple(after[i : i + n])) == "next_to"
+                      for i in range(len(after)) for n in range(1, MAX_PHRASE_WORDS + 1))
+        push = not next_to and any(t in DESTINATION_PREPOSITIONS for t in after)
+        return canonical_word("verb", "push" if push else "place")
 
     def _is_destination(self, before: list[str]) -> bool:
         """Whether the noun after ``before`` ends a destination: past its article and colour words
@@ -278,7 +298,7 @@ class Canonicalizer:
         of "kermit green"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
-        for read in (colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour):
+        for read in (thing_colour, colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour):
             concept = next(filter(None, map(read, names)), None)
             if concept is not None:
                 return canonical_word("colour", concept)
