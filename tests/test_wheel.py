@@ -43,6 +43,7 @@ images = np.stack([rng.integers(0, 256, size=(128, 128, 3), dtype=np.uint8)] * 3
 trajectories = [rng.normal(size=(30 + 5 * i, 8)).astype(np.float32) for i in range(3)]
 p = predictor.predict_proba(images, ["pick up the red cube"] * 3, trajectories)
 assert p.shape == (3,) and np.all((p >= 0) & (p <= 1)), p
+assert predictor.read_instructions(["pick up the shrek cube"]) == ["pick up the green cube"]  # the shipped data files
 print("scored", len(p), "threshold", predictor.threshold)
 """
 FILTER = IMPORTED_FROM_THE_VENV + """
@@ -121,7 +122,8 @@ def test_the_wheel_holds_every_module_and_the_shipped_checkpoints(wheel):
         modules = [f for f in tracked_files() if f.startswith(f"{repo_package}/") and f.endswith(".py")]
         assert modules and {installed + f[len(repo_package):] for f in modules} <= names
     assert not any(n.startswith(("scripts/", "tests/", "checkpoints/")) for n in names)
-    for folder in ("tmsp/checkpoints/tmsp-default", "agents/checkpoints/bc-default", "tmsp_gym/fetch_vulkan.sh"):
+    for folder in ("tmsp/checkpoints/tmsp-default", "agents/checkpoints/bc-default", "tmsp_gym/fetch_vulkan.sh",
+                   "tmsp/thing_colours.json"):
         shipped = [f for f in tracked_files() if f.startswith(folder)]
         assert shipped and set(shipped) <= names, folder
 
