@@ -5,14 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import tmsp.colour_names as colour_names
 from tmsp.colour_names import (
     ACHROMATIC_CHROMA,
     basic_colour,
     cielab,
     colour_concept,
     named_colour,
-    thing_colour,
 )
 
 
@@ -71,39 +69,3 @@ def test_a_word_that_only_starts_names_of_the_list_is_read_as_they_are():
 def test_a_word_the_named_colour_list_lacks_is_not_read():
     assert named_colour("zorblat") is None
 
-
-@pytest.mark.parametrize(("name", "concept"), [
-    ("shrek", "green"), ("cookie monster", "blue"), ("cookie-monster", "blue"), ("Big Bird", "yellow"),
-    ("hulk", "green"), ("the hulk", "green"), ("santa", "red"), ("casper", "white"), ("darth vader", "black"),
-])
-def test_a_thing_known_for_one_colour_is_read_as_it(name, concept):
-    assert thing_colour(name) == concept
-
-
-@pytest.mark.parametrize("name", ["zorblat", "wooden", "big", "rubber", "toy", "red", "tabby cat", ""])
-def test_a_word_that_names_no_thing_of_one_colour_is_not_read_as_one(name):
-    assert thing_colour(name) is None
-
-
-def test_the_thing_list_names_each_thing_under_one_basic_colour():
-    things = colour_names._thing_colours()
-    assert len(things) > 1500
-    assert set(things.values()) == set(colour_names.BASIC_COLOURS)
-
-
-@pytest.mark.parametrize(("content", "message"), [
-    ('{"format_version": 1, "colours": {"red": ["elmo"]}}', "must map each of"),
-    ('{"format_version": 1, "colours": {"red": ["elmo"], "green": ["elmo"], "blue": [], "yellow": [], '
-     '"orange": [], "purple": [], "white": [], "black": []}}', "'elmo' is listed under red and green"),
-    ('{"format_version": 9, "colours": {}}', "format 9 is not supported"),
-])
-def test_a_thing_list_that_is_not_one_colour_per_thing_is_refused_naming_it(tmp_path, monkeypatch, content, message):
-    path = tmp_path / "thing_colours.json"
-    path.write_text(content)
-    monkeypatch.setattr(colour_names, "THING_COLOURS_FILE", path)
-    colour_names._thing_colours.cache_clear()
-    try:
-        with pytest.raises(ValueError, match=message):
-            colour_names._thing_colours()
-    finally:
-        colour_names._thing_colours.cache_clear()

@@ -49,7 +49,7 @@ def test_an_instruction_of_known_words_comes_back_unchanged(reader, text):
     ("please grab the ruby sphere", "please grab the red sphere"),  # "please" is neither known nor in the lexicon
     ("roll it to the zone", "push it to the zone"),
     # A lexicon verb is a verb only before its object: in a noun it is part of the noun.
-    ("put the red toilet roll on the blue pad", "put the red object on the blue pad"),
+    ("put the red toilet roll on the blue pad", "put the red cylinder on the blue pad"),
     ("push the cube to the drop site", "push the cube to the square"),
 ])
 def test_unknown_lexicon_words_are_read_as_their_concepts(reader, text, read):
@@ -159,12 +159,15 @@ def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, m
 
 
 @pytest.mark.parametrize(("text", "read"), [
+    ("grab the red meatball", "grab the red ball"),  # a thing of one shape
+    ("grab the red foam dice", "grab the red cube"),  # its last word names one
+    ("grab the red r2-d2", "grab the red cylinder"),  # a word with digits is one word
     ("lift the cylindrical solid", "lift the cylinder"),  # a shape adjective in the noun phrase
     ("grab the red bollard", "grab the red cylinder"),  # WordNet: "a strong post ..."
     ("pick up the blue silo", "pick up the blue cylinder"),  # "a cylindrical tower ..."
     ("take the white baton", "take the white cylinder"),  # "a thin tapered rod ..."
     ("grab the red item", "grab the red object"),  # "... that could be enumerated": no shape; "can" is not one
-    ("lift the green keg", "lift the green object"),  # its first definition names no shape: the later ones are not read
+    ("lift the green keg", "lift the green cylinder"),  # a thing of one shape: asked before its definitions
 ])
 def test_an_unknown_noun_is_read_from_its_shape_adjective_or_its_definition(reader, text, read):
     assert reader(text) == read

@@ -8,11 +8,6 @@ user-submitted: "acai", "darth vader", "tardis") that the ``colourmapper-dev`` p
 CSV file (read from disk, not imported), and the names that start with the word ("kermit" from
 "kermit green"). Its names are many and some are whimsical ("crude banana" is green, "big bus
 yellow" yellow), so the reader asks it last, and only for words WordNet lacks.
-
-``thing_colour`` reads the names of things known for one colour, whose colour is no RGB value but
-what everybody calls it ("shrek" green, "santa" red, "casper" white): the 1,800 characters,
-mascots, products, foods, plants, animals and minerals of ``thing_colours.json``, which ships beside
-this module. The reader asks it first.
 """
 
 from __future__ import annotations
@@ -26,7 +21,7 @@ from pathlib import Path
 import matplotlib.colors as mcolors
 import numpy as np
 
-from tmsp.checkpoint import read_versioned_json
+from tmsp.things import name_key
 
 CHROMATIC = ("red", "green", "blue", "yellow", "orange", "purple")
 # CIELAB chroma below which a colour is read by its lightness alone (white above 50, else black).
@@ -38,9 +33,6 @@ ACHROMATIC_CHROMA = 16.0
 # basic hue (90 of 91), and 60 of the lists' 67 against 54.
 HUE_NEIGHBOURS = 9
 NAMED_LIST_FILE = "ColourMapperValues.csv"
-THING_COLOURS_FILE = Path(__file__).with_name("thing_colours.json")
-THING_COLOURS_VERSION = 1
-BASIC_COLOURS = (*CHROMATIC, "white", "black")
 
 
 def cielab(rgb: tuple[float, float, float] | np.ndarray) -> np.ndarray:
@@ -63,17 +55,11 @@ def colour_concept(name: str) -> str | None:
     return None if rgb is None else basic_colour(rgb)
 
 
-def thing_colour(name: str) -> str | None:
-    """The basic colour of the thing ``name`` names in ``thing_colours.json``, with or without a
-    leading "the" ("the hulk", "hulk"); None if it names none there. Hyphens stand for spaces."""
-    return _thing_colours().get(_name_key(name))
-
-
 def named_colour(name: str) -> str | None:
     """The basic colour of ``name`` by the named-colour list's RGB value for it, else the one most of
     the list's names that start with it ("kermit green", "kermit blue") read as (a tie goes to the
     first in the list's order); None if no name is or starts with it. Hyphens stand for spaces."""
-    key = _name_key(name)
+    key = name_key(name)
     names = _named_list()
     if key in names:
         return basic_colour(names[key])
@@ -91,29 +77,6 @@ def basic_colour(rgb: tuple[float, float, float]) -> str:
     hues, concepts = _named_hues()
     nearest = np.argsort(np.abs((hues - _hue(a, b) + 180) % 360 - 180), kind="stable")[:HUE_NEIGHBOURS]
     return Counter(concepts[i] for i in nearest).most_common(1)[0][0]
-
-
-def _name_key(name: str) -> str:
-    """``name`` in lower case, hyphens read as spaces, one space between words."""
-    return " ".join(name.replace("-", " ").lower().split())
-
-
-@functools.cache
-def _thing_colours() -> dict[str, str]:
-    """thing name -> basic colour, each name also without a leading "the"."""
-    meta = read_versioned_json(THING_COLOURS_FILE, THING_COLOURS_VERSION, "thing colours")
-    colours = meta.get("colours")
-    if not isinstance(colours, dict) or set(colours) != set(BASIC_COLOURS):
-        raise ValueError(f"{THING_COLOURS_FILE}: 'colours' must map each of {list(BASIC_COLOURS)} to names, "
-                         f"got {sorted(colours) if isinstance(colours, dict) else type(colours).__name__}")
-    things: dict[str, str] = {}
-    for colour, names in colours.items():
-        for name in names:
-            key = _name_key(name)
-            for form in dict.fromkeys((key, key.removeprefix("the "))):
-                if things.setdefault(form, colour) != colour:
-                    raise ValueError(f"{THING_COLOURS_FILE}: {name!r} is listed under {things[form]} and {colour}")
-    return things
 
 
 @functools.cache

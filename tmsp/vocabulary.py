@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from tmsp.checkpoint import read_versioned_json
-from tmsp.colour_names import colour_concept, named_colour, thing_colour
+from tmsp.colour_names import colour_concept, named_colour
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
+from tmsp.things import thing_colour, thing_shape
 from tmsp.wordnet import definitions, sense_kinds
 
 VOCABULARY_FILE = "vocabulary.json"
@@ -89,11 +90,13 @@ MEMO_SIZE = 4096
 RELATION_LEAD_INS = ("down", "over")  # template words between an object and its relation ("set it down by")
 # Known words a relation may hold between its unknown words ("shoulder to shoulder with").
 RELATION_BRIDGES = ("to", "of")
-_TOKEN = re.compile(r"[a-z]+(?:[-'][a-z]+)*|\S")
+# A word starts with a letter and may hold digits and hyphens or apostrophes ("r2-d2", "jack-o'-lantern").
+_TOKEN = re.compile(r"[a-z][a-z0-9]*(?:[-']+[a-z0-9]+)*|\S")
 
 
 def tokenize(text: str) -> list[str]:
-    """Lower-cased words (hyphenated and apostrophe words kept whole) and single punctuation marks."""
+    """Lower-cased words (hyphenated and apostrophe words, and words with digits, kept whole) and single
+    punctuation marks."""
     return _TOKEN.findall(text.lower())
 
 
@@ -305,13 +308,15 @@ class Canonicalizer:
         return self.nearest("colour", phrase)
 
     def read_shape(self, phrase: str) -> str | None:
-        """The canonical shape word of the unknown noun ``phrase``, from the first of: a shape adjective
+        """The canonical shape word of the unknown noun ``phrase``, from the first of: the shape of the
+        thing it, or its last word, names (``thing_shape``: "dice", "foam dice"); a shape adjective
         in it ("cylindrical solid"); a shape word in the first WordNet definition of it, or of its
         last word ("bollard": "a strong post ..."); the last part of its last word, a closed compound
         ("giftbox", ``_compound_shape``); ``nearest("shape", phrase)``."""
         words = tokenize(phrase)
         heads = list(dict.fromkeys((phrase, words[-1])))
-        concept = (next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
+        concept = (next(filter(None, map(thing_shape, heads)), None)
+                   or next(filter(None, map(SHAPE_ADJECTIVES.get, words)), None)
                    or next((c for c in (self._in_first_definition(h, "shape") for h in heads) if c), None)
                    or self._compound_shape(words[-1]))
         return canonical_word("shape", concept) if concept is not None else self.nearest("shape", phrase)
