@@ -3,21 +3,23 @@
 A checkpoint records its training vocabulary (``vocabulary.json``: every word of its training
 instructions). ``Canonicalizer`` rewrites each word or phrase of an instruction that lies outside it
 and that the lexicon (``tmsp.lexicon``) ties to a concept into that concept's canonical word. A word
-outside both is read by where it stands: a modifier before a noun is read as a colour by its RGB
+outside both is read by where it stands: a modifier before a noun is read as a colour by the thing
+it names where that is a thing known for one colour (``tmsp.things``: "shrek"), else by its RGB
 value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
 the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root,
 else, for a word WordNet lacks or knows only as a noun of no material, by a larger named-colour
 list (``tmsp.colour_names.named_colour``), else as the nearest known colour word by the text
 encoder's word vectors, or dropped when none is near; a modifier of a known colour word ("sky
 blue") is dropped; a lexicon verb is read as a verb only before its object; an unknown noun is read
-as the shape a shape adjective in it, its first WordNet definition or its last part ("giftbox")
-names, else as the nearest known shape word by those vectors, or "object" when none is near
-("square" for a destination); an unknown relation is told by the noun after it; an unknown verb is
-read as a push where it starts with "send" ("send tumbling"), else from its WordNet definitions where
-they name a lexicon verb, or from its particle ("dig out", "reel closer"), or past an adverb before
-it ("gingerly perch"), where that fits the instruction (a pick has no destination), else left as it
-is. An instruction of training words only comes back
-unchanged, so the predictor scores it exactly as before.
+as the shape of the thing it names (``tmsp.things``: "dice"), or the shape a shape adjective in it,
+its first WordNet definition or its last part ("giftbox") names, else as the nearest known shape
+word by those vectors, or "object" when none is near ("square" for a destination); an unknown
+relation is told by the noun after it; an unknown verb is read as a push where it starts with
+"send" ("send tumbling"), else from its WordNet definitions where they name a lexicon verb, or from
+its particle ("dig out", "reel closer"), or past an adverb before it ("gingerly perch"), where that
+fits the instruction (a pick has no destination), else as the verb the instruction's frame implies
+(no destination: a pick). An instruction of training words only comes back unchanged, so the
+predictor scores it exactly as before.
 """
 
 from __future__ import annotations
