@@ -297,10 +297,10 @@ class Canonicalizer:
     def read_colour(self, phrase: str) -> str | None:
         """The canonical colour word of ``phrase`` (or of it less a colour ending, "cinnamon-toned"),
         from the first of: the colour of the thing it names (``thing_colour``: "shrek"); its RGB
-        value, where a colour table names it; a heraldic tincture
-        ("gules"); WordNet's definitions of it; its Latin or Greek root; a lexicon colour word in its
-        first WordNet definition ("prune": "dried plum"); the named-colour list, for a word WordNet
-        lacks or knows only as a noun of no material (``unlisted_colour``: "acai", "batman"; "kermit",
+        value, where a colour table names it; a heraldic tincture ("gules"); WordNet's definitions
+        of it; its Latin or Greek root; a lexicon colour word in its first WordNet definition
+        ("prune": "dried plum"); the named-colour list, for a word WordNet lacks or knows only as a
+        noun of no material (``unlisted_colour``: "acai", "batman"; "kermit",
         of "kermit green"); ``nearest("colour", phrase)``."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
