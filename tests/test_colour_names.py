@@ -5,13 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tmsp.colour_names import (
-    ACHROMATIC_CHROMA,
-    basic_colour,
-    cielab,
-    colour_concept,
-    named_colour,
-)
+from tmsp.colour_names import ACHROMATIC_CHROMA, basic_colour, cielab, colour_concept, named_colour
 
 
 @pytest.mark.parametrize(("name", "concept"), [
@@ -68,4 +62,3 @@ def test_a_word_that_only_starts_names_of_the_list_is_read_as_they_are():
 
 def test_a_word_the_named_colour_list_lacks_is_not_read():
     assert named_colour("zorblat") is None
-

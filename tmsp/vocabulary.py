@@ -244,9 +244,7 @@ class Canonicalizer:
             return canonical_word("verb", "pull")
         if not self._has_destination(after):
             return canonical_word("verb", "pick")
-        next_to = any(self.relations.get(tuple(after[i : i + n])) == "next_to"
-                      for i in range(len(after)) for n in range(1, MAX_PHRASE_WORDS + 1))
-        push = not next_to and any(t in DESTINATION_PREPOSITIONS for t in after)
+        push = "next_to" not in self._relations_in(after) and any(t in DESTINATION_PREPOSITIONS for t in after)
         return canonical_word("verb", "push" if push else "place")
 
     def _is_destination(self, before: list[str]) -> bool:
@@ -367,8 +365,12 @@ class Canonicalizer:
 
     def _has_destination(self, after: list[str]) -> bool:
         """Whether ``after`` holds a destination: a destination preposition or a known relation."""
-        return any(t in DESTINATION_PREPOSITIONS for t in after) or any(
-            tuple(after[i : i + n]) in self.relations for i in range(len(after)) for n in range(1, MAX_PHRASE_WORDS + 1))
+        return any(t in DESTINATION_PREPOSITIONS for t in after) or bool(self._relations_in(after))
+
+    def _relations_in(self, tokens: list[str]) -> set[str]:
+        """The concepts ("on", "next_to") of the known relations anywhere in ``tokens``."""
+        spans = (tuple(tokens[i : i + n]) for i in range(len(tokens)) for n in range(1, MAX_PHRASE_WORDS + 1))
+        return {self.relations[span] for span in spans if span in self.relations}
 
     def _in_first_definition(self, word: str, cls: str) -> str | None:
         """The ``cls`` concept of the first lexicon ``cls`` word (or its plural; for shapes, also a
