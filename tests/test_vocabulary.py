@@ -225,9 +225,30 @@ def test_an_unknown_verb_is_read_from_its_definitions_where_its_concept_fits(rea
     ("zorp the cube over to the red zone", "push the cube over to the red zone"),
     ("zorp the cube into the red square", "push the cube into the red square"),
     ("zorp the cube toward me", "pull the cube toward me"),  # towards the speaker: a pull
+    ("zorp the cube onto the red zone", "push the cube onto the red zone"),  # a region is slid into: a push
+    ("zorp the cube onto the red square", "put the cube onto the red square"),  # a square names a pad too
+    ("zorp the cube next to the ball by the zone", "put the cube next to the ball by the zone"),  # next to wins
+    ("pick up the cube and zorp it onto the red pad", "pick up the cube and put it onto the red pad"),  # a second verb
 ])
 def test_an_unread_verb_is_read_as_the_verb_its_frame_implies(reader, text, read):
     assert reader.read(text) == (read, ["zorp"])  # a default, so among the words it could not read
+
+
+@pytest.mark.parametrize(("text", "read", "unread"), [
+    ("zorp bo of the ball", "pick up the ball", ["zorp", "bo", "of"]),  # its "of" is the verb's
+    ("zorp hold of the ball", "pick up the ball", []),  # read: "hold of" says a pick
+    ("could you zorp bo of the ball?", "could you pick up the ball?", ["zorp", "bo", "of"]),
+    ("pick up the ball zorp of the cube", "pick up the ball zorp of the cube", []),  # after an object's noun: no verb
+])
+def test_a_verb_phrase_that_ends_in_of_takes_the_of(reader, text, read, unread):
+    assert reader.read(text) == (read, unread)
+
+
+def test_a_place_read_from_definitions_does_not_fit_a_region(reader, monkeypatch):
+    monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): ["set down hard"])
+    assert reader.read_verb("anything", True) == "put"
+    assert reader.read_verb("anything", True, into_area=True) is None
+    assert reader("zorp the cube onto the red zone") == "push the cube onto the red zone"  # the frame's push
 
 
 @pytest.mark.parametrize(("found", "destination", "verb"), [

@@ -14,12 +14,13 @@ blue") is dropped; a lexicon verb is read as a verb only before its object; an u
 as the shape of the thing it names (``tmsp.things``: "dice"), or the shape a shape adjective in it,
 its first WordNet definition or its last part ("giftbox") names, else as the nearest known shape
 word by those vectors, or "object" when none is near ("square" for a destination); an unknown
-relation is told by the noun after it; an unknown verb is read as a push where it starts with
-"send" ("send tumbling"), else from its WordNet definitions where they name a lexicon verb, or from
-its particle ("dig out", "reel closer"), or past an adverb before it ("gingerly perch"), where that
-fits the instruction (a pick has no destination), else as the verb the instruction's frame implies
-(no destination: a pick). An instruction of training words only comes back unchanged, so the
-predictor scores it exactly as before.
+relation is told by the noun after it; an unknown verb (before its object, with the "of" of "avail
+yourself of", or after "and" before "it") is read as a push where it starts with "send" ("send
+tumbling"), else from its WordNet definitions where they name a lexicon verb, or from its particle
+("dig out", "reel closer"), or past an adverb before it ("gingerly perch"), where that fits the
+instruction (a pick has no destination, a place is not slid into a region), else as the verb the
+instruction's frame implies (no destination: a pick; a region: a push). An instruction of training
+words only comes back unchanged, so the predictor scores it exactly as before.
 """
 
 from __future__ import annotations
@@ -78,6 +79,9 @@ OBJECT_WORD = "object"  # the noun of a colour-only reference ("the red object")
 OTHER_NOUNS = ("one", "object", "peg")  # nouns of the instructions that name no lexicon concept
 DESTINATION_PREPOSITIONS = ("to", "into", "towards", "toward")
 SPEAKER_WORDS = ("me", "myself", "us", "you", "yourself")  # a destination that is the speaker: a pull
+# Destinations an object is slid into rather than set on: a push's ("shove the cube onto the zone"); a
+# pad or a mat is a place's. "square" names both in the templates, so it tells neither.
+PUSH_AREAS = ("region", "zone", "area")
 # Cosine similarity of the text encoder's word vectors at which an unknown modifier is read as the
 # nearest known colour word (below it, it is dropped). Chosen on the lexicon's half "a" read with half
 # "b": of its 49 root colour words (none made from another by a rule) 8 came over it, 7 of them right,
@@ -189,13 +193,15 @@ class Canonicalizer:
         a colour, or dropped); else it is the noun (a shape, "object", or "square" for a destination).
         After an object and before an article it is the relation, told by the noun after it ("onto" a
         place, "next to" an object), and may hold a "to" or "of" ("shoulder to shoulder with"). Before
-        an article and before the object's noun it is the verb (``read_verb``), else left as it is.
+        an article (or an "of" and an article) and before the object's noun, or after "and" before
+        "it", it is the verb (``read_verb``), else left as it is.
         Any other run ("please", "carefully") stays. Nouns are read first, so a relation can be told
         by a noun that was unknown too. The words of a modifier dropped or a noun read as "object" are
         put in ``unread``, in order."""
         out = list(tokens)
         for start, end in reversed(self._unknown_runs(out)):
             if not self._is_relation(out, start, end):
+                end += self._verb_of(out, start, end)
                 run, (read, guessed) = out[start:end], self._modifier_or_noun(out[:start], out[start:end], out[end:])
                 if guessed:
                     unread[:0] = run
@@ -211,10 +217,9 @@ class Canonicalizer:
         modifier dropped, a noun read as "object", a verb read by its instruction's frame)."""
         prev = before[-1] if before else ""
         if not (prev in ARTICLES or self.word_class.get(prev) == "colour"):
-            # The verb comes before its object: a run after the object's noun is no verb.
-            if not (after and after[0] in ARTICLES and not any(t in self.nouns for t in before)):
+            if not self._is_verb_slot(before, after):
                 return run, False
-            verb = self._verb_run(run, self._has_destination(after))
+            verb = self._verb_run(run, self._has_destination(after), self._into_area(after))
             return (verb, False) if verb is not None else (tokenize(self._frame_verb(after)), True)
         if after and self.word_class.get(after[0]) == "colour":  # a shade of a known colour ("sky blue")
             return [], True
@@ -226,26 +231,48 @@ class Canonicalizer:
         shape = self.read_shape(" ".join(run))
         return ([shape], False) if shape else ([OBJECT_WORD], True)
 
-    def _verb_run(self, run: list[str], has_destination: bool) -> list[str] | None:
+    def _is_verb_slot(self, before: list[str], after: list[str]) -> bool:
+        """Whether a run between ``before`` and ``after`` stands as a verb: before its article with no
+        object's noun before it (a verb comes before its object), or after "and" before its object
+        ("... and garner it"); never after an article or a colour word (a modifier's or a noun's place)."""
+        prev = before[-1] if before else ""
+        if prev in ARTICLES or self.word_class.get(prev) == "colour":
+            return False
+        if prev == "and" and after[:1] and after[0] in VERB_OBJECTS:
+            return True
+        return bool(after) and after[0] in ARTICLES and not any(t in self.nouns for t in before)
+
+    def _verb_of(self, tokens: list[str], start: int, end: int) -> int:
+        """1 where the run ``tokens[start:end]`` is a verb phrase that ends in the "of" after it
+        ("avail yourself of the cube", "get a hold of the ball"); else 0."""
+        after = tokens[end:]
+        return int(after[:1] == ["of"] and self._is_verb_slot(tokens[:start], after[1:]))
+
+    def _verb_run(self, run: list[str], has_destination: bool, into_area: bool) -> list[str] | None:
         """The verb ``run`` read (``read_verb``); one that starts with an adverb ("gingerly perch")
         keeps it and is read by the rest; None where neither reads."""
-        verb = self.read_verb(" ".join(run), has_destination)
+        verb = self.read_verb(" ".join(run), has_destination, into_area)
         if verb is None and len(run) > 1 and definitions(run[0], ("adv",)):
-            rest = self.read_verb(" ".join(run[1:]), has_destination)
+            rest = self.read_verb(" ".join(run[1:]), has_destination, into_area)
             return [run[0], *tokenize(rest)] if rest else None
         return tokenize(verb) if verb else None
 
     def _frame_verb(self, after: list[str]) -> str:
         """The canonical verb that what follows an unread verb implies: towards the speaker ("me",
-        "you") a pull; no destination a pick; a destination after "to", "into" or "towards" (and no
-        "next to" relation) a push, as a push's target is a region it is moved along the table to;
-        any other destination ("onto", "beside") a place."""
+        "you") a pull; no destination a pick; a destination after "to", "into" or "towards", or one
+        of ``PUSH_AREAS`` (and no "next to" relation) a push, as a push's target is a region it is
+        moved along the table to; any other destination ("onto the pad", "beside") a place."""
         if any(t in SPEAKER_WORDS for t in after):
             return canonical_word("verb", "pull")
         if not self._has_destination(after):
             return canonical_word("verb", "pick")
-        push = "next_to" not in self._relations_in(after) and any(t in DESTINATION_PREPOSITIONS for t in after)
+        slid = any(t in DESTINATION_PREPOSITIONS or t in PUSH_AREAS for t in after)
+        push = slid and "next_to" not in self._relations_in(after)
         return canonical_word("verb", "push" if push else "place")
+
+    def _into_area(self, after: list[str]) -> bool:
+        """Whether the destination in ``after`` is one of ``PUSH_AREAS`` (and no "next to" relation)."""
+        return any(t in PUSH_AREAS for t in after) and "next_to" not in self._relations_in(after)
 
     def _is_destination(self, before: list[str]) -> bool:
         """Whether the noun after ``before`` ends a destination: past its article and colour words
@@ -337,14 +364,15 @@ class Canonicalizer:
         kind, concept = self.words.get(word, ("", ""))
         return concept if kind == cls else None
 
-    def read_verb(self, phrase: str, has_destination: bool) -> str | None:
+    def read_verb(self, phrase: str, has_destination: bool, into_area: bool = False) -> str | None:
         """The canonical verb of the unknown verb ``phrase``, from the first of: its first word's
         ``LEAD_VERB_CONCEPTS`` ("send sliding"); its WordNet verb definitions; the concept its last words carry (``PARTICLE_CONCEPTS``: "dig out", "nose
         along"); its first word's, where that is a lexicon verb ("drop gently"); where WordNet lacks
         the phrase, the verb definitions of its first word. Definitions are read for the concept of
         the first lexicon verb, in any inflection, in the first two, leaving out ``GENERIC_VERBS``
         ("plunk": "set down with a noise"). None if there is none, or if its concept does not fit
-        the instruction: a pick has no destination, a place or a push has one."""
+        the instruction: a pick has no destination, a place or a push has one, and a place's is no
+        region (``into_area``: the destination is one of ``PUSH_AREAS``)."""
         words = tokenize(phrase)
         concept = LEAD_VERB_CONCEPTS.get(words[0]) or self._defined_verb(phrase)
         if concept is None and len(words) > 1:
@@ -352,6 +380,8 @@ class Canonicalizer:
                        or self._lexicon_concept(words[0], "verb")
                        or (None if definitions(phrase, ("verb",)) else self._defined_verb(words[0])))
         if concept is None or (concept != "pull" and (concept == "pick") == has_destination):
+            return None
+        if concept == "place" and into_area:
             return None
         return canonical_word("verb", concept)
 
