@@ -152,6 +152,8 @@ def test_defined_colour_is_the_own_colour_of_the_first_definition_naming_one(mon
     (["thick spicy sauce made from tomatoes"], "red"),  # a plural
     (["flesh of a lobster", "any of several edible marine crustaceans"], None),  # the first definition only
     (["a shrub with dark glossy leaves"], None),  # "dark": in a definition, mostly not the colour
+    (["low-growing plants having white or purple flowers"], None),  # a part's colour is not the thing's
+    (["having a plum tinge"], "purple"),  # a marker that starts it describes the thing itself
 ])
 def test_a_definition_is_read_through_the_readers_lexicon_colour_words(reader, monkeypatch, found, concept):
     monkeypatch.setattr("tmsp.vocabulary.definitions", lambda word, parts=(): found)

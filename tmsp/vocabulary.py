@@ -407,7 +407,11 @@ class Canonicalizer:
         shape adjective) in the first WordNet definition of ``word``. Only the first: later senses
         are often other things ("lobster": "any of several edible marine crustaceans", where "marine"
         is a blue; "plate": "... a flat round ...")."""
-        return self._first_concept(next(iter(definitions(word)), ""), cls, PLURAL_ENDINGS, AMBIGUOUS_IN_DEFINITIONS)
+        definition = next(iter(definitions(word)), "")
+        if cls == "colour":  # a part's colour is not the thing's ("plants having ... purple flowers")
+            tokens = tokenize(definition)
+            definition = " ".join(tokens[: _part_start(tokens)])
+        return self._first_concept(definition, cls, PLURAL_ENDINGS, AMBIGUOUS_IN_DEFINITIONS)
 
     def _first_concept(self, text: str, cls: str, endings: tuple[str, ...], skip: tuple[str, ...]) -> str | None:
         """The ``cls`` concept of the first word of ``text`` that is, or less one of ``endings`` was,
@@ -483,8 +487,7 @@ def _own_colour(definition: str) -> str | None:
     flowers", ``PART_MARKERS``, not as the first word); None for none, or for alternatives ("a blue
     or green powder")."""
     tokens = tokenize(definition)
-    # A marker that starts the definition describes the thing itself ("having a red tinge").
-    cut = next((i for i, t in enumerate(tokens) if i and t in PART_MARKERS), len(tokens))
+    cut = _part_start(tokens)
     colours = [_basic_colour(t) for t in tokens[:cut]]
     start = next((i for i, c in enumerate(colours) if c), None)
     if start is None:
@@ -494,6 +497,12 @@ def _own_colour(definition: str) -> str | None:
         end += 1
     joined = end + 2 < cut and tokens[end + 1] in ALTERNATIVES and colours[end + 2] not in (None, colours[end])
     return None if joined else colours[end]
+
+
+def _part_start(tokens: list[str]) -> int:
+    """Where a definition's description of a part begins (``PART_MARKERS``: "having"); its length if
+    none does. A marker that starts the definition describes the thing itself ("having a red tinge")."""
+    return next((i for i, t in enumerate(tokens) if i and t in PART_MARKERS), len(tokens))
 
 
 def _basic_colour(token: str) -> str | None:
