@@ -112,6 +112,9 @@ def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reade
     ("lift the cream block", "lift the white block"),  # the things' list before the tables (whose hue is green)
     ("lift the taxi block", "lift the block"),  # no colour in its definitions: dropped
     ("lift the rubber block", "lift the block"),  # nor in a non-colour modifier's
+    ("lift the snowlike block", "lift the white block"),  # "-like": read as the thing it is like
+    ("lift the bluejean block", "lift the blue block"),  # a closed compound led by a basic colour
+    ("lift the redundant block", "lift the block"),  # "undant" is no word
 ])
 def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(reader, text, read):
     assert reader(text) == read

@@ -8,7 +8,8 @@ it names where that is a thing known for one colour (``tmsp.things``: "shrek"), 
 value where a colour table names it (``tmsp.colour_names``), else as a heraldic tincture, else by
 the colour its WordNet definitions name (``tmsp.wordnet``), else by a Latin or Greek colour root,
 else, for a word WordNet lacks or knows only as a noun of no material, by a larger named-colour
-list (``tmsp.colour_names.named_colour``), else as the nearest known colour word by the text
+list (``tmsp.colour_names.named_colour``), else by the basic colour a closed compound starts with
+("bluejean"), else as the nearest known colour word by the text
 encoder's word vectors, or dropped when none is near; a modifier of a known colour word ("sky
 blue") is dropped; a lexicon verb is read as a verb only before its object; an unknown noun is read
 as the shape of the thing it names (``tmsp.things``: "dice"), or the shape a shape adjective in it,
@@ -38,13 +39,14 @@ from tmsp.colour_names import colour_concept, named_colour
 from tmsp.lexicon import LEXICON, SHAPE_ADJECTIVES, TINCTURES, canonical_word, entries, root_colour
 from tmsp.storage import write_json_atomic
 from tmsp.things import thing_colour, thing_shape
-from tmsp.wordnet import definitions, sense_kinds
+from tmsp.wordnet import ALL_PARTS, definitions, sense_kinds
 
 VOCABULARY_FILE = "vocabulary.json"
 VOCABULARY_VERSION = 1
 MAX_PHRASE_WORDS = 4  # the longest lexicon phrase, in words
 # Endings that make a colour word of a colour word ("cherry-toned", "bluish", "greeny") and of a noun its plural.
-COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tinted", "-hued", "-ish", "ish", "ey", "y")
+COLOUR_ENDINGS = ("-coloured", "-colored", "-colour", "-color", "-toned", "-tinted", "-hued", "-ish", "ish", "-like",
+                  "like", "ey", "y")
 PLURAL_ENDINGS = ("es", "s")
 ARTICLES = ("the", "a", "an")
 VERB_OBJECTS = (*ARTICLES, "it")  # what follows a verb in an instruction: its object
@@ -320,16 +322,18 @@ class Canonicalizer:
         return prev in self.nouns or prev in RELATION_LEAD_INS
 
     def read_colour(self, phrase: str) -> str | None:
-        """The canonical colour word of ``phrase`` (or of it less a colour ending, "cinnamon-toned"),
-        from the first of: the colour of the thing it names (``thing_colour``: "shrek"); its RGB
+        """The canonical colour word of ``phrase``, from the first of: the colour of the thing it names (``thing_colour``: "shrek"); its RGB
         value, where a colour table names it; a heraldic tincture ("gules"); WordNet's definitions
         of it; its Latin or Greek root; a lexicon colour word in its first WordNet definition
         ("prune": "dried plum"); the named-colour list, for a word WordNet lacks or knows only as a
         noun of no material (``unlisted_colour``: "acai", "batman"; "kermit",
-        of "kermit green"); ``nearest("colour", phrase)``."""
+        of "kermit green"); the basic colour a closed compound starts with (``leading_colour``:
+        "bluejean"); ``nearest("colour", phrase)``. Each is asked of the phrase, then of it less a
+        colour ending ("cinnamon-toned", "snowlike")."""
         names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
-        for read in (thing_colour, colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour):
+        for read in (thing_colour, colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour,
+                     leading_colour):
             concept = next(filter(None, map(read, names)), None)
             if concept is not None:
                 return canonical_word("colour", concept)
@@ -459,6 +463,16 @@ class Canonicalizer:
                 if self.words.get(stem, ("",))[0] in ("shape", "place"):
                     return canonical_word(*self.words[stem])
         return None
+
+
+def leading_colour(word: str) -> str | None:
+    """The basic colour a closed compound starts with, where the rest is a word WordNet knows, of at
+    least 3 letters ("bluejean", "whitewashed"); None otherwise ("redundant")."""
+    for name, concept in BASIC_COLOURS.items():
+        rest = word[len(name):]
+        if word.startswith(name) and len(rest) >= 3 and rest.isalpha() and definitions(rest, ALL_PARTS):
+            return concept
+    return None
 
 
 def unlisted_colour(word: str) -> str | None:
