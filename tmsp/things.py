@@ -2,11 +2,11 @@
 "santa" red, "casper" white; a "dice" is a cube, a "meatball" a ball, a "drainpipe" a cylinder.
 
 Their colour is no RGB value a colour table holds, and their shape is seldom in a dictionary's
-definition, so two lists ship beside this module: ``thing_colours.json`` (3,523 characters,
+definition, so two lists ship beside this module: ``thing_colours.json`` (4,387 characters,
 mascots, products, brands, teams, flags, foods, plants, animals, minerals, pigments, materials,
-people and words that evoke one colour, "moonless", each under one of the eight basic colours)
-and ``thing_shapes.json`` (2,216 objects, containers, furniture, foods, tools and parts, each
-under cube, ball or cylinder). Both were written for the project from general knowledge,
+people, household and working things and words that evoke one colour, "moonless", each under one
+of the eight basic colours) and ``thing_shapes.json`` (3,052 objects, containers, furniture, foods,
+tools and parts, each under cube, ball or cylinder). Both were written for the project from general knowledge,
 leaving out what people would name differently (a tabby cat, a rainbow; a pizza box, an egg). The
 reader asks them first (``tmsp.vocabulary``).
 """
