@@ -115,8 +115,6 @@ def test_words_outside_vocabulary_and_lexicon_are_read_by_where_they_stand(reade
     ("lift the snowlike block", "lift the white block"),  # "-like": read as the thing it is like
     ("lift the bluejean block", "lift the blue block"),  # a closed compound led by a basic colour
     ("lift the redundant block", "lift the block"),  # "undant" is no word
-    ("lift the fox-fur block", "lift the orange block"),  # a compound no step reads: its parts' one colour
-    ("lift the shrek-santa block", "lift the block"),  # parts of two colours: none
 ])
 def test_a_colour_word_no_table_holds_is_read_from_its_definitions_or_its_root(reader, text, read):
     assert reader(text) == read

@@ -328,19 +328,16 @@ class Canonicalizer:
         word in its first WordNet definition ("prune": "dried plum"); the named-colour list, for a
         word WordNet lacks or knows only as a noun of no material (``unlisted_colour``: "acai",
         "batman"; "kermit", of "kermit green"); the basic colour a closed compound starts with
-        (``leading_colour``: "bluejean"). Each is asked of the phrase, then of it less a colour
-        ending ("cinnamon-toned", "snowlike"). Then, for a compound, the one colour its parts read
-        by the things' list, the colour tables or WordNet's definitions ("fox-fur", "cake-icing"); then
-        ``nearest("colour", phrase)``."""
+        (``leading_colour``: "bluejean"); ``nearest("colour", phrase)``. Each but the last is asked
+        of the phrase, then of it less a colour ending ("cinnamon-toned", "snowlike")."""
+        names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
         in_definition = functools.partial(self._in_first_definition, cls="colour")
-        concept = _first_colour(phrase, (thing_colour, colour_concept, TINCTURES.get, defined_colour, root_colour,
-                                         in_definition, unlisted_colour, leading_colour))
-        parts = re.split(r"[- ]+", phrase.strip("- "))
-        if concept is None and len(parts) > 1:
-            # Not by the later steps: the named-colour list reads some everyday parts ("oak" white, "vis" yellow).
-            read = {_first_colour(part, (thing_colour, colour_concept, defined_colour)) for part in parts} - {None}
-            concept = read.pop() if len(read) == 1 else None
-        return canonical_word("colour", concept) if concept is not None else self.nearest("colour", phrase)
+        for read in (thing_colour, colour_concept, TINCTURES.get, defined_colour, root_colour, in_definition, unlisted_colour,
+                     leading_colour):
+            concept = next(filter(None, map(read, names)), None)
+            if concept is not None:
+                return canonical_word("colour", concept)
+        return self.nearest("colour", phrase)
 
     def read_shape(self, phrase: str) -> str | None:
         """The canonical shape word of the unknown noun ``phrase``, from the first of: the shape of the
@@ -466,13 +463,6 @@ class Canonicalizer:
                 if self.words.get(stem, ("",))[0] in ("shape", "place"):
                     return canonical_word(*self.words[stem])
         return None
-
-
-def _first_colour(phrase: str, steps: Iterable[Callable[[str], str | None]]) -> str | None:
-    """The colour concept the first of ``steps`` that names one reads ``phrase``, or it less a colour
-    ending, as; None if none does."""
-    names = [phrase, *(stem for ending in COLOUR_ENDINGS for stem in _stems(phrase, ending))]
-    return next((c for read in steps for c in [next(filter(None, map(read, names)), None)] if c), None)
 
 
 def leading_colour(word: str) -> str | None:
