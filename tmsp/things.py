@@ -6,9 +6,9 @@ definition, so two lists ship beside this module: ``thing_colours.json`` (4,387 
 mascots, products, brands, teams, flags, foods, plants, animals, minerals, pigments, materials,
 people, household and working things and words that evoke one colour, "moonless", each under one
 of the eight basic colours) and ``thing_shapes.json`` (3,052 objects, containers, furniture, foods,
-tools and parts, each under cube, ball or cylinder). Both were written for the project from general knowledge,
-leaving out what people would name differently (a tabby cat, a rainbow; a pizza box, an egg). The
-reader asks them first (``tmsp.vocabulary``).
+tools and parts, each under cube, ball or cylinder). Both were written for the project from
+general knowledge, leaving out what people would name differently (a tabby cat, a rainbow; a pizza
+box, an egg). The reader asks them first (``tmsp.vocabulary``).
 """
 
 from __future__ import annotations
